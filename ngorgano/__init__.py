@@ -1,0 +1,47 @@
+"""ngorgano: reaction–diffusion on organ-shaped 3D domains with NGSolve.
+
+The Python API and the ``ngorgano`` command are two doors into the same objects::
+
+    import ngorgano
+    result = ngorgano.run("turing_sphere", out="runs/turing")
+    result.history["mass_R"]
+"""
+
+from .api import run
+from .case import (
+    BoundaryCondition,
+    Case,
+    Geometry,
+    OutputSettings,
+    SolverSettings,
+    Species,
+    TimeSettings,
+    builtin_cases,
+    load_case,
+)
+from .errors import CaseError, ExpressionError, GeometryError, MeshQualityError, NgorganoError, NumericalError
+from .simulation import Observer, Result, Simulation
+
+__version__ = "0.1.0"
+
+__all__ = [
+    "BoundaryCondition",
+    "Case",
+    "CaseError",
+    "ExpressionError",
+    "Geometry",
+    "GeometryError",
+    "MeshQualityError",
+    "NgorganoError",
+    "NumericalError",
+    "Observer",
+    "OutputSettings",
+    "Result",
+    "Simulation",
+    "SolverSettings",
+    "Species",
+    "TimeSettings",
+    "builtin_cases",
+    "load_case",
+    "run",
+]

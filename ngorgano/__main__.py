@@ -1,0 +1,7 @@
+"""``python -m ngorgano`` is the ``ngorgano`` command."""
+
+import sys
+
+from .cli import main
+
+sys.exit(main())

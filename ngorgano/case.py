@@ -1,0 +1,544 @@
+"""Case description: a TOML file or Python objects, parsed and validated at the edge.
+
+Nothing numerical happens here and NGSolve is not imported. Every string expression is
+parsed exactly once, when the :class:`Case` is created, against the names it may use, so
+a misspelt species or parameter is reported before any mesh is built.
+
+The file format is documented in the README; in short::
+
+    name = "turing"
+    [parameters]            a = 0.1
+    [geometry]              kind = "sphere", radius = 1, maxh = 0.1
+    [species.R]             D = 1, initial = "a + b", region = "...", [species.R.boundary.surface] flux = "..."
+    [reactions]             R = "gamma*(a - R + R^2*L)"
+    [time]                  t_end, dt, rtol, atol, dt_min, dt_max, adaptive
+    [output]                every, fields
+    [solver]                scheme, linear
+"""
+
+from __future__ import annotations
+
+import copy
+import difflib
+import math
+from collections.abc import Iterable, Mapping
+from dataclasses import dataclass, field
+from importlib import resources
+from pathlib import Path
+from typing import Any
+
+import tomllib
+
+from .errors import CaseError
+from .expressions import Expression, parse
+
+COORDINATES = ("x", "y", "z")
+MATERIAL_COORDINATES = ("X0", "Y0", "Z0")
+RESERVED = frozenset({*COORDINATES, *MATERIAL_COORDINATES, "t", "pi"})
+
+
+# --------------------------------------------------------------------------- helpers
+
+
+def _suggest(word: str, options: Iterable[str]) -> str:
+    close = difflib.get_close_matches(word, list(options), n=1, cutoff=0.6)
+    return f"; did you mean '{close[0]}'?" if close else ""
+
+
+def _check_keys(table: Mapping[str, Any], allowed: Iterable[str], where: str) -> None:
+    allowed = list(allowed)
+    for key in table:
+        if key not in allowed:
+            prefix = f"{where}." if where else ""
+            raise CaseError(
+                f"{prefix}{key}: unknown key{_suggest(key, allowed)} (valid keys: {', '.join(allowed)})"
+            )
+
+
+def _table(value: Any, where: str) -> Mapping[str, Any]:
+    if not isinstance(value, Mapping):
+        raise CaseError(f"{where}: expected a table, got {type(value).__name__} {value!r}")
+    return value
+
+
+def _number(value: Any, where: str, *, minimum: float | None = None, strict: bool = False) -> float:
+    if isinstance(value, bool) or not isinstance(value, int | float):
+        raise CaseError(f"{where}: expected a number, got {type(value).__name__} {value!r}")
+    value = float(value)
+    if not math.isfinite(value):
+        raise CaseError(f"{where}: must be a finite number, got {value}")
+    if minimum is not None:
+        if strict and value <= minimum:
+            raise CaseError(f"{where}: must be > {minimum:g}, got {value:g}")
+        if not strict and value < minimum:
+            raise CaseError(f"{where}: must be >= {minimum:g}, got {value:g}")
+    return value
+
+
+def _expression(value: Any, where: str, allowed: Iterable[str]) -> Expression:
+    if isinstance(value, bool) or not isinstance(value, str | int | float):
+        raise CaseError(
+            f"{where}: expected a number or an expression string, got {type(value).__name__} {value!r}"
+        )
+    if isinstance(value, float) and not math.isfinite(value):
+        raise CaseError(f"{where}: must be a finite number, got {value}")
+    return parse(value, where=where, allowed=allowed)
+
+
+def _name(value: Any, where: str) -> str:
+    if not isinstance(value, str) or not value.isidentifier():
+        raise CaseError(f"{where}: expected a name (letters, digits, '_'), got {value!r}")
+    return value
+
+
+# --------------------------------------------------------------------------- sections
+
+
+@dataclass(frozen=True)
+class BoundaryCondition:
+    """A condition on one named boundary: ``value`` (Dirichlet) or outward ``flux``.
+
+    ``flux`` is the outward normal flux ``-D ∇X·n``; it may depend on species,
+    coordinates, ``t`` and parameters. ``value`` may depend on coordinates, ``t`` and
+    parameters.
+    """
+
+    flux: str | float | None = None
+    value: str | float | None = None
+
+
+@dataclass(frozen=True)
+class Species:
+    """One diffusing (or immobile, ``D = 0``) species.
+
+    ``D`` is a number or an expression of parameters; ``initial`` an expression of
+    ``x, y, z`` and parameters; ``region`` optionally restricts the species to one
+    domain; ``boundary`` maps boundary names to conditions (default: zero flux).
+    """
+
+    D: str | float = 1.0
+    initial: str | float = 0.0
+    region: str | None = None
+    boundary: Mapping[str, BoundaryCondition] = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class Geometry:
+    """The domain: a builder ``kind`` (or a ``preset``) with its keys, and ``maxh``."""
+
+    kind: str | None = None
+    preset: str | None = None
+    maxh: float | None = None
+    options: Mapping[str, Any] = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class TimeSettings:
+    """Time span and step-size control.
+
+    ``dt`` is the first step; with ``adaptive`` the step is then chosen so that the
+    estimated local error satisfies ``|e_i| <= atol + rtol*|X_i|`` (RMS norm),
+    within ``[dt_min, dt_max]``. Without it every step is ``dt`` (clipped to land on
+    output times).
+    """
+
+    t_end: float = 1.0
+    dt: float | None = None
+    rtol: float = 1e-3
+    atol: float = 1e-6
+    dt_min: float | None = None
+    dt_max: float | None = None
+    adaptive: bool = True
+
+
+@dataclass(frozen=True)
+class OutputSettings:
+    """``every``: model time between frames (default ``t_end/20``); ``fields``: species written."""
+
+    every: float | None = None
+    fields: tuple[str, ...] | None = None
+
+
+@dataclass(frozen=True)
+class SolverSettings:
+    """``scheme``: a registered time-stepping scheme; ``linear``: ``direct`` or ``cg``."""
+
+    scheme: str = "ros2"
+    linear: str = "direct"
+
+
+SECTION_KEYS = {
+    "": ("name", "parameters", "geometry", "species", "reactions", "time", "output", "solver"),
+    "species": ("D", "initial", "region", "boundary"),
+    "boundary": ("flux", "value"),
+    "time": ("t_end", "dt", "rtol", "atol", "dt_min", "dt_max", "adaptive"),
+    "output": ("every", "fields"),
+    "solver": ("scheme", "linear"),
+}
+LINEAR_SOLVERS = ("direct", "cg")
+
+
+@dataclass(frozen=True)
+class Case:
+    """A complete, validated case.
+
+    Build it from a TOML file with :func:`load_case`, from a dictionary of the same
+    shape with :meth:`Case.from_dict`, or directly from the section objects. All
+    expressions are parsed on construction and are available as :class:`Expression`
+    objects in ``diffusivity``, ``initial``, ``reactions``, ``flux`` and ``value``.
+
+    Examples
+    --------
+    >>> case = Case(
+    ...     name="decay",
+    ...     parameters={"k": 2.0},
+    ...     geometry=Geometry(kind="sphere", maxh=0.3),
+    ...     species={"u": Species(D=0.1, initial="1 + x")},
+    ...     reactions={"u": "-k*u"},
+    ...     time=TimeSettings(t_end=1.0),
+    ... )
+    >>> case.reactions["u"].text
+    '-k*u'
+    """
+
+    name: str = "case"
+    parameters: Mapping[str, float] = field(default_factory=dict)
+    geometry: Geometry = field(default_factory=lambda: Geometry(kind="sphere"))
+    species: Mapping[str, Species] = field(default_factory=dict)
+    reactions: Mapping[str, str | float | Expression] = field(default_factory=dict)
+    time: TimeSettings = field(default_factory=TimeSettings)
+    output: OutputSettings = field(default_factory=OutputSettings)
+    solver: SolverSettings = field(default_factory=SolverSettings)
+    source: Path | None = None
+
+    def __post_init__(self) -> None:
+        _validate(self)
+
+    # derived, filled by _validate
+    diffusivity: Mapping[str, float] = field(init=False, repr=False, default_factory=dict)
+    initial: Mapping[str, Expression] = field(init=False, repr=False, default_factory=dict)
+    flux: Mapping[tuple[str, str], Expression] = field(init=False, repr=False, default_factory=dict)
+    value: Mapping[tuple[str, str], Expression] = field(init=False, repr=False, default_factory=dict)
+
+    @property
+    def species_names(self) -> tuple[str, ...]:
+        return tuple(self.species)
+
+    @property
+    def output_every(self) -> float:
+        return self.output.every if self.output.every is not None else self.time.t_end / 20
+
+    @property
+    def output_fields(self) -> tuple[str, ...]:
+        return self.output.fields if self.output.fields is not None else self.species_names
+
+    @classmethod
+    def from_dict(cls, data: Mapping[str, Any], *, source: Path | None = None) -> Case:
+        """Build a case from a dictionary shaped like the TOML file."""
+        return _from_dict(data, source)
+
+    def to_dict(self) -> dict[str, Any]:
+        """The fully resolved case as plain data (what ``run.json`` records)."""
+        out: dict[str, Any] = {"name": self.name, "parameters": dict(self.parameters)}
+        geo: dict[str, Any] = {
+            k: v
+            for k, v in (
+                ("kind", self.geometry.kind),
+                ("preset", self.geometry.preset),
+                ("maxh", self.geometry.maxh),
+            )
+            if v is not None
+        }
+        geo.update(self.geometry.options)
+        out["geometry"] = geo
+        out["species"] = {}
+        for name, sp in self.species.items():
+            entry: dict[str, Any] = {"D": sp.D, "initial": sp.initial}
+            if sp.region is not None:
+                entry["region"] = sp.region
+            if sp.boundary:
+                entry["boundary"] = {
+                    b: {k: v for k, v in (("flux", bc.flux), ("value", bc.value)) if v is not None}
+                    for b, bc in sp.boundary.items()
+                }
+            out["species"][name] = entry
+        out["reactions"] = {k: str(v.text) for k, v in self.reactions.items()}
+        t = self.time
+        out["time"] = {
+            "t_end": t.t_end,
+            "dt": t.dt,
+            "rtol": t.rtol,
+            "atol": t.atol,
+            "dt_min": t.dt_min,
+            "dt_max": t.dt_max,
+            "adaptive": t.adaptive,
+        }
+        out["time"] = {k: v for k, v in out["time"].items() if v is not None}
+        out["output"] = {"every": self.output_every, "fields": list(self.output_fields)}
+        out["solver"] = {"scheme": self.solver.scheme, "linear": self.solver.linear}
+        return out
+
+
+# --------------------------------------------------------------------------- validation
+
+
+def _validate(case: Case) -> None:
+    setattr_ = object.__setattr__
+    params: dict[str, float] = {}
+    for key, value in case.parameters.items():
+        where = f"parameters.{key}"
+        _name(key, where)
+        if key in RESERVED:
+            raise CaseError(f"{where}: '{key}' is reserved (x, y, z, t, X0, Y0, Z0, pi)")
+        params[key] = _number(value, where)
+    setattr_(case, "parameters", params)
+
+    if not case.species:
+        raise CaseError("species: at least one species is required")
+    names = list(case.species)
+    for name in names:
+        _name(name, f"species.{name}")
+        if name in RESERVED or name in params:
+            raise CaseError(f"species.{name}: the name is already used by a parameter or is reserved")
+
+    space = (*COORDINATES, *MATERIAL_COORDINATES, "t")
+    diffusivity: dict[str, float] = {}
+    initial: dict[str, Expression] = {}
+    flux: dict[tuple[str, str], Expression] = {}
+    value: dict[tuple[str, str], Expression] = {}
+    for name, sp in case.species.items():
+        base = f"species.{name}"
+        d = _expression(sp.D, f"{base}.D", params)
+        D = _number(d.substitute(params).value(), f"{base}.D", minimum=0.0)
+        diffusivity[name] = D
+        initial[name] = _expression(sp.initial, f"{base}.initial", (*params, *space))
+        if sp.region is not None:
+            _name(sp.region, f"{base}.region")
+        for bname, bc in sp.boundary.items():
+            where = f"{base}.boundary.{bname}"
+            if (bc.flux is None) == (bc.value is None):
+                raise CaseError(f"{where}: give exactly one of 'flux' or 'value'")
+            if bc.flux is not None:
+                flux[(name, bname)] = _expression(bc.flux, f"{where}.flux", (*params, *names, *space))
+            else:
+                if D == 0:
+                    raise CaseError(
+                        f"{where}.value: an immobile species (D = 0) cannot have a fixed boundary value"
+                    )
+                value[(name, bname)] = _expression(bc.value, f"{where}.value", (*params, *space))
+
+    reactions: dict[str, Expression] = {}
+    for name, text in case.reactions.items():
+        where = f"reactions.{name}"
+        if name not in case.species:
+            raise CaseError(
+                f"{where}: '{name}' is not a species{_suggest(name, names)} (species: {', '.join(names)})"
+            )
+        if isinstance(text, Expression):
+            text = text.text
+        reactions[name] = _expression(text, where, (*params, *names, *space))
+    setattr_(case, "reactions", reactions)
+    setattr_(case, "diffusivity", diffusivity)
+    setattr_(case, "initial", initial)
+    setattr_(case, "flux", flux)
+    setattr_(case, "value", value)
+
+    t = case.time
+    t_end = _number(t.t_end, "time.t_end", minimum=0.0, strict=True)
+    for key in ("dt", "dt_min", "dt_max"):
+        v = getattr(t, key)
+        if v is not None:
+            _number(v, f"time.{key}", minimum=0.0, strict=True)
+    _number(t.rtol, "time.rtol", minimum=0.0, strict=True)
+    _number(t.atol, "time.atol", minimum=0.0, strict=True)
+    if not isinstance(t.adaptive, bool):
+        raise CaseError(f"time.adaptive: expected true or false, got {t.adaptive!r}")
+    if t.dt is not None and t.dt > t_end:
+        raise CaseError(f"time.dt: must not exceed time.t_end = {t_end:g}, got {t.dt:g}")
+    if t.dt_min is not None and t.dt_max is not None and t.dt_min > t.dt_max:
+        raise CaseError(f"time.dt_min: must not exceed time.dt_max = {t.dt_max:g}, got {t.dt_min:g}")
+
+    o = case.output
+    if o.every is not None:
+        _number(o.every, "output.every", minimum=0.0, strict=True)
+    if o.fields is not None:
+        fields = tuple(o.fields) if not isinstance(o.fields, str) else None
+        if fields is None:
+            raise CaseError(f"output.fields: expected a list of species names, got {o.fields!r}")
+        for f in fields:
+            if f not in case.species:
+                raise CaseError(
+                    f"output.fields: unknown species '{f}'{_suggest(str(f), names)} (species: {', '.join(names)})"
+                )
+        object.__setattr__(o, "fields", fields)
+
+    s = case.solver
+    if not isinstance(s.scheme, str):
+        raise CaseError(f"solver.scheme: expected a scheme name, got {s.scheme!r}")
+    if s.linear not in LINEAR_SOLVERS:
+        raise CaseError(
+            f"solver.linear: unknown linear solver {s.linear!r}{_suggest(str(s.linear), LINEAR_SOLVERS)} (available: {', '.join(LINEAR_SOLVERS)})"
+        )
+
+    g = case.geometry
+    if g.kind is None and g.preset is None:
+        raise CaseError("geometry: give a 'kind' (sphere, box, ...) or a 'preset'")
+    if g.maxh is not None:
+        _number(g.maxh, "geometry.maxh", minimum=0.0, strict=True)
+
+
+def _from_dict(data: Mapping[str, Any], source: Path | None) -> Case:
+    data = _table(data, "case")
+    _check_keys(data, SECTION_KEYS[""], "")
+    name = data.get("name", source.stem if source else "case")
+    if not isinstance(name, str) or not name:
+        raise CaseError(f"name: expected a non-empty string, got {name!r}")
+
+    params = dict(_table(data.get("parameters", {}), "parameters"))
+
+    geo = dict(_table(data.get("geometry", {}), "geometry"))
+    kind = geo.pop("kind", None)
+    preset = geo.pop("preset", None)
+    maxh = geo.pop("maxh", None)
+    for key, v in (("kind", kind), ("preset", preset)):
+        if v is not None and not isinstance(v, str):
+            raise CaseError(f"geometry.{key}: expected a name, got {v!r}")
+    if maxh is not None:
+        maxh = _number(maxh, "geometry.maxh", minimum=0.0, strict=True)
+    geometry = Geometry(kind=kind, preset=preset, maxh=maxh, options=geo)
+
+    species: dict[str, Species] = {}
+    for sname, table in _table(data.get("species", {}), "species").items():
+        where = f"species.{sname}"
+        table = _table(table, where)
+        _check_keys(table, SECTION_KEYS["species"], where)
+        boundary = {}
+        for bname, bc in _table(table.get("boundary", {}), f"{where}.boundary").items():
+            bwhere = f"{where}.boundary.{bname}"
+            bc = _table(bc, bwhere)
+            _check_keys(bc, SECTION_KEYS["boundary"], bwhere)
+            boundary[bname] = BoundaryCondition(flux=bc.get("flux"), value=bc.get("value"))
+        region = table.get("region")
+        if region is not None and not isinstance(region, str):
+            raise CaseError(f"{where}.region: expected a region name, got {region!r}")
+        species[sname] = Species(
+            D=table.get("D", 1.0), initial=table.get("initial", 0.0), region=region, boundary=boundary
+        )
+
+    reactions = dict(_table(data.get("reactions", {}), "reactions"))
+
+    tt = _table(data.get("time", {}), "time")
+    _check_keys(tt, SECTION_KEYS["time"], "time")
+    if "t_end" not in tt:
+        raise CaseError("time.t_end: required (the model time at which the run ends)")
+    time = TimeSettings(**tt)
+
+    ot = dict(_table(data.get("output", {}), "output"))
+    _check_keys(ot, SECTION_KEYS["output"], "output")
+    if "fields" in ot and isinstance(ot["fields"], list):
+        ot["fields"] = tuple(ot["fields"])
+    output = OutputSettings(**ot)
+
+    st = _table(data.get("solver", {}), "solver")
+    _check_keys(st, SECTION_KEYS["solver"], "solver")
+    solver = SolverSettings(**st)
+
+    return Case(
+        name=name,
+        parameters=params,
+        geometry=geometry,
+        species=species,
+        reactions=reactions,
+        time=time,
+        output=output,
+        solver=solver,
+        source=source,
+    )
+
+
+# --------------------------------------------------------------------------- loading
+
+
+def builtin_cases() -> dict[str, str]:
+    """Built-in case names mapped to the first line of their description."""
+    out = {}
+    for entry in sorted(resources.files("ngorgano").joinpath("cases").iterdir(), key=lambda e: e.name):
+        if entry.name.endswith(".toml"):
+            first = entry.read_text(encoding="utf-8").splitlines()[0]
+            out[entry.name[:-5]] = first.lstrip("# ").strip()
+    return out
+
+
+def _read(case: str | Path) -> tuple[str, Path]:
+    path = Path(case)
+    if path.is_file():
+        return path.read_text(encoding="utf-8"), path
+    if isinstance(case, str) and case in builtin_cases():
+        entry = resources.files("ngorgano").joinpath("cases", f"{case}.toml")
+        return entry.read_text(encoding="utf-8"), Path(f"{case}.toml")
+    names = list(builtin_cases())
+    raise CaseError(
+        f"{case}: no such file and not a built-in case{_suggest(str(case), names)} "
+        f"(built-in: {', '.join(names)})"
+    )
+
+
+def apply_overrides(data: dict[str, Any], overrides: Iterable[str]) -> dict[str, Any]:
+    """Apply ``--set key.path=value`` overrides to a case dictionary.
+
+    The value is read as a TOML value (``2``, ``1e-3``, ``true``, ``[1, 2]``,
+    ``"text"``); anything that is not valid TOML is taken as a string, so
+    ``--set reactions.u=-k*u`` works without quotes.
+    """
+    data = copy.deepcopy(data)
+    for item in overrides:
+        if "=" not in item:
+            raise CaseError(f"--set {item}: expected key.path=value")
+        path, text = item.split("=", 1)
+        keys = path.strip().split(".")
+        if not all(keys):
+            raise CaseError(f"--set {item}: empty key in '{path}'")
+        try:
+            value = tomllib.loads(f"v = {text}")["v"]
+        except tomllib.TOMLDecodeError:
+            value = text
+        node = data
+        for key in keys[:-1]:
+            nxt = node.setdefault(key, {})
+            if not isinstance(nxt, dict):
+                raise CaseError(f"--set {item}: '{key}' is a value, not a table")
+            node = nxt
+        node[keys[-1]] = value
+    return data
+
+
+def read_case_dict(case: str | Path) -> tuple[dict[str, Any], Path]:
+    """Read a case file (or built-in name) into a dictionary, without validating it."""
+    text, path = _read(case)
+    try:
+        return tomllib.loads(text), path
+    except tomllib.TOMLDecodeError as exc:
+        raise CaseError(f"{path}: invalid TOML: {exc}") from None
+
+
+def load_case(case: str | Path, overrides: Iterable[str] = ()) -> Case:
+    """Load and validate a case from a TOML file or a built-in case name.
+
+    Parameters
+    ----------
+    case
+        Path of a ``.toml`` file, or the name of a built-in case (see ``ngorgano list``).
+    overrides
+        ``key.path=value`` strings applied before validation (the CLI's ``--set``).
+
+    Raises
+    ------
+    CaseError
+        With a message that starts with the file name and names the offending key.
+    """
+    data, path = read_case_dict(case)
+    data = apply_overrides(data, overrides)
+    try:
+        return Case.from_dict(data, source=path)
+    except CaseError as exc:
+        raise type(exc)(f"{path}: {exc}") from None

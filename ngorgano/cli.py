@@ -1,0 +1,174 @@
+"""The ``ngorgano`` command: a thin renderer over the public API.
+
+Exit codes: 0 success, 2 invalid case (or geometry), 3 numerical failure.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import traceback
+from pathlib import Path
+
+from .errors import CaseError, GeometryError, NgorganoError, NumericalError
+
+EXIT_OK, EXIT_CASE, EXIT_NUMERICAL = 0, 2, 3
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="ngorgano", description="Reaction–diffusion on organ-shaped 3D domains.")
+    sub = p.add_subparsers(dest="command", required=True)
+
+    def case_args(sp):
+        sp.add_argument("case", help="a case file (.toml) or a built-in case name (see 'ngorgano list')")
+        sp.add_argument(
+            "--set",
+            dest="overrides",
+            action="append",
+            default=[],
+            metavar="KEY=VALUE",
+            help="override a case key, e.g. --set parameters.gamma=30 --set time.t_end=2",
+        )
+        sp.add_argument("--debug", action="store_true", help="show tracebacks")
+
+    r = sub.add_parser("run", help="run a case")
+    case_args(r)
+    r.add_argument("--out", type=Path, help="run directory (default: runs/<case name>)")
+    r.add_argument("--quiet", action="store_true", help="no progress line")
+    r.add_argument("--threads", type=int, default=None, help="NGSolve threads (default 1)")
+    c = sub.add_parser("check", help="validate a case, build its mesh and report regions and quality")
+    case_args(c)
+    m = sub.add_parser("mesh", help="write the initial mesh with region labels")
+    case_args(m)
+    m.add_argument("--out", type=Path, required=True, help="output file (.vtu)")
+    ls = sub.add_parser("list", help="built-in cases and geometry kinds")
+    ls.add_argument("--debug", action="store_true", help="show tracebacks")
+    return p
+
+
+def _progress_printer(stream):
+    def show(info) -> None:
+        pct = 100 * info.t / info.t_end
+        eta = f"{info.eta:.0f} s" if info.eta is not None else "?"
+        stream.write(
+            f"\r  t = {info.t:.4g} / {info.t_end:g} ({pct:3.0f}%)  dt = {info.dt:.2e}  "
+            f"elements = {info.n_elements}  remeshes = {info.remeshes}  steps = {info.steps}  ETA {eta}   "
+        )
+        stream.flush()
+
+    return show
+
+
+def _cmd_run(args) -> int:
+    from .api import run
+    from .case import load_case
+
+    case = load_case(args.case, args.overrides)
+    out = args.out if args.out is not None else Path("runs") / case.name
+    show = None
+    if not args.quiet and sys.stderr.isatty():
+        show = _progress_printer(sys.stderr)
+    try:
+        result = run(case, out, progress=show, threads=args.threads)
+    finally:
+        if show is not None:
+            sys.stderr.write("\n")
+    if not args.quiet:
+        print(
+            f"completed: {case.name} to t = {result.t:g} in {result.steps_accepted} steps "
+            f"({result.steps_rejected} rejected), wall {result.wall_time:.1f} s; results in {out}/result.pvd"
+        )
+    return EXIT_OK
+
+
+def _cmd_check(args) -> int:
+    from .case import load_case
+    from .simulation import mesh_summary
+
+    case = load_case(args.case, args.overrides)
+    _, s = mesh_summary(case)
+    print(f"case {case.name}: {len(case.species)} species ({', '.join(case.species)}), valid")
+    print(
+        f"mesh: {s.n_vertices} vertices, {s.n_elements} tetrahedra, quality min {s.min_quality:.3f} mean {s.mean_quality:.3f}"
+    )
+    print("domains:")
+    for name, d in s.domains.items():
+        print(f"  {name:<20} volume {d['volume']:.6g}  elements {d['elements']}")
+    print("boundaries:")
+    for name, b in s.boundaries.items():
+        print(f"  {name:<20} area {b['area']:.6g}  triangles {b['triangles']}")
+    return EXIT_OK
+
+
+def _cmd_mesh(args) -> int:
+    import numpy as np
+
+    from .case import load_case
+    from .geometry import element_quality, tetrahedra, vertices
+    from .io import write_vtu
+    from .simulation import mesh_summary
+
+    case = load_case(args.case, args.overrides)
+    mesh, s = mesh_summary(case)
+    if args.out.suffix != ".vtu":
+        raise CaseError(f"--out {args.out}: expected a .vtu file name")
+    tets, dom = tetrahedra(mesh)
+    x = vertices(mesh)
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    write_vtu(
+        args.out,
+        x,
+        tets,
+        {},
+        {"region": dom.astype(np.int32), "quality": element_quality(x, tets)},
+        {"region_names": list(mesh.GetMaterials())},
+    )
+    print(
+        f"wrote {args.out}: {s.n_vertices} vertices, {s.n_elements} tetrahedra, regions {', '.join(s.domains)}"
+    )
+    return EXIT_OK
+
+
+def _cmd_list(args) -> int:
+    from .case import builtin_cases
+    from .geometry import BUILDERS
+
+    print("built-in cases:")
+    for name, doc in builtin_cases().items():
+        print(f"  {name:<22} {doc}")
+    print("geometry kinds:")
+    for name, b in BUILDERS.items():
+        keys = ", ".join(f"{k} = {v}" for k, v in b.defaults.items())
+        print(f"  {name:<22} {b.doc.splitlines()[0] if b.doc else ''} [{keys}]")
+    return EXIT_OK
+
+
+COMMANDS = {"run": _cmd_run, "check": _cmd_check, "mesh": _cmd_mesh, "list": _cmd_list}
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point of the ``ngorgano`` console script; returns the exit code."""
+    args = _parser().parse_args(argv)
+    debug = getattr(args, "debug", False)
+    try:
+        return COMMANDS[args.command](args)
+    except (CaseError, GeometryError) as exc:
+        if debug:
+            traceback.print_exc()
+        print(f"error: {exc}", file=sys.stderr)
+        return EXIT_CASE
+    except NumericalError as exc:
+        if debug:
+            traceback.print_exc()
+        print(f"failed: {exc}", file=sys.stderr)
+        return EXIT_NUMERICAL
+    except NgorganoError as exc:  # pragma: no cover - every error has a class above
+        print(f"error: {exc}", file=sys.stderr)
+        return EXIT_CASE
+    except KeyboardInterrupt:
+        print("interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

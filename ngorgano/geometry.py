@@ -1,0 +1,261 @@
+"""Geometry builders: a kind and its keys → a Netgen/NGSolve mesh with named regions.
+
+Each builder is registered under a short name with its keys and their defaults, so the
+case loader can check the keys and ``ngorgano list`` can show them. Region names are
+fixed per kind:
+
+=========  ==============================  ===========================================
+kind       keys (defaults)                 regions
+=========  ==============================  ===========================================
+sphere     radius = 1, center = [0,0,0]    domain ``tissue``; boundary ``surface``
+ellipsoid  radii = [1, 0.8, 0.6], center   domain ``tissue``; boundary ``surface``
+box        min = [0,0,0], max = [1,1,1]    domain ``tissue``; ``xmin xmax ymin ymax zmin zmax``
+cylinder   radius = 0.5, height = 2,       domain ``tissue``; ``side bottom top``
+           center = [0,0,0] (base), axis
+=========  ==============================  ===========================================
+
+Meshes are affine (P1) and generated outside any TaskManager, which keeps them
+reproducible (Netgen meshes differently when threaded).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from .case import Geometry, _check_keys, _number, _suggest
+from .errors import CaseError, GeometryError
+
+
+@dataclass(frozen=True)
+class Builder:
+    """A registered geometry kind: its keys with defaults and the function that builds it."""
+
+    kind: str
+    defaults: Mapping[str, Any]
+    build: Callable[[dict[str, Any]], Any]  # options -> netgen.occ shape
+    default_maxh: Callable[[dict[str, Any]], float]
+    doc: str
+
+
+BUILDERS: dict[str, Builder] = {}
+
+
+def builder(kind: str, defaults: Mapping[str, Any], default_maxh: Callable[[dict[str, Any]], float]):
+    """Register ``func(options) -> occ shape`` as the builder of geometry ``kind``."""
+
+    def register(func):
+        BUILDERS[kind] = Builder(kind, dict(defaults), func, default_maxh, (func.__doc__ or "").strip())
+        return func
+
+    return register
+
+
+def _vector(value: Any, where: str, n: int = 3) -> tuple[float, ...]:
+    if not isinstance(value, list | tuple) or len(value) != n:
+        raise CaseError(f"{where}: expected a list of {n} numbers, got {value!r}")
+    return tuple(_number(v, where) for v in value)
+
+
+def _positive(value: Any, where: str) -> float:
+    return _number(value, where, minimum=0.0, strict=True)
+
+
+@builder("sphere", {"radius": 1.0, "center": [0.0, 0.0, 0.0]}, lambda o: o["radius"] / 6)
+def _sphere(o: dict[str, Any]):
+    """Ball of the given radius: domain ``tissue``, boundary ``surface``."""
+    from netgen import occ
+
+    r = _positive(o["radius"], "geometry.radius")
+    c = _vector(o["center"], "geometry.center")
+    shape = occ.Sphere(occ.Pnt(*c), r)
+    shape.faces.name = "surface"
+    shape.solids.name = "tissue"
+    return shape
+
+
+@builder("ellipsoid", {"radii": [1.0, 0.8, 0.6], "center": [0.0, 0.0, 0.0]}, lambda o: min(o["radii"]) / 6)
+def _ellipsoid(o: dict[str, Any]):
+    """Ellipsoid with half-axes ``radii`` along x, y, z: domain ``tissue``, boundary ``surface``."""
+    from netgen import occ
+
+    rx, ry, rz = (_positive(v, "geometry.radii") for v in _vector(o["radii"], "geometry.radii"))
+    c = _vector(o["center"], "geometry.center")
+    # Axes(c, n, h): first radius along n (z), second along h (x), third along n×h (y)
+    shape = occ.Ellipsoid(occ.Axes(occ.Pnt(*c), occ.Z, occ.X), rz, rx, ry)
+    shape.faces.name = "surface"
+    shape.solids.name = "tissue"
+    return shape
+
+
+@builder(
+    "box",
+    {"min": [0.0, 0.0, 0.0], "max": [1.0, 1.0, 1.0]},
+    lambda o: min(b - a for a, b in zip(o["min"], o["max"], strict=True)) / 4,
+)
+def _box(o: dict[str, Any]):
+    """Axis-aligned box: domain ``tissue``, boundaries ``xmin xmax ymin ymax zmin zmax``."""
+    from netgen import occ
+
+    lo = _vector(o["min"], "geometry.min")
+    hi = _vector(o["max"], "geometry.max")
+    for i, axis in enumerate("xyz"):
+        if hi[i] <= lo[i]:
+            raise CaseError(f"geometry.max: {axis} must exceed geometry.min ({lo[i]:g}), got {hi[i]:g}")
+    shape = occ.Box(occ.Pnt(*lo), occ.Pnt(*hi))
+    for axis, direction in zip("xyz", (occ.X, occ.Y, occ.Z), strict=True):
+        shape.faces.Min(direction).name = f"{axis}min"
+        shape.faces.Max(direction).name = f"{axis}max"
+    shape.solids.name = "tissue"
+    return shape
+
+
+@builder(
+    "cylinder",
+    {"radius": 0.5, "height": 2.0, "center": [0.0, 0.0, 0.0], "axis": [0.0, 0.0, 1.0]},
+    lambda o: min(o["radius"], o["height"]) / 4,
+)
+def _cylinder(o: dict[str, Any]):
+    """Cylinder from the base ``center`` along ``axis``: domain ``tissue``, boundaries ``side bottom top``."""
+    from netgen import occ
+
+    r = _positive(o["radius"], "geometry.radius")
+    h = _positive(o["height"], "geometry.height")
+    c = np.array(_vector(o["center"], "geometry.center"))
+    a = np.array(_vector(o["axis"], "geometry.axis"))
+    if np.linalg.norm(a) == 0:
+        raise CaseError("geometry.axis: must be a non-zero vector, got [0, 0, 0]")
+    a = a / np.linalg.norm(a)
+    shape = occ.Cylinder(occ.Pnt(*c), occ.Vec(*a), r=r, h=h)
+    for face in shape.faces:
+        s = float(np.dot(np.array([face.center.x, face.center.y, face.center.z]) - c, a))
+        face.name = (
+            "bottom" if abs(s) < 1e-9 * h + 1e-12 else "top" if abs(s - h) < 1e-9 * h + 1e-12 else "side"
+        )
+    shape.solids.name = "tissue"
+    return shape
+
+
+def resolve(geometry: Geometry) -> tuple[Builder, dict[str, Any]]:
+    """Check the geometry keys against the builder; return it and its full options."""
+    if geometry.kind is None:
+        raise CaseError(f"geometry.preset: unknown preset {geometry.preset!r} (no presets are installed)")
+    if geometry.kind not in BUILDERS:
+        raise CaseError(
+            f"geometry.kind: unknown kind '{geometry.kind}'{_suggest(geometry.kind, BUILDERS)} "
+            f"(available: {', '.join(BUILDERS)})"
+        )
+    b = BUILDERS[geometry.kind]
+    _check_keys(geometry.options, ("kind", "preset", "maxh", *b.defaults), "geometry")
+    return b, {**b.defaults, **geometry.options}
+
+
+def build_mesh(geometry: Geometry):
+    """Build the NGSolve mesh of a case's geometry.
+
+    Raises
+    ------
+    CaseError
+        For unknown kinds or keys and invalid values.
+    GeometryError
+        When Netgen fails to build or mesh the shape.
+    """
+    import ngsolve as ngs
+    from netgen import occ
+
+    b, options = resolve(geometry)
+    shape = b.build(options)  # validates the options
+    maxh = float(geometry.maxh if geometry.maxh is not None else b.default_maxh(options))
+    try:
+        ngmesh = occ.OCCGeometry(shape).GenerateMesh(maxh=maxh)
+    except Exception as exc:  # Netgen raises plain exceptions
+        raise GeometryError(
+            f"geometry: Netgen failed to mesh kind '{b.kind}' with maxh = {maxh:g}: {exc}"
+        ) from None
+    mesh = ngs.Mesh(ngmesh)
+    if mesh.ne == 0:
+        raise GeometryError(f"geometry: meshing kind '{b.kind}' with maxh = {maxh:g} produced no elements")
+    return mesh
+
+
+# --------------------------------------------------------------------------- mesh facts
+
+
+def tetrahedra(mesh) -> tuple[np.ndarray, np.ndarray]:
+    """Vertex indices (ne, 4) and 0-based domain index (ne,) of the volume elements."""
+    els = mesh.ngmesh.Elements3D().NumPy()
+    return els["nodes"][:, :4].astype(np.int64) - 1, els["index"].astype(np.int64) - 1
+
+
+def surface_triangles(mesh) -> tuple[np.ndarray, np.ndarray]:
+    """Vertex indices (nf, 3) and 0-based boundary index (nf,) of the boundary triangles."""
+    els = mesh.ngmesh.Elements2D().NumPy()
+    return els["nodes"][:, :3].astype(np.int64) - 1, els["index"].astype(np.int64) - 1
+
+
+def vertices(mesh) -> np.ndarray:
+    """Vertex coordinates (nv, 3); row i is NGSolve vertex i."""
+    return np.asarray(mesh.ngmesh.Coordinates())
+
+
+def element_quality(points: np.ndarray, tets: np.ndarray) -> np.ndarray:
+    r"""Shape quality of each tetrahedron.
+
+    .. math:: q = \frac{72\sqrt{3}\,|V|}{\left(\sum_{e=1}^{6} \ell_e^2\right)^{3/2}}
+
+    1 for a regular tetrahedron, tending to 0 for a flat one.
+    """
+    p = points[tets]
+    a, b, c = p[:, 1] - p[:, 0], p[:, 2] - p[:, 0], p[:, 3] - p[:, 0]
+    vol = np.abs(np.einsum("ij,ij->i", a, np.cross(b, c))) / 6.0
+    edges = (a, b, c, b - a, c - a, c - b)
+    s = sum(np.einsum("ij,ij->i", e, e) for e in edges)
+    return 72.0 * math.sqrt(3.0) * vol / s**1.5
+
+
+@dataclass(frozen=True)
+class MeshSummary:
+    """What ``ngorgano check`` reports about a mesh."""
+
+    n_vertices: int
+    n_elements: int
+    domains: dict[str, dict[str, float]]  # name -> {"volume", "elements"}
+    boundaries: dict[str, dict[str, float]]  # name -> {"area", "triangles"}
+    min_quality: float
+    mean_quality: float
+
+
+def summarize(mesh) -> MeshSummary:
+    """Volumes, areas, element counts and quality of a mesh, per named region."""
+    x = vertices(mesh)
+    tets, dom = tetrahedra(mesh)
+    tris, bnd = surface_triangles(mesh)
+    p = x[tets]
+    vol = np.abs(np.einsum("ij,ij->i", p[:, 1] - p[:, 0], np.cross(p[:, 2] - p[:, 0], p[:, 3] - p[:, 0]))) / 6
+    q = x[tris]
+    area = 0.5 * np.linalg.norm(np.cross(q[:, 1] - q[:, 0], q[:, 2] - q[:, 0]), axis=1)
+    domains: dict[str, dict[str, float]] = {}
+    for i, name in enumerate(mesh.GetMaterials()):
+        sel = dom == i
+        entry = domains.setdefault(name, {"volume": 0.0, "elements": 0})
+        entry["volume"] += float(vol[sel].sum())
+        entry["elements"] += int(sel.sum())
+    boundaries: dict[str, dict[str, float]] = {}
+    for i, name in enumerate(mesh.GetBoundaries()):
+        sel = bnd == i
+        entry = boundaries.setdefault(name, {"area": 0.0, "triangles": 0})
+        entry["area"] += float(area[sel].sum())
+        entry["triangles"] += int(sel.sum())
+    quality = element_quality(x, tets)
+    return MeshSummary(
+        n_vertices=mesh.nv,
+        n_elements=mesh.ne,
+        domains=domains,
+        boundaries=boundaries,
+        min_quality=float(quality.min()),
+        mean_quality=float(quality.mean()),
+    )

@@ -1,0 +1,91 @@
+r"""The continuous problem on a concrete mesh's named regions.
+
+For each species :math:`X_i` with diffusivity :math:`D_i`,
+
+.. math::
+
+    \partial_t X_i = \nabla\cdot(D_i \nabla X_i) + R_i(X, x, t) \quad \text{in } \Omega,
+    \qquad -D_i \nabla X_i\cdot n = q_{i,b}(X, x, t) \ \text{on } \Gamma_b,
+    \qquad X_i = g_{i,b}(x, t) \ \text{on } \Gamma_d,
+
+with zero flux on every boundary that has no condition. The model binds the case's
+expressions to the mesh's region names (so a misspelt boundary is an error naming the
+valid ones) and substitutes the parameters; it holds no discrete state.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from .case import Case, _suggest
+from .errors import CaseError
+from .expressions import Expression
+
+
+@dataclass(frozen=True)
+class SpeciesModel:
+    """One species bound to the mesh: diffusivity, initial value and boundary terms."""
+
+    name: str
+    D: float
+    initial: Expression
+    reaction: Expression | None
+    flux: dict[str, Expression]  # boundary name -> outward flux q
+    value: dict[str, Expression]  # boundary name -> Dirichlet value g
+
+
+@dataclass(frozen=True)
+class Model:
+    """All species of a case, with parameters substituted, checked against a mesh."""
+
+    species: tuple[SpeciesModel, ...]
+    parameters: dict[str, float]
+    boundaries: tuple[str, ...]
+    domains: tuple[str, ...]
+
+    @property
+    def names(self) -> tuple[str, ...]:
+        return tuple(s.name for s in self.species)
+
+    def index(self, name: str) -> int:
+        return self.names.index(name)
+
+
+def build_model(case: Case, boundaries: tuple[str, ...], domains: tuple[str, ...]) -> Model:
+    """Bind a validated case to the region names of a mesh.
+
+    Raises
+    ------
+    CaseError
+        If a species names a boundary or region the geometry does not have.
+    """
+    p = case.parameters
+    unique_bnd = tuple(dict.fromkeys(boundaries))
+    unique_dom = tuple(dict.fromkeys(domains))
+    species = []
+    for name, sp in case.species.items():
+        if sp.region is not None and sp.region not in unique_dom:
+            raise CaseError(
+                f"species.{name}.region: unknown region '{sp.region}'{_suggest(sp.region, unique_dom)} "
+                f"(domains of this geometry: {', '.join(unique_dom)})"
+            )
+        if sp.region is not None and len(unique_dom) > 1:
+            raise CaseError(f"species.{name}.region: region-restricted species are not supported yet")
+        for bname in sp.boundary:
+            if bname not in unique_bnd:
+                raise CaseError(
+                    f"species.{name}.boundary.{bname}: unknown boundary '{bname}'{_suggest(bname, unique_bnd)} "
+                    f"(boundaries of this geometry: {', '.join(unique_bnd)})"
+                )
+        reaction = case.reactions.get(name)
+        species.append(
+            SpeciesModel(
+                name=name,
+                D=case.diffusivity[name],
+                initial=case.initial[name].substitute(p),
+                reaction=None if reaction is None else reaction.substitute(p),
+                flux={b: e.substitute(p) for (s, b), e in case.flux.items() if s == name},
+                value={b: e.substitute(p) for (s, b), e in case.value.items() if s == name},
+            )
+        )
+    return Model(species=tuple(species), parameters=dict(p), boundaries=unique_bnd, domains=unique_dom)

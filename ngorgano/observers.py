@@ -1,0 +1,176 @@
+"""Observers: everything a run writes or reports, scheduled by the simulation.
+
+The loop calls :meth:`Observer.frame` at every output time; observers read the
+simulation's state and never change it. :class:`RunDirectory` writes the run directory
+(``result.pvd``, ``frames/``, ``history.csv``, ``run.json``); :class:`Progress` hands
+progress information to a callback (the CLI renders it).
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import platform
+import time as _clock
+from collections.abc import Callable
+from dataclasses import dataclass
+from datetime import datetime, timezone
+from pathlib import Path
+
+import numpy as np
+
+from .geometry import element_quality, tetrahedra
+from .io import atomic_write_text, write_pvd, write_vtu
+from .simulation import Observer, Simulation
+
+
+def package_versions() -> dict[str, str]:
+    """Versions of ngorgano and the libraries that shape its numbers."""
+    from importlib.metadata import PackageNotFoundError, version
+
+    out = {"python": platform.python_version()}
+    for pkg in ("ngorgano", "ngsolve", "netgen-mesher", "numpy", "pyvista", "meshio"):
+        try:
+            out[pkg] = version(pkg)
+        except PackageNotFoundError:
+            out[pkg] = "not installed"
+    return out
+
+
+class History(Observer):
+    """One row per output time: t, dt, mesh size, volume, area, quality, masses."""
+
+    def __init__(self):
+        self.rows: list[dict[str, float]] = []
+
+    def frame(self, sim: Simulation) -> None:
+        row = {
+            "t": sim.t,
+            "dt": sim.dt,
+            "n_vertices": sim.disc.nv,
+            "n_elements": sim.mesh.ne,
+            "volume": sim.volume,
+            "area": sim.area,
+            "min_quality": sim.min_quality,
+            "remeshes": sim.stats.remeshes,
+        }
+        row.update({f"mass_{k}": v for k, v in sim.masses().items()})
+        self.rows.append(row)
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        if not self.rows:
+            return {}
+        return {k: np.array([r[k] for r in self.rows]) for k in self.rows[0]}
+
+    def csv(self) -> str:
+        buf = io.StringIO()
+        if self.rows:
+            writer = csv.DictWriter(buf, fieldnames=list(self.rows[0]), lineterminator="\n")
+            writer.writeheader()
+            for r in self.rows:
+                writer.writerow({k: repr(v) if isinstance(v, float) else v for k, v in r.items()})
+        return buf.getvalue()
+
+
+class RunDirectory(Observer):
+    """Writes the run directory: frames, ``result.pvd``, ``history.csv`` and ``run.json``."""
+
+    def __init__(self, directory: Path | str, history: History):
+        self.directory = Path(directory)
+        self.history = history
+        self.entries: list[tuple[float, str]] = []
+        self.record: dict = {}
+
+    def start(self, sim: Simulation) -> None:
+        (self.directory / "frames").mkdir(parents=True, exist_ok=True)
+        for old in (self.directory / "frames").glob("frame_*.vtu"):
+            old.unlink()
+        self.record = {
+            "case": sim.case.to_dict(),
+            "source": str(sim.case.source) if sim.case.source else None,
+            "versions": package_versions(),
+            "scheme": sim.scheme.name,
+            "mesh": {"n_vertices": sim.disc.nv, "n_elements": sim.mesh.ne},
+            "start": datetime.now(timezone.utc).isoformat(timespec="seconds"),
+            "status": "running",
+            "remesh_events": [],
+        }
+        self._write_record(sim)
+
+    def frame(self, sim: Simulation) -> None:
+        k = len(self.entries)
+        name = f"frame_{k:05d}.vtu"
+        tets, dom = tetrahedra(sim.mesh)
+        fields = sim.case.output_fields
+        write_vtu(
+            self.directory / "frames" / name,
+            sim.disc.points,
+            tets,
+            {f: sim.field(f) for f in fields},
+            {"region": dom.astype(np.int32), "quality": element_quality(sim.disc.points, tets)},
+            {"region_names": list(sim.mesh.GetMaterials())},
+        )
+        self.entries.append((sim.t, f"frames/{name}"))
+        write_pvd(self.directory / "result.pvd", self.entries)
+        atomic_write_text(self.directory / "history.csv", self.history.csv())
+
+    def finish(self, sim: Simulation, status: str, message: str | None) -> None:
+        self.record["status"] = status
+        self.record["message"] = message
+        self._write_record(sim)
+
+    def _write_record(self, sim: Simulation) -> None:
+        wall = _clock.time() - sim.stats.wall_start
+        self.record.update(
+            {
+                "end": datetime.now(timezone.utc).isoformat(timespec="seconds"),
+                "wall_time": wall,
+                "t": sim.t,
+                "steps_accepted": sim.stats.accepted,
+                "steps_rejected": sim.stats.rejected,
+                "factorizations": sim.disc.factorizations,
+                "frames": len(self.entries),
+            }
+        )
+        atomic_write_text(self.directory / "run.json", json.dumps(self.record, indent=2) + "\n")
+
+
+@dataclass
+class ProgressInfo:
+    """A snapshot for progress displays."""
+
+    t: float
+    t_end: float
+    dt: float
+    n_elements: int
+    remeshes: int
+    steps: int
+    elapsed: float
+    eta: float | None
+
+
+class Progress(Observer):
+    """Calls ``callback(ProgressInfo)`` at most every ``interval`` seconds and at the end."""
+
+    def __init__(self, callback: Callable[[ProgressInfo], None], interval: float = 0.5):
+        self.callback = callback
+        self.interval = interval
+        self._last = 0.0
+
+    def _info(self, sim: Simulation) -> ProgressInfo:
+        elapsed = _clock.time() - sim.stats.wall_start
+        t_end = sim.case.time.t_end
+        eta = elapsed * (t_end - sim.t) / sim.t if sim.t > 0 else None
+        return ProgressInfo(
+            sim.t, t_end, sim.dt, sim.mesh.ne, sim.stats.remeshes, sim.stats.accepted, elapsed, eta
+        )
+
+    def step(self, sim: Simulation) -> None:
+        now = _clock.time()
+        if now - self._last >= self.interval:
+            self._last = now
+            self.callback(self._info(sim))
+
+    def finish(self, sim: Simulation, status: str, message: str | None) -> None:
+        self.callback(self._info(sim))

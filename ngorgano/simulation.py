@@ -1,0 +1,285 @@
+"""The time loop: scheduling, step-size control, failures; observers do all output.
+
+Step-size control
+-----------------
+A scheme returns a local error estimate :math:`e`; the step is accepted when
+
+.. math:: \\|e\\| = \\Big(\\frac{1}{N}\\sum_{i,v}
+          \\Big(\\frac{e_{i,v}}{\\mathrm{atol} + \\mathrm{rtol}\\,\\max(|u_{i,v}|, |\\hat u_{i,v}|)}\\Big)^2\\Big)^{1/2} \\le 1
+
+and the next step is :math:`h\\,\\min(5, \\max(0.2, 0.9\\|e\\|^{-1/2}))`. Step sizes are
+kept on a geometric ladder (ratio :math:`2^{1/4}`) and grow only by at least 25%, and each
+output interval is split into equal steps, so the step lands exactly on every output
+time and the same few step sizes recur: factorized matrices are reused instead of
+rebuilt after every small change. Model time is computed as ``t_start + j*h`` inside an
+interval, never accumulated over the whole run.
+"""
+
+from __future__ import annotations
+
+import math
+import time as _clock
+from collections.abc import Iterable
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from .case import Case
+from .discretization import Discretization
+from .errors import NgorganoError, NumericalError
+from .geometry import build_mesh, element_quality, summarize, tetrahedra
+from .model import Model, build_model
+from .steppers import Scheme, get_scheme
+
+LADDER = 2.0**0.25
+
+
+def _ladder_floor(h: float) -> float:
+    return LADDER ** math.floor(math.log(h, LADDER) + 1e-9)
+
+
+def output_times(t_end: float, every: float) -> list[float]:
+    """0, every, 2*every, ... and t_end (each computed as k*every, never accumulated)."""
+    n = int(math.floor(t_end / every * (1 + 1e-12)))
+    times = [k * every for k in range(n + 1)]
+    if t_end - times[-1] > 1e-9 * every:
+        times.append(t_end)
+    else:
+        times[-1] = t_end
+    return times
+
+
+@dataclass
+class Stats:
+    """Counters of one run."""
+
+    accepted: int = 0
+    rejected: int = 0
+    remeshes: int = 0
+    wall_start: float = field(default_factory=_clock.time)
+
+
+class Observer:
+    """Base class of everything that watches a run (files, progress). Never changes state."""
+
+    def start(self, sim: Simulation) -> None:
+        """Before the first step."""
+
+    def frame(self, sim: Simulation) -> None:
+        """At every output time, including t = 0 and t_end."""
+
+    def step(self, sim: Simulation) -> None:
+        """After every accepted step."""
+
+    def finish(self, sim: Simulation, status: str, message: str | None) -> None:
+        """At the end, with ``status`` ``completed`` or ``failed``."""
+
+
+class Simulation:
+    """A case on its mesh, advanced in time by a registered scheme.
+
+    Parameters
+    ----------
+    case
+        The validated case.
+    mesh
+        Optional prebuilt NGSolve mesh; by default it is built from ``case.geometry``.
+    observers
+        Called at start, at output times, after steps and at the end.
+
+    Examples
+    --------
+    >>> from ngorgano import load_case, Simulation
+    >>> sim = Simulation(load_case("turing_sphere", ["time.t_end=0.01"]))  # doctest: +SKIP
+    >>> sim.run()                                                          # doctest: +SKIP
+    """
+
+    def __init__(self, case: Case, mesh=None, observers: Iterable[Observer] = ()):
+        self.case = case
+        self.mesh = mesh if mesh is not None else build_mesh(case.geometry)
+        self.model: Model = build_model(
+            case, tuple(self.mesh.GetBoundaries()), tuple(self.mesh.GetMaterials())
+        )
+        scheme_cls = get_scheme(case.solver.scheme)
+        self.disc = Discretization(self.mesh, self.model, linear=case.solver.linear)
+        self.scheme: Scheme = scheme_cls(self.disc)
+        self.observers = list(observers)
+        self.names = self.model.names
+        self.t = 0.0
+        self.dt = 0.0
+        self.u = self._initial()
+        self.stats = Stats()
+        self._segment = (0.0, 0.0, 0)  # (start, h, steps) of the current run of equal steps
+        self.volume = float(self.disc.mass.sum())
+        self.area = float(sum(summarize_boundary_area(self.disc).values()))
+        tets, _ = tetrahedra(self.mesh)
+        self.min_quality = float(element_quality(self.disc.points, tets).min())
+
+    def _initial(self) -> np.ndarray:
+        env = self.disc.env(0.0)
+        u = np.empty((len(self.names), self.disc.nv))
+        for i, sp in enumerate(self.model.species):
+            with np.errstate(all="ignore"):
+                u[i] = sp.initial.numpy(env)
+            if len(self.disc.dirichlet[i][0]):
+                u[i, self.disc.dirichlet[i][0]] = self.disc.dirichlet_values(i, 0.0)
+            if not np.all(np.isfinite(u[i])):
+                raise NumericalError(
+                    f"species.{sp.name}.initial: not finite at some vertices ('{sp.initial}')",
+                    t=0.0,
+                    species=sp.name,
+                )
+        return u
+
+    # ------------------------------------------------------------------ queries
+
+    def field(self, name: str) -> np.ndarray:
+        """Current vertex values of a species."""
+        return self.u[self.names.index(name)]
+
+    def masses(self) -> dict[str, float]:
+        """∫ X dx of every species."""
+        return dict(zip(self.names, (float(m) for m in self.disc.integrate(self.u)), strict=True))
+
+    # ------------------------------------------------------------------ loop
+
+    def _error_norm(self, err: np.ndarray, u: np.ndarray, u_new: np.ndarray) -> tuple[float, int]:
+        tt = self.case.time
+        scale = tt.atol + tt.rtol * np.maximum(np.abs(u), np.abs(u_new))
+        ratio2 = (err / scale) ** 2
+        per_species = ratio2.mean(axis=1)
+        return float(math.sqrt(per_species.mean())), int(np.argmax(per_species))
+
+    def run(self) -> None:
+        """Advance to ``t_end``, calling the observers; raise :class:`NumericalError` on failure."""
+        for obs in self.observers:
+            obs.start(self)
+        try:
+            self._loop()
+        except NgorganoError as exc:
+            for obs in self.observers:
+                obs.finish(self, "failed", str(exc))
+            raise
+        for obs in self.observers:
+            obs.finish(self, "completed", None)
+
+    def _loop(self) -> None:
+        import ngsolve as ngs
+
+        tt = self.case.time
+        every = self.case.output_every
+        times = output_times(tt.t_end, every)
+        dt_max = tt.dt_max if tt.dt_max is not None else every
+        dt_min = tt.dt_min if tt.dt_min is not None else 1e-10 * tt.t_end
+        h_target = tt.dt if tt.dt is not None else min(every, tt.t_end) / 100
+        if tt.adaptive:
+            h_target = min(_ladder_floor(h_target), dt_max)
+        for obs in self.observers:
+            obs.frame(self)
+        for t_out in times[1:]:
+            while True:
+                remaining = t_out - self.t
+                if remaining <= 1e-12 * max(1.0, abs(t_out)):
+                    break
+                n = max(1, math.ceil(remaining / h_target * (1 - 1e-9)))
+                h = remaining / n
+                with ngs.TaskManager():
+                    result = self.scheme.step(self.t, h, self.u)
+                finite = np.isfinite(result.u).all(axis=1)
+                bad = None if finite.all() else self.names[int(np.argmin(finite))]
+                if not tt.adaptive:
+                    if bad is not None or not result.converged:
+                        raise NumericalError(
+                            f"t = {self.t:.6g}: "
+                            + (
+                                f"species '{bad}' became non-finite (NaN or inf)"
+                                if bad
+                                else "the Newton iteration did not converge"
+                            )
+                            + f" with the fixed step dt = {h:.3g}; try a smaller time.dt or time.adaptive = true",
+                            t=self.t,
+                            species=bad,
+                        )
+                    self._accept(h, result.u, t_out if n == 1 else None)
+                    continue
+                if bad is not None or not result.converged:
+                    norm, worst = math.inf, self.names.index(bad) if bad else 0
+                elif result.error is None:
+                    norm, worst = 0.5, 0
+                else:
+                    norm, worst = self._error_norm(result.error, self.u, result.u)
+                if norm <= 1.0:
+                    self._accept(h, result.u, t_out if n == 1 else None)
+                    fac = 5.0 if norm == 0 else min(5.0, 0.9 * norm**-0.5)
+                    proposal = min(h * fac, dt_max)
+                    if proposal >= 1.25 * h_target or proposal < h:
+                        h_target = min(_ladder_floor(proposal), dt_max)
+                    continue
+                self.stats.rejected += 1
+                fac = 0.25 if not math.isfinite(norm) else max(0.2, 0.9 * norm**-0.5)
+                h_target = _ladder_floor(h * fac)
+                if h_target < dt_min:
+                    why = (
+                        f"species '{bad}' became non-finite (NaN or inf)"
+                        if bad
+                        else "the Newton iteration did not converge"
+                        if not result.converged
+                        else f"the local error is dominated by species '{self.names[worst]}'"
+                    )
+                    raise NumericalError(
+                        f"t = {self.t:.6g}: step size fell below dt_min = {dt_min:.3g}; {why}",
+                        t=self.t,
+                        species=self.names[worst] if not bad else bad,
+                    )
+            self.t = t_out
+            for obs in self.observers:
+                obs.frame(self)
+
+    def _accept(self, h: float, u_new: np.ndarray, t_land: float | None) -> None:
+        self.scheme.accepted(self.t, h, self.u, u_new)
+        self.u = u_new
+        t0, h0, j = self._segment
+        if h != h0:  # a new run of equal steps starts here
+            t0, h0, j = self.t, h, 0
+        j += 1
+        self._segment = (t0, h0, j)
+        self.t = t_land if t_land is not None else t0 + j * h0
+        self.dt = h
+        self.stats.accepted += 1
+        for obs in self.observers:
+            obs.step(self)
+
+
+def summarize_boundary_area(disc: Discretization) -> dict[str, float]:
+    """Area of each named boundary."""
+    return {name: float(mb.sum()) for name, mb in disc.boundary_mass.items()}
+
+
+@dataclass
+class Result:
+    """What a run produced: the final state, the history and the files written."""
+
+    case: Case
+    status: str
+    message: str | None
+    t: float
+    names: tuple[str, ...]
+    u: np.ndarray
+    history: dict[str, np.ndarray]
+    directory: Path | None
+    steps_accepted: int
+    steps_rejected: int
+    wall_time: float
+    simulation: Simulation | None = None
+
+    def field(self, name: str) -> np.ndarray:
+        """Final vertex values of a species."""
+        return self.u[self.names.index(name)]
+
+
+def mesh_summary(case: Case):
+    """Build the case's mesh, bind the model to it and summarize regions and quality."""
+    mesh = build_mesh(case.geometry)
+    build_model(case, tuple(mesh.GetBoundaries()), tuple(mesh.GetMaterials()))
+    return mesh, summarize(mesh)

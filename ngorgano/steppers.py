@@ -1,0 +1,281 @@
+r"""Time-stepping schemes, registered by name.
+
+Every scheme advances the semi-discrete system of :mod:`ngorgano.discretization`,
+
+.. math:: \dot u = F(t, u) = -M_L^{-1} D K u + f(t, u),
+
+by one step and returns the new state with an estimate of its local error (or
+``None`` when it has none). The simulation owns step-size control.
+
+=========  =====  =============================================================
+name       order  method
+=========  =====  =============================================================
+``ros2``   2      Rosenbrock–W method ROS2 (Verwer et al. 1999) with the matrix
+                  :math:`W = (I-\gamma h J_D)(I-\gamma h J_f)` factored into an
+                  implicit diffusion solve per species and a batched per-vertex
+                  reaction solve. L-stable; the default.
+``imex``   1      semi-implicit Euler: implicit diffusion, explicit reactions.
+``newton`` 1      implicit Euler, all species coupled in one compound space,
+                  solved by Newton's method (the classical robust approach).
+=========  =====  =============================================================
+
+ROS2 with :math:`\gamma = 1 + 1/\sqrt 2`:
+
+.. math::
+
+    W k_1 &= F(t_n, u_n), \\
+    W k_2 &= F(t_n + h, u_n + h k_1) - 2 k_1, \\
+    u_{n+1} &= u_n + \tfrac32 h k_1 + \tfrac12 h k_2,
+    \qquad e_{n+1} = \tfrac12 h (k_1 + k_2),
+
+where :math:`e` is the difference to the embedded first-order solution. ROS2 is
+second order for *any* matrix :math:`W` (it is a W-method), so the approximate
+factorization costs no order. It preserves linear invariants (total mass of the
+conserved combinations of mass-action kinetics) exactly, and for this :math:`\gamma` its
+stability function is :math:`R(z) = (1 + (1-2\gamma) z)/(1-\gamma z)^2`, which is positive
+on the whole negative real axis and tends to 0 at infinity, so stiff decay neither
+oscillates nor crosses zero.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+
+from .case import _suggest
+from .discretization import Discretization, VertexKinetics, vertex_intrules
+from .errors import CaseError
+
+SCHEMES: dict[str, type[Scheme]] = {}
+
+
+def register(name: str) -> Callable[[type[Scheme]], type[Scheme]]:
+    """Class decorator: make a scheme available under ``name`` (``[solver] scheme``)."""
+
+    def deco(cls: type[Scheme]) -> type[Scheme]:
+        cls.name = name
+        SCHEMES[name] = cls
+        return cls
+
+    return deco
+
+
+def get_scheme(name: str) -> type[Scheme]:
+    """The scheme class registered as ``name``; a :class:`CaseError` listing the valid ones otherwise."""
+    if name not in SCHEMES:
+        raise CaseError(
+            f"solver.scheme: unknown scheme '{name}'{_suggest(name, SCHEMES)} (available: {', '.join(SCHEMES)})"
+        )
+    return SCHEMES[name]
+
+
+@dataclass
+class StepResult:
+    """A tentative step: the new state and its local error estimate (or ``None``)."""
+
+    u: np.ndarray
+    error: np.ndarray | None
+    converged: bool = True
+
+
+class Scheme:
+    """Base class: one step of a time integrator on a :class:`Discretization`."""
+
+    name = ""
+    order = 1
+
+    def __init__(self, disc: Discretization):
+        self.disc = disc
+        self.kinetics = VertexKinetics(disc)
+        self.D = np.array([sp.D for sp in disc.model.species])
+
+    def step(self, t: float, h: float, u: np.ndarray) -> StepResult:
+        raise NotImplementedError
+
+    def accepted(self, t: float, h: float, u_old: np.ndarray, u_new: np.ndarray) -> None:
+        """Called by the simulation after a step was accepted."""
+
+    # shared pieces ----------------------------------------------------------------
+
+    def rhs(self, t: float, u: np.ndarray) -> np.ndarray:
+        """F(t, u) = -M_L^{-1} D K u + f(t, u)."""
+        out = self.kinetics.rates(t, u)
+        for i, d in enumerate(self.D):
+            if d > 0:
+                out[i] -= d * self.disc.apply_stiffness(u[i]) / self.disc.mass
+        return out
+
+    def dirichlet_targets(self, t: float) -> list[np.ndarray | None]:
+        return [
+            self.disc.dirichlet_values(i, t) if len(self.disc.dirichlet[i][0]) else None
+            for i in range(len(self.D))
+        ]
+
+
+class _MilneEstimate(Scheme):
+    """First-order schemes: local error from the difference to a linear extrapolation.
+
+    With the previous accepted step :math:`h_p`, the predictor
+    :math:`\\tilde u = u_n + h (u_n - u_{n-1})/h_p` differs from a first-order solution by
+    :math:`\\tfrac12 h(h+h_p)\\ddot u`, while the local error is :math:`\\tfrac12 h^2\\ddot u`;
+    so :math:`e \\approx h/(h+h_p)\\,(u_{n+1} - \\tilde u)`.
+    """
+
+    _prev: tuple[float, np.ndarray] | None = None
+
+    def estimate(self, h: float, u: np.ndarray, u_new: np.ndarray) -> np.ndarray | None:
+        if self._prev is None:
+            return None
+        h_p, u_p = self._prev
+        predictor = u + h * (u - u_p) / h_p
+        return h / (h + h_p) * (u_new - predictor)
+
+    def accepted(self, t: float, h: float, u_old: np.ndarray, u_new: np.ndarray) -> None:
+        self._prev = (h, u_old)
+
+
+@register("ros2")
+class ROS2(Scheme):
+    """Second-order L-stable Rosenbrock–W scheme with approximate matrix factorization."""
+
+    order = 2
+    gamma = 1.0 + 1.0 / math.sqrt(2.0)
+
+    def _w_solve(self, gh: float, jinv: np.ndarray | None, rhs: np.ndarray, fixed: list) -> np.ndarray:
+        disc = self.disc
+        z = np.empty_like(rhs)
+        for i, d in enumerate(self.D):
+            if d > 0:
+                z[i] = disc.solver(gh * d, i)(disc.mass * rhs[i], fixed[i])
+            else:
+                z[i] = rhs[i]
+        if jinv is None:
+            return z
+        if jinv.ndim == 2:  # diagonal reactions: (ns, nv) of 1/(1 - gh J_ii)
+            return z * jinv
+        return np.einsum("vij,jv->iv", jinv, z)
+
+    def step(self, t: float, h: float, u: np.ndarray) -> StepResult:
+        gh = self.gamma * h
+        kin = self.kinetics
+        jinv = None
+        if not kin.empty:
+            jac = kin.jacobian(t, u)
+            if kin.diagonal:
+                jinv = 1.0 / (1.0 - gh * np.einsum("vii->iv", jac))
+            else:
+                eye = np.eye(kin.ns)
+                jinv = np.linalg.inv(eye[None] - gh * jac)
+        targets = self.dirichlet_targets(t + h)
+        rates = [
+            None if g is None else (g - u[i, self.disc.dirichlet[i][0]]) / h for i, g in enumerate(targets)
+        ]
+        k1 = self._w_solve(gh, jinv, self.rhs(t, u), rates)
+        f2 = self.rhs(t + h, u + h * k1) - 2.0 * k1
+        k2 = self._w_solve(gh, jinv, f2, [None if r is None else -r for r in rates])
+        u_new = u + h * (1.5 * k1 + 0.5 * k2)
+        return StepResult(u_new, 0.5 * h * (k1 + k2))
+
+
+@register("imex")
+class IMEXEuler(_MilneEstimate):
+    """Semi-implicit Euler: :math:`(M_L + hD K)u^{n+1} = M_L(u^n + h f(t_n, u^n))`."""
+
+    order = 1
+
+    def step(self, t: float, h: float, u: np.ndarray) -> StepResult:
+        disc = self.disc
+        f = self.kinetics.rates(t, u)
+        targets = self.dirichlet_targets(t + h)
+        u_new = u + h * f
+        for i, d in enumerate(self.D):
+            if d > 0:
+                u_new[i] = disc.solver(h * d, i)(disc.mass * u_new[i], targets[i])
+        return StepResult(u_new, self.estimate(h, u, u_new))
+
+
+@register("newton")
+class ImplicitEulerNewton(_MilneEstimate):
+    r"""Implicit Euler with a monolithic Newton solve of all species.
+
+    All species live in one compound H1 space; each step solves
+
+    .. math:: M_L \frac{u^{n+1} - u^n}{h} + D K u^{n+1} - M_L f(t_{n+1}, u^{n+1}) = 0
+
+    by Newton's method with the exact Jacobian (NGSolve linearizes the forms) and a
+    sparse LU factorization of the coupled system per iteration. It uses the same
+    vertex quadrature as the other schemes, so all of them discretize the same
+    semi-discrete system and differ only in time.
+    """
+
+    order = 1
+    max_iterations = 12
+    tolerance = 1e-10
+
+    def __init__(self, disc: Discretization):
+        super().__init__(disc)
+        ngs = disc.ngs
+        model = disc.model
+        mesh = disc.mesh
+        spaces = [
+            ngs.H1(mesh, order=1, dirichlet="|".join(sp.value) if sp.value else "") for sp in model.species
+        ]
+        self.fes = ngs.FESpace(spaces)
+        trial = self.fes.TrialFunction()
+        test = self.fes.TestFunction()
+        self.gf = ngs.GridFunction(self.fes)
+        self.gf_old = ngs.GridFunction(self.fes)
+        self.dt = ngs.Parameter(1.0)
+        self.time = ngs.Parameter(0.0)
+        env = {"x": ngs.x, "y": ngs.y, "z": ngs.z, "X0": ngs.x, "Y0": ngs.y, "Z0": ngs.z, "t": self.time}
+        env.update(zip(model.names, trial, strict=True))
+        ir = vertex_intrules(ngs)
+        a = ngs.BilinearForm(self.fes)
+        for i, sp in enumerate(model.species):
+            u, v, u_old = trial[i], test[i], self.gf_old.components[i]
+            a += (u - u_old) / self.dt * v * ngs.dx(intrules=ir)
+            if sp.D > 0:
+                a += sp.D * ngs.grad(u) * ngs.grad(v) * ngs.dx
+            if sp.reaction is not None and not sp.reaction.is_zero():
+                a += -sp.reaction.coefficient(env) * v * ngs.dx(intrules=ir)
+            for b, q in sp.flux.items():
+                a += q.coefficient(env) * v * ngs.ds(definedon=mesh.Boundaries(b), intrules=ir)
+        self.form = a
+        self.nv = disc.nv
+        self.ns = len(model.species)
+        self.newton_iterations = 0
+
+    def step(self, t: float, h: float, u: np.ndarray) -> StepResult:
+        ngs = self.disc.ngs
+        nv, ns = self.nv, self.ns
+        self.dt.Set(h)
+        self.time.Set(t + h)
+        self.gf_old.vec.FV().NumPy()[:] = u.reshape(-1)
+        vec = self.gf.vec
+        arr = vec.FV().NumPy()
+        arr[:] = u.reshape(-1)
+        for i, g in enumerate(self.dirichlet_targets(t + h)):
+            if g is not None:
+                arr[i * nv + self.disc.dirichlet[i][0]] = g
+        res = vec.CreateVector()
+        du = vec.CreateVector()
+        converged = False
+        with ngs.TaskManager():
+            for _ in range(self.max_iterations):
+                self.form.AssembleLinearization(vec)
+                self.form.Apply(vec, res)
+                inv = self.form.mat.Inverse(self.fes.FreeDofs(), inverse="umfpack")
+                du.data = inv * res
+                vec.data -= du
+                self.newton_iterations += 1
+                step = np.abs(du.FV().NumPy()).max()
+                if not np.isfinite(step):
+                    break
+                if step <= self.tolerance * max(1.0, np.abs(arr).max()):
+                    converged = True
+                    break
+        u_new = arr.reshape(ns, nv).copy()
+        return StepResult(u_new, self.estimate(h, u, u_new) if converged else None, converged)
