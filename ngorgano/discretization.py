@@ -56,7 +56,7 @@ class Discretization:
         (conjugate gradients with a Jacobi preconditioner, no setup).
     """
 
-    def __init__(self, mesh, model: Model, *, linear: str = "direct", cache_size: int = 12):
+    def __init__(self, mesh, model: Model, *, linear: str = "direct", cache_size: int = 32):
         import ngsolve as ngs
 
         self.ngs = ngs

@@ -50,6 +50,7 @@ from .discretization import Discretization, VertexKinetics, vertex_intrules
 from .errors import CaseError
 
 SCHEMES: dict[str, type[Scheme]] = {}
+W_LADDER = 2.0**0.5
 
 
 def register(name: str) -> Callable[[type[Scheme]], type[Scheme]]:
@@ -147,6 +148,9 @@ class ROS2(Scheme):
     def _w_solve(self, gh: float, jinv: np.ndarray | None, rhs: np.ndarray, fixed: list) -> np.ndarray:
         disc = self.disc
         z = np.empty_like(rhs)
+        # W is free in a W-method: round gamma*h up to a ladder of ratio sqrt(2) so that a
+        # handful of factorizations serve the whole run (R(-inf) stays in [0, 0.26]).
+        gh = W_LADDER ** math.ceil(math.log(gh, W_LADDER) - 1e-9)
         for i, d in enumerate(self.D):
             if d > 0:
                 z[i] = disc.solver(gh * d, i)(disc.mass * rhs[i], fixed[i])

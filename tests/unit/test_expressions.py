@@ -80,9 +80,7 @@ def test_toml_numbers_are_accepted(value: float) -> None:
 
 
 def test_bool_is_rejected() -> None:
-    with pytest.raises(
-        ExpressionError, match="expected an expression string or a number"
-    ):
+    with pytest.raises(ExpressionError, match="expected an expression string or a number"):
         parse(True, where="w", allowed=[])
 
 
@@ -246,9 +244,7 @@ def test_substitute() -> None:
 
 
 def test_value_of_non_constant_raises() -> None:
-    with pytest.raises(
-        ExpressionError, match=r"^test: 'x \+ 1' is not constant \(uses x\)$"
-    ):
+    with pytest.raises(ExpressionError, match=r"^test: 'x \+ 1' is not constant \(uses x\)$"):
         expr("x + 1").value()
 
 
@@ -309,10 +305,7 @@ def test_unknown_names_message() -> None:
         "reactions.R: unknown names 'bet', 'gama', 'qqq' in 'gama*qqq + 0*bet'; "
         "did you mean 'beta' for 'bet', 'gamma' for 'gama'? allowed: beta, gamma"
     )
-    assert (
-        message("q", allowed=[])
-        == "reactions.R: unknown name 'q' in 'q'; allowed: (none)"
-    )
+    assert message("q", allowed=[]) == "reactions.R: unknown name 'q' in 'q'; allowed: (none)"
 
 
 @pytest.mark.parametrize(
@@ -331,10 +324,7 @@ def test_unknown_names_message() -> None:
         ),
         (
             "x y",
-            (
-                "reactions.R: expected an operator or end of expression at column 2 in 'x y', "
-                "found name 'y'"
-            ),
+            ("reactions.R: expected an operator or end of expression at column 2 in 'x y', found name 'y'"),
         ),
         (
             "max(x y)",
@@ -429,9 +419,7 @@ def test_too_deep_nesting_is_an_expression_error() -> None:
 
 
 def test_missing_values_in_numpy() -> None:
-    with pytest.raises(
-        ExpressionError, match=r"^test: no value for name 'y' in 'x\*y'$"
-    ):
+    with pytest.raises(ExpressionError, match=r"^test: no value for name 'y' in 'x\*y'$"):
         expr("x*y").numpy({"x": 1.0})
     with pytest.raises(ExpressionError, match=r"no value for region 'tumor'"):
         expr("region('tumor')").numpy({})
@@ -448,9 +436,7 @@ def test_numpy_scalars_stay_scalars() -> None:
     assert isinstance(out, float)
     assert out == pytest.approx(0.2 + 1.0 + 0.5)
     assert isinstance(expr("3").numpy({}), float)
-    assert isinstance(
-        e.derivative("x").numpy({"x": 0.5, "y": 1.0, "K": 1.0, "n": 2.0}), float
-    )
+    assert isinstance(e.derivative("x").numpy({"x": 0.5, "y": 1.0, "K": 1.0, "n": 2.0}), float)
 
 
 def test_numpy_arrays() -> None:
@@ -463,16 +449,10 @@ def test_numpy_arrays() -> None:
     np.testing.assert_allclose(e.numpy({"x": x, "y": y}), expected, rtol=1e-14)
     # mixed scalars and arrays, integer arrays, lists
     np.testing.assert_allclose(expr("x*y").numpy({"x": x, "y": 2.0}), 2 * x)
-    np.testing.assert_allclose(
-        expr("x^y").numpy({"x": np.array([2, 3]), "y": -1}), [0.5, 1 / 3]
-    )
+    np.testing.assert_allclose(expr("x^y").numpy({"x": np.array([2, 3]), "y": -1}), [0.5, 1 / 3])
     # constants are broadcast to the shape of the arrays given
     const = expr("2.5").numpy({"x": x})
-    assert (
-        isinstance(const, np.ndarray)
-        and const.shape == x.shape
-        and np.all(const == 2.5)
-    )
+    assert isinstance(const, np.ndarray) and const.shape == x.shape and np.all(const == 2.5)
 
 
 def test_numpy_regions() -> None:
@@ -534,9 +514,7 @@ def test_coefficient_matches_numpy(mesh, text: str) -> None:
             env = {"x": px, "y": py, "z": pz, "K": 0.7, "n": 3.0}
             reg = {"core": 1.0 if px > 0.5 else 0.0}
             expected = item.numpy(env, reg)
-            assert cf(mesh(px, py, pz)) == pytest.approx(
-                expected, rel=1e-12, abs=1e-12
-            ), (
+            assert cf(mesh(px, py, pz)) == pytest.approx(expected, rel=1e-12, abs=1e-12), (
                 str(item),
                 (px, py, pz),
             )
