@@ -20,6 +20,7 @@ from .case import (
     load_case,
 )
 from .errors import CaseError, ExpressionError, GeometryError, MeshQualityError, NgorganoError, NumericalError
+from .geometry import build_mesh
 from .simulation import Observer, Result, Simulation
 
 __version__ = "0.1.0"
@@ -41,6 +42,7 @@ __all__ = [
     "SolverSettings",
     "Species",
     "TimeSettings",
+    "build_mesh",
     "builtin_cases",
     "load_case",
     "run",

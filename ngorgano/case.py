@@ -472,7 +472,14 @@ def builtin_cases() -> dict[str, str]:
 def _read(case: str | Path) -> tuple[str, Path]:
     path = Path(case)
     if path.is_file():
-        return path.read_text(encoding="utf-8"), path
+        try:
+            return path.read_text(encoding="utf-8"), path
+        except UnicodeDecodeError as exc:
+            raise CaseError(
+                f"{path}: invalid TOML: expected UTF-8 text, got byte {exc.object[exc.start]:#04x} at offset {exc.start}"
+            ) from None
+        except OSError as exc:
+            raise CaseError(f"{path}: cannot read the case file: {exc.strerror}") from None
     if isinstance(case, str) and case in builtin_cases():
         entry = resources.files("ngorgano").joinpath("cases", f"{case}.toml")
         return entry.read_text(encoding="utf-8"), Path(f"{case}.toml")

@@ -20,14 +20,16 @@ from __future__ import annotations
 import math
 import time as _clock
 from collections.abc import Iterable
+from contextlib import contextmanager
 from dataclasses import dataclass, field
+from fractions import Fraction
 from pathlib import Path
 
 import numpy as np
 
 from .case import Case
 from .discretization import Discretization
-from .errors import NgorganoError, NumericalError
+from .errors import CaseError, GeometryError, NgorganoError, NumericalError
 from .geometry import build_mesh, element_quality, summarize, tetrahedra
 from .model import Model, build_model
 from .steppers import Scheme, get_scheme
@@ -40,9 +42,10 @@ def _ladder_floor(h: float) -> float:
 
 
 def output_times(t_end: float, every: float) -> list[float]:
-    """0, every, 2*every, ... and t_end (each computed as k*every, never accumulated)."""
+    """0, every, 2*every, ... and t_end, each the decimal k*every (3*0.025 is 0.075)."""
     n = int(math.floor(t_end / every * (1 + 1e-12)))
-    times = [k * every for k in range(n + 1)]
+    step = Fraction(repr(every))
+    times = [float(k * step) for k in range(n + 1)]
     if t_end - times[-1] > 1e-9 * every:
         times.append(t_end)
     else:
@@ -108,7 +111,7 @@ class Simulation:
         self.names = self.model.names
         self.t = 0.0
         self.dt = 0.0
-        self.u = self._initial()
+        self.u = self.initial_state()
         self.stats = Stats()
         self._segment = (0.0, 0.0, 0)  # (start, h, steps) of the current run of equal steps
         self.volume = float(self.disc.mass.sum())
@@ -116,7 +119,8 @@ class Simulation:
         tets, _ = tetrahedra(self.mesh)
         self.min_quality = float(element_quality(self.disc.points, tets).min())
 
-    def _initial(self) -> np.ndarray:
+    def initial_state(self) -> np.ndarray:
+        """Initial vertex values (ns, nv) from the case's expressions and Dirichlet data."""
         env = self.disc.env(0.0)
         u = np.empty((len(self.names), self.disc.nv))
         for i, sp in enumerate(self.model.species):
@@ -125,10 +129,9 @@ class Simulation:
             if len(self.disc.dirichlet[i][0]):
                 u[i, self.disc.dirichlet[i][0]] = self.disc.dirichlet_values(i, 0.0)
             if not np.all(np.isfinite(u[i])):
-                raise NumericalError(
-                    f"species.{sp.name}.initial: not finite at some vertices ('{sp.initial}')",
-                    t=0.0,
-                    species=sp.name,
+                raise CaseError(
+                    f"{self.case.source or 'case'}: species.{sp.name}.initial: expected finite values, "
+                    f"got NaN or inf at some vertices from '{self.case.initial[sp.name].text}'"
                 )
         return u
 
@@ -184,7 +187,7 @@ class Simulation:
                     break
                 n = max(1, math.ceil(remaining / h_target * (1 - 1e-9)))
                 h = remaining / n
-                with ngs.TaskManager():
+                with ngs.TaskManager(), np.errstate(all="ignore"):  # non-finite values are checked below
                     result = self.scheme.step(self.t, h, self.u)
                 finite = np.isfinite(result.u).all(axis=1)
                 bad = None if finite.all() else self.names[int(np.argmin(finite))]
@@ -278,8 +281,22 @@ class Result:
         return self.u[self.names.index(name)]
 
 
+@contextmanager
+def located(case: Case):
+    """Prefix case errors found after loading (mesh, regions, scheme) with the case file."""
+    try:
+        yield
+    except (CaseError, GeometryError) as exc:
+        prefix = f"{case.source}: "
+        if case.source is None or str(exc).startswith(prefix):
+            raise
+        raise type(exc)(prefix + str(exc)) from None
+
+
 def mesh_summary(case: Case):
-    """Build the case's mesh, bind the model to it and summarize regions and quality."""
-    mesh = build_mesh(case.geometry)
-    build_model(case, tuple(mesh.GetBoundaries()), tuple(mesh.GetMaterials()))
+    """Check everything but time stepping: scheme, mesh, regions; summarize the mesh."""
+    with located(case):
+        get_scheme(case.solver.scheme)
+        mesh = build_mesh(case.geometry)
+        build_model(case, tuple(mesh.GetBoundaries()), tuple(mesh.GetMaterials()))
     return mesh, summarize(mesh)

@@ -1,0 +1,331 @@
+"""Speed of ngorgano's default scheme against two hand-written NGSolve baselines.
+
+Every speed-up is a ratio measured in this one process, on the same mesh and model, at
+the same accuracy: each method's error is the max-norm difference of its final fields
+from a reference run (ngorgano's ROS2 at a very tight tolerance), relative to the
+reference's largest value; each method takes the cheapest setting (tolerance or step)
+from a list that meets the accuracy target.
+
+Baselines
+---------
+* ``newton``: implicit Euler with a monolithic Newton solve of all species on a compound
+  space, the approach of the official tutorials (ngorgano's registered ``newton`` scheme,
+  fixed steps; it is too slow to take the whole Turing run, so it is compared on a
+  shorter horizon with its own reference).
+* ``semi-implicit``: written here with NGSolve and numpy only, as a skilled user would in an
+  afternoon: lumped mass, implicit diffusion with one sparse Cholesky factorization per
+  species, reactions explicit and evaluated at the vertices, fixed step.
+
+Also reported: time per step and per unknown against the number of unknowns (three or
+more meshes, each in a fresh process for its peak memory), and peak RSS.
+
+Run::
+
+    python scripts/benchmark.py                 # everything, ~20-30 min on 2 cores
+    python scripts/benchmark.py --only scaling  # one part
+    python scripts/benchmark.py --json bench.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import resource
+import statistics
+import subprocess
+import sys
+import time
+
+import numpy as np
+
+import ngorgano
+
+# ----------------------------------------------------------------------------- models
+
+TURING = {
+    "case": "turing_sphere",
+    "maxh": 0.075,  # ~45k tetrahedra
+    "t_end": 0.3,
+    "t_newton": 0.05,
+    "target": 1e-2,
+}
+STIFF = {"case": "complex_formation", "maxh": 0.12, "t_end": 0.5, "target": 1e-3}
+
+
+def turing_rates(p):
+    a, b, g = p["a"], p["b"], p["gamma"]
+
+    def f(u):
+        r, l_ = u
+        r2l = r * r * l_
+        return np.array([g * (a - r + r2l), g * (b - r2l)])
+
+    return f
+
+
+def stiff_rates(p, x):
+    s = np.clip((x - 0.3) / 0.5, 0, 1)
+    src = p["rho_L"] * s * s * (3 - 2 * s)
+
+    def f(u):
+        lig, rec, cpx = u
+        bind = p["kon"] * lig * rec - p["koff"] * cpx
+        return np.array(
+            [
+                src - bind - p["delta_L"] * lig,
+                p["rho_R"] - bind - p["delta_R"] * rec,
+                bind - p["delta_C"] * cpx,
+            ]
+        )
+
+    return f
+
+
+# ----------------------------------------------------------------------------- baseline
+
+
+def semi_implicit(mesh, diffusivities, rates, u0, t_end, dt):
+    """Hand-written IMEX Euler: (M_L + dt D K) u^{n+1} = M_L (u^n + dt f(u^n))."""
+    import ngsolve as ngs
+
+    start = time.perf_counter()
+    fes = ngs.H1(mesh, order=1)
+    u, v = fes.TnT()
+    ir = ngs.IntegrationRule(points=[(0, 0, 0), (1, 0, 0), (0, 1, 0), (0, 0, 1)], weights=[1 / 24] * 4)
+    mass = ngs.LinearForm(v * ngs.dx).Assemble().vec.FV().NumPy().copy()
+    invs = []
+    for d in diffusivities:
+        a = ngs.BilinearForm(
+            u * v * ngs.dx(intrules={ngs.TET: ir}) + dt * d * ngs.grad(u) * ngs.grad(v) * ngs.dx
+        )
+        a.Assemble()
+        invs.append(a.mat.Inverse(fes.FreeDofs(), inverse="sparsecholesky"))
+    rhs = a.mat.CreateColVector()
+    sol = a.mat.CreateColVector()
+    n = round(t_end / dt)
+    state = u0.copy()
+    for _ in range(n):
+        f = rates(state)
+        new = state + dt * f
+        for i, inv in enumerate(invs):
+            rhs.FV().NumPy()[:] = mass * new[i]
+            sol.data = inv * rhs
+            new[i] = sol.FV().NumPy()
+        state = new
+        if not np.isfinite(state).all():
+            break
+    return state, time.perf_counter() - start, n
+
+
+# ----------------------------------------------------------------------------- helpers
+
+
+def run_ngorgano(name, mesh, overrides):
+    case = ngorgano.load_case(name, overrides)
+    start = time.perf_counter()
+    result = ngorgano.run(case, mesh=mesh)
+    return result, time.perf_counter() - start
+
+
+def error(u, ref):
+    if not np.isfinite(u).all():
+        return math.inf
+    return float(np.abs(u - ref).max() / np.abs(ref).max())
+
+
+def cheapest(label, attempts, ref, target, rows):
+    """Try settings in order of cost; keep the first that meets the target."""
+    for setting, fn in attempts:
+        u, wall, steps = fn()
+        err = error(u, ref)
+        rows.append({"method": label, "setting": setting, "steps": steps, "wall_s": wall, "error": err})
+        print(
+            f"    {label:<14} {setting:<16} steps {steps:>7}  wall {wall:8.2f} s  error {err:.2e}", flush=True
+        )
+        if err <= target:
+            return rows[-1]
+    return None
+
+
+def compare(spec, rates_of, label_baseline_steps, include_newton):
+    print(
+        f"\n== {spec['case']}: maxh {spec['maxh']}, t_end {spec['t_end']}, target error {spec['target']:.0e}"
+    )
+    mesh = ngorgano.build_mesh(ngorgano.load_case(spec["case"], [f"geometry.maxh={spec['maxh']}"]).geometry)
+    base = [f"geometry.maxh={spec['maxh']}", f"time.t_end={spec['t_end']}", f"output.every={spec['t_end']}"]
+    ref, ref_wall = run_ngorgano(spec["case"], mesh, base + ["time.rtol=1e-8", "time.atol=1e-10"])
+    print(
+        f"  mesh {mesh.ne} tetrahedra, {mesh.nv} vertices; reference {ref.steps_accepted} steps, {ref_wall:.1f} s"
+    )
+    sim = ref.simulation
+    rates = rates_of(sim)
+    u0 = sim.initial_state()
+    rows = []
+    out = {"mesh": {"tets": mesh.ne, "vertices": mesh.nv}, "t_end": spec["t_end"], "target": spec["target"]}
+
+    def ours(rtol):
+        def fn():
+            r, w = run_ngorgano(spec["case"], mesh, base + [f"time.rtol={rtol}"])
+            return r.u, w, r.steps_accepted
+
+        return (f"rtol={rtol:g}", fn)
+
+    def imex(n):
+        def fn():
+            return semi_implicit(
+                mesh, list(sim.case.diffusivity.values()), rates, u0, spec["t_end"], spec["t_end"] / n
+            )
+
+        return (f"dt={spec['t_end'] / n:.3g}", fn)
+
+    best_ours = cheapest(
+        "ngorgano ros2",
+        [ours(r) for r in (1e-3, 3e-4, 1e-4, 3e-5, 1e-5, 3e-6, 1e-6)],
+        ref.u,
+        spec["target"],
+        rows,
+    )
+    best_imex = cheapest(
+        "semi-implicit", [imex(n) for n in label_baseline_steps], ref.u, spec["target"], rows
+    )
+    out["ours"], out["semi_implicit"] = best_ours, best_imex
+    if best_ours and best_imex:
+        out["speedup_vs_semi_implicit"] = best_imex["wall_s"] / best_ours["wall_s"]
+        print(f"  speed-up vs semi-implicit at equal accuracy: {out['speedup_vs_semi_implicit']:.1f}x")
+    if include_newton:
+        tn = spec["t_newton"]
+        nb = [f"geometry.maxh={spec['maxh']}", f"time.t_end={tn}", f"output.every={tn}"]
+        print(f"  -- newton comparison on t_end {tn}")
+        ref_n, _ = run_ngorgano(spec["case"], mesh, nb + ["time.rtol=1e-8", "time.atol=1e-10"])
+
+        def newton(n):
+            def fn():
+                r, w = run_ngorgano(
+                    spec["case"],
+                    mesh,
+                    nb + ['solver.scheme="newton"', "time.adaptive=false", f"time.dt={tn / n}"],
+                )
+                return r.u, w, r.steps_accepted
+
+            return (f"dt={tn / n:.3g}", fn)
+
+        def ours_n(rtol):
+            def fn():
+                r, w = run_ngorgano(spec["case"], mesh, nb + [f"time.rtol={rtol}"])
+                return r.u, w, r.steps_accepted
+
+            return (f"rtol={rtol:g}", fn)
+
+        rows_n = []
+        bo = cheapest(
+            "ngorgano ros2", [ours_n(r) for r in (1e-3, 1e-4, 1e-5, 1e-6)], ref_n.u, spec["target"], rows_n
+        )
+        bn = cheapest("newton", [newton(n) for n in (10, 20, 40, 80)], ref_n.u, spec["target"], rows_n)
+        out["newton"] = {"t_end": tn, "ours": bo, "newton": bn, "rows": rows_n}
+        if bo and bn:
+            out["speedup_vs_newton"] = bn["wall_s"] / bo["wall_s"]
+            print(f"  speed-up vs monolithic Newton at equal accuracy: {out['speedup_vs_newton']:.0f}x")
+    out["rows"] = rows
+    return out
+
+
+# ----------------------------------------------------------------------------- scaling
+
+
+def scaling_worker(maxh: float, steps: int) -> dict:
+    """In a fresh process: time per ROS2 step at fixed dt on the Turing model."""
+    case = ngorgano.load_case("turing_sphere", [f"geometry.maxh={maxh}"])
+    mesh = ngorgano.build_mesh(case.geometry)
+    sim = ngorgano.Simulation(case, mesh=mesh)
+    u = sim.u
+    times = []
+    h = 1e-3
+    for k in range(steps + 1):
+        t0 = time.perf_counter()
+        u = sim.scheme.step(k * h, h, u).u
+        times.append(time.perf_counter() - t0)
+    per = statistics.median(times[1:])  # the first step factorizes
+    rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    return {
+        "maxh": maxh,
+        "tets": mesh.ne,
+        "vertices": mesh.nv,
+        "unknowns": 2 * mesh.nv,
+        "s_per_step": per,
+        "us_per_unknown_step": 1e6 * per / (2 * mesh.nv),
+        "first_step_s": times[0],
+        "peak_rss_mb": rss,
+    }
+
+
+def scaling(sizes=(0.12, 0.075, 0.058, 0.045), steps=20):
+    print("\n== scaling: ROS2 step on the Turing model, fixed dt = 1e-3, median of", steps, "steps")
+    rows = []
+    for maxh in sizes:
+        out = subprocess.run(
+            [sys.executable, __file__, "--worker", str(maxh), str(steps)],
+            capture_output=True,
+            text=True,
+            check=True,
+        )
+        row = json.loads(out.stdout.strip().splitlines()[-1])
+        rows.append(row)
+        print(
+            f"  maxh {maxh:<6} tets {row['tets']:>7}  unknowns {row['unknowns']:>7}  "
+            f"{1e3 * row['s_per_step']:7.1f} ms/step  {row['us_per_unknown_step']:.2f} us/unknown/step  "
+            f"peak RSS {row['peak_rss_mb']:.0f} MB",
+            flush=True,
+        )
+    n = np.array([r["unknowns"] for r in rows], float)
+    t = np.array([r["s_per_step"] for r in rows])
+    slope = float(np.polyfit(np.log(n), np.log(t), 1)[0])
+    print(f"  fitted exponent of time per step vs unknowns: {slope:.2f} (1 = linear)")
+    return {"rows": rows, "exponent": slope}
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--only", choices=["turing", "stiff", "scaling"])
+    p.add_argument("--json", help="write the results here")
+    p.add_argument("--worker", nargs=2, help=argparse.SUPPRESS)
+    args = p.parse_args()
+    ngorgano.api.set_threads(1)
+    if args.worker:
+        print(json.dumps(scaling_worker(float(args.worker[0]), int(args.worker[1]))))
+        return
+    import platform
+
+    results = {
+        "machine": {
+            "cpus": __import__("os").cpu_count(),
+            "python": platform.python_version(),
+            "versions": ngorgano.observers.package_versions(),
+        }
+    }
+    if args.only in (None, "turing"):
+        results["turing"] = compare(
+            TURING,
+            lambda sim: turing_rates(sim.case.parameters),
+            (1000, 2000, 4000, 8000, 16000, 32000),
+            include_newton=True,
+        )
+    if args.only in (None, "stiff"):
+        results["stiff"] = compare(
+            STIFF,
+            lambda sim: stiff_rates(sim.case.parameters, sim.disc.points[:, 0]),
+            (5000, 10000, 20000, 40000),
+            include_newton=False,
+        )
+    if args.only in (None, "scaling"):
+        results["scaling"] = scaling()
+    results["peak_rss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    print(f"\npeak RSS of this process: {results['peak_rss_mb']:.0f} MB")
+    if args.json:
+        with open(args.json, "w") as fh:
+            json.dump(results, fh, indent=2)
+    print(json.dumps(results, default=str))
+
+
+if __name__ == "__main__":
+    main()
