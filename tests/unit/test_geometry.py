@@ -1,0 +1,94 @@
+"""Geometry builders: region names, sizes and quality of the primitive shapes."""
+
+import math
+
+import numpy as np
+import pytest
+
+from ngorgano.case import Geometry
+from ngorgano.errors import CaseError
+from ngorgano.geometry import BUILDERS, build_mesh, element_quality, summarize
+
+
+@pytest.mark.parametrize(
+    ("geometry", "domains", "boundaries", "volume", "area"),
+    [
+        (
+            Geometry(kind="sphere", maxh=0.25, options={"radius": 1.0}),
+            ["tissue"],
+            ["surface"],
+            4 * math.pi / 3,
+            4 * math.pi,
+        ),
+        (
+            Geometry(kind="box", maxh=0.5, options={"min": [0, 0, 0], "max": [2, 1, 1]}),
+            ["tissue"],
+            ["xmin", "xmax", "ymin", "ymax", "zmin", "zmax"],
+            2.0,
+            10.0,
+        ),
+        (
+            Geometry(kind="cylinder", maxh=0.15, options={"radius": 0.5, "height": 2.0}),
+            ["tissue"],
+            ["side", "bottom", "top"],
+            math.pi * 0.25 * 2,
+            2 * math.pi * 0.5 * 2 + 2 * math.pi * 0.25,
+        ),
+        (
+            Geometry(kind="ellipsoid", maxh=0.15, options={"radii": [1.0, 0.8, 0.6]}),
+            ["tissue"],
+            ["surface"],
+            4 * math.pi / 3 * 0.48,
+            None,
+        ),
+    ],
+)
+def test_primitive_regions_volume_and_quality(geometry, domains, boundaries, volume, area):
+    mesh = build_mesh(geometry)
+    s = summarize(mesh)
+    assert list(s.domains) == domains
+    assert sorted(s.boundaries) == sorted(boundaries)
+    # polyhedral approximation of curved surfaces: the P1 volume is within a few percent
+    assert s.domains["tissue"]["volume"] == pytest.approx(volume, rel=0.03)
+    if area is not None:
+        assert sum(b["area"] for b in s.boundaries.values()) == pytest.approx(area, rel=0.03)
+    assert s.min_quality > 0.1
+    assert s.n_elements == sum(d["elements"] for d in s.domains.values())
+
+
+def test_ellipsoid_axes_follow_x_y_z():
+    mesh = build_mesh(Geometry(kind="ellipsoid", maxh=0.15, options={"radii": [1.0, 0.7, 0.4]}))
+    x = np.asarray(mesh.ngmesh.Coordinates())
+    np.testing.assert_allclose(np.abs(x).max(axis=0), [1.0, 0.7, 0.4], rtol=0.03)
+
+
+def test_box_faces_named_by_position():
+    mesh = build_mesh(Geometry(kind="box", maxh=0.5, options={"min": [0, 0, 0], "max": [1, 2, 3]}))
+    s = summarize(mesh)
+    assert s.boundaries["xmin"]["area"] == pytest.approx(6.0)
+    assert s.boundaries["ymax"]["area"] == pytest.approx(3.0)
+    assert s.boundaries["zmin"]["area"] == pytest.approx(2.0)
+
+
+def test_regular_tetrahedron_has_quality_one_and_flat_zero():
+    p = np.array([[1, 1, 1], [1, -1, -1], [-1, 1, -1], [-1, -1, 1], [0, 0, 0.0]], float)
+    q = element_quality(p, np.array([[0, 1, 2, 3], [0, 1, 2, 4]]))
+    assert q[0] == pytest.approx(1.0)
+    flat = element_quality(np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [1, 1, 0.0]]), np.array([[0, 1, 2, 3]]))
+    assert flat[0] == pytest.approx(0.0, abs=1e-15)
+
+
+def test_unknown_kind_and_key_and_bad_value():
+    with pytest.raises(CaseError, match=r"geometry.kind: unknown kind 'spher'; did you mean 'sphere'\?"):
+        build_mesh(Geometry(kind="spher"))
+    with pytest.raises(CaseError, match=r"geometry.radus: unknown key; did you mean 'radius'\?"):
+        build_mesh(Geometry(kind="sphere", options={"radus": 1}))
+    with pytest.raises(CaseError, match=r"geometry.radius: must be > 0, got -1"):
+        build_mesh(Geometry(kind="sphere", options={"radius": -1}))
+    with pytest.raises(CaseError, match=r"geometry.max: y must exceed geometry.min \(0\), got 0"):
+        build_mesh(Geometry(kind="box", options={"max": [1, 0, 1]}))
+
+
+def test_every_builder_documents_its_regions():
+    for b in BUILDERS.values():
+        assert "domain" in b.doc and "boundar" in b.doc
