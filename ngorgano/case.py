@@ -161,10 +161,12 @@ class OutputSettings:
 
 @dataclass(frozen=True)
 class SolverSettings:
-    """``scheme``: a registered time-stepping scheme; ``linear``: ``direct`` or ``cg``."""
+    """``scheme``: a registered time-stepping scheme; ``linear``: ``direct`` or ``cg``;
+    ``positive``: keep concentrations non-negative (mass-preserving clip after each step)."""
 
     scheme: str = "ros2"
     linear: str = "direct"
+    positive: bool = True
 
 
 SECTION_KEYS = {
@@ -173,7 +175,7 @@ SECTION_KEYS = {
     "boundary": ("flux", "value"),
     "time": ("t_end", "dt", "rtol", "atol", "dt_min", "dt_max", "adaptive"),
     "output": ("every", "fields"),
-    "solver": ("scheme", "linear"),
+    "solver": ("scheme", "linear", "positive"),
 }
 LINEAR_SOLVERS = ("direct", "cg")
 
@@ -275,7 +277,11 @@ class Case:
         }
         out["time"] = {k: v for k, v in out["time"].items() if v is not None}
         out["output"] = {"every": self.output_every, "fields": list(self.output_fields)}
-        out["solver"] = {"scheme": self.solver.scheme, "linear": self.solver.linear}
+        out["solver"] = {
+            "scheme": self.solver.scheme,
+            "linear": self.solver.linear,
+            "positive": self.solver.positive,
+        }
         return out
 
 
@@ -375,6 +381,8 @@ def _validate(case: Case) -> None:
     s = case.solver
     if not isinstance(s.scheme, str):
         raise CaseError(f"solver.scheme: expected a scheme name, got {s.scheme!r}")
+    if not isinstance(s.positive, bool):
+        raise CaseError(f"solver.positive: expected true or false, got {s.positive!r}")
     if s.linear not in LINEAR_SOLVERS:
         raise CaseError(
             f"solver.linear: unknown linear solver {s.linear!r}{_suggest(str(s.linear), LINEAR_SOLVERS)} (available: {', '.join(LINEAR_SOLVERS)})"

@@ -130,6 +130,8 @@ class RunDirectory(Observer):
                 "steps_accepted": sim.stats.accepted,
                 "steps_rejected": sim.stats.rejected,
                 "factorizations": sim.disc.factorizations,
+                "positivity_clips": sim.stats.clips,
+                "largest_negative_clipped": sim.stats.clipped,
                 "frames": len(self.entries),
             }
         )

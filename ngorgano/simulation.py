@@ -60,6 +60,8 @@ class Stats:
     accepted: int = 0
     rejected: int = 0
     remeshes: int = 0
+    clips: int = 0  # accepted steps in which a species had negative values clipped
+    clipped: float = 0.0  # largest negative value clipped
     wall_start: float = field(default_factory=_clock.time)
 
 
@@ -154,6 +156,33 @@ class Simulation:
         per_species = ratio2.mean(axis=1)
         return float(math.sqrt(per_species.mean())), int(np.argmax(per_species))
 
+    def _clip_negative(self, u: np.ndarray) -> None:
+        r"""Set negative values to 0 and rescale the species to its mass before the clip.
+
+        P1 diffusion on meshes with obtuse dihedral angles is not monotone: a steep front
+        can undershoot zero by a discretization error, and fast kinetics amplify it
+        (binding at k⁺/k⁻ = 2·10⁴ turns a 10⁻⁶ dip of a ligand into a −0.04 complex). The
+        fix keeps :math:`\int X_i\,dx` of every species, hence every conserved linear
+        combination, exactly; it changes nothing while the solution is non-negative.
+        """
+        for i in np.flatnonzero((u < 0).any(axis=1)):
+            fixed = self.disc.dirichlet[i][0]
+            row = u[i]
+            neg = row < 0
+            neg[fixed] = False
+            if not neg.any():
+                continue
+            m = self.disc.mass
+            free = np.ones(len(row), bool)
+            free[fixed] = False
+            before = float(m[free] @ row[free])
+            self.stats.clipped = max(self.stats.clipped, float(-row[neg].min()))
+            row[neg] = 0.0
+            after = float(m[free] @ row[free])
+            if before > 0 and after > 0:
+                row[free] *= before / after
+            self.stats.clips += 1
+
     def run(self) -> None:
         """Advance to ``t_end``, calling the observers; raise :class:`NumericalError` on failure."""
         for obs in self.observers:
@@ -241,6 +270,8 @@ class Simulation:
 
     def _accept(self, h: float, u_new: np.ndarray, t_land: float | None) -> None:
         self.scheme.accepted(self.t, h, self.u, u_new)
+        if self.case.solver.positive:
+            self._clip_negative(u_new)
         self.u = u_new
         t0, h0, j = self._segment
         if h != h0:  # a new run of equal steps starts here

@@ -147,15 +147,15 @@ class ROS2(Scheme):
 
     def _w_solve(self, gh: float, jinv: np.ndarray | None, rhs: np.ndarray, fixed: list) -> np.ndarray:
         disc = self.disc
-        z = np.empty_like(rhs)
+        z = rhs.copy()
         # W is free in a W-method: round gamma*h up to a ladder of ratio sqrt(2) so that a
         # handful of factorizations serve the whole run (R(-inf) stays in [0, 0.26]).
         gh = W_LADDER ** math.ceil(math.log(gh, W_LADDER) - 1e-9)
         for i, d in enumerate(self.D):
             if d > 0:
                 z[i] = disc.solver(gh * d, i)(disc.mass * rhs[i], fixed[i])
-            else:
-                z[i] = rhs[i]
+            elif fixed[i] is not None:
+                z[i, disc.dirichlet[i][0]] = fixed[i]
         if jinv is None:
             return z
         if jinv.ndim == 2:  # diagonal reactions: (ns, nv) of 1/(1 - gh J_ii)

@@ -277,7 +277,7 @@ UNKNOWN_KEYS = [
     (
         "solver",
         with_(base(), "solver.schme", "ros2"),
-        "solver.schme: unknown key; did you mean 'scheme'? (valid keys: scheme, linear)",
+        "solver.schme: unknown key; did you mean 'scheme'? (valid keys: scheme, linear, positive)",
     ),
 ]
 
@@ -748,5 +748,5 @@ def test_to_dict_resolves_defaults() -> None:
         "reactions": {},
         "time": {"t_end": 1.0, "rtol": 1e-3, "atol": 1e-6, "adaptive": True},
         "output": {"every": 0.05, "fields": ["u"]},
-        "solver": {"scheme": "ros2", "linear": "direct"},
+        "solver": {"scheme": "ros2", "linear": "direct", "positive": True},
     }
