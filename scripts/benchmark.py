@@ -46,11 +46,15 @@ import ngorgano
 TURING = {
     "case": "turing_sphere",
     "maxh": 0.075,  # ~45k tetrahedra
-    "t_end": 0.3,
-    "t_newton": 0.05,
+    "t_end": 0.2,
+    "t_newton": 0.02,
     "target": 1e-2,
+    "target_newton": 1e-4,
 }
-STIFF = {"case": "complex_formation", "maxh": 0.12, "t_end": 0.5, "target": 1e-3}
+STIFF = {"case": "complex_formation", "maxh": 0.12, "t_end": 2.0, "target": 1e-3}
+
+
+REFERENCE = ["time.rtol=1e-7", "time.atol=1e-10"]  # ROS2, local error ~1e-7: far below the targets
 
 
 def turing_rates(p):
@@ -148,13 +152,22 @@ def cheapest(label, attempts, ref, target, rows):
     return None
 
 
-def compare(spec, rates_of, label_baseline_steps, include_newton):
+def compare(spec, rates_of, label_baseline_steps, include_newton, newton_only=False):
     print(
         f"\n== {spec['case']}: maxh {spec['maxh']}, t_end {spec['t_end']}, target error {spec['target']:.0e}"
     )
     mesh = ngorgano.build_mesh(ngorgano.load_case(spec["case"], [f"geometry.maxh={spec['maxh']}"]).geometry)
+    out = {"mesh": {"tets": mesh.ne, "vertices": mesh.nv}, "t_end": spec["t_end"], "target": spec["target"]}
+    if not newton_only:
+        out.update(_semi_implicit_part(spec, mesh, rates_of, label_baseline_steps))
+    if include_newton:
+        out["newton"] = _newton_part(spec, mesh)
+    return out
+
+
+def _semi_implicit_part(spec, mesh, rates_of, label_baseline_steps):
     base = [f"geometry.maxh={spec['maxh']}", f"time.t_end={spec['t_end']}", f"output.every={spec['t_end']}"]
-    ref, ref_wall = run_ngorgano(spec["case"], mesh, base + ["time.rtol=1e-8", "time.atol=1e-10"])
+    ref, ref_wall = run_ngorgano(spec["case"], mesh, base + REFERENCE)
     print(
         f"  mesh {mesh.ne} tetrahedra, {mesh.nv} vertices; reference {ref.steps_accepted} steps, {ref_wall:.1f} s"
     )
@@ -162,7 +175,7 @@ def compare(spec, rates_of, label_baseline_steps, include_newton):
     rates = rates_of(sim)
     u0 = sim.initial_state()
     rows = []
-    out = {"mesh": {"tets": mesh.ne, "vertices": mesh.nv}, "t_end": spec["t_end"], "target": spec["target"]}
+    out = {}
 
     def ours(rtol):
         def fn():
@@ -193,40 +206,42 @@ def compare(spec, rates_of, label_baseline_steps, include_newton):
     if best_ours and best_imex:
         out["speedup_vs_semi_implicit"] = best_imex["wall_s"] / best_ours["wall_s"]
         print(f"  speed-up vs semi-implicit at equal accuracy: {out['speedup_vs_semi_implicit']:.1f}x")
-    if include_newton:
-        tn = spec["t_newton"]
-        nb = [f"geometry.maxh={spec['maxh']}", f"time.t_end={tn}", f"output.every={tn}"]
-        print(f"  -- newton comparison on t_end {tn}")
-        ref_n, _ = run_ngorgano(spec["case"], mesh, nb + ["time.rtol=1e-8", "time.atol=1e-10"])
-
-        def newton(n):
-            def fn():
-                r, w = run_ngorgano(
-                    spec["case"],
-                    mesh,
-                    nb + ['solver.scheme="newton"', "time.adaptive=false", f"time.dt={tn / n}"],
-                )
-                return r.u, w, r.steps_accepted
-
-            return (f"dt={tn / n:.3g}", fn)
-
-        def ours_n(rtol):
-            def fn():
-                r, w = run_ngorgano(spec["case"], mesh, nb + [f"time.rtol={rtol}"])
-                return r.u, w, r.steps_accepted
-
-            return (f"rtol={rtol:g}", fn)
-
-        rows_n = []
-        bo = cheapest(
-            "ngorgano ros2", [ours_n(r) for r in (1e-3, 1e-4, 1e-5, 1e-6)], ref_n.u, spec["target"], rows_n
-        )
-        bn = cheapest("newton", [newton(n) for n in (10, 20, 40, 80)], ref_n.u, spec["target"], rows_n)
-        out["newton"] = {"t_end": tn, "ours": bo, "newton": bn, "rows": rows_n}
-        if bo and bn:
-            out["speedup_vs_newton"] = bn["wall_s"] / bo["wall_s"]
-            print(f"  speed-up vs monolithic Newton at equal accuracy: {out['speedup_vs_newton']:.0f}x")
     out["rows"] = rows
+    return out
+
+
+def _newton_part(spec, mesh):
+    tn, target_n = spec["t_newton"], spec["target_newton"]
+    nb = [f"geometry.maxh={spec['maxh']}", f"time.t_end={tn}", f"output.every={tn}"]
+    print(f"  -- newton comparison on t_end {tn}, target error {target_n:.0e}")
+    ref_n, _ = run_ngorgano(spec["case"], mesh, nb + REFERENCE)
+
+    def newton(n):
+        def fn():
+            r, w = run_ngorgano(
+                spec["case"],
+                mesh,
+                nb + ['solver.scheme="newton"', "time.adaptive=false", f"time.dt={tn / n}"],
+            )
+            return r.u, w, r.steps_accepted
+
+        return (f"dt={tn / n:.3g}", fn)
+
+    def ours_n(rtol):
+        def fn():
+            r, w = run_ngorgano(spec["case"], mesh, nb + [f"time.rtol={rtol}"])
+            return r.u, w, r.steps_accepted
+
+        return (f"rtol={rtol:g}", fn)
+
+    rows_n = []
+    rtols = (1e-4, 3e-5, 1e-5, 3e-6, 1e-6, 3e-7)
+    bo = cheapest("ngorgano ros2", [ours_n(r) for r in rtols], ref_n.u, target_n, rows_n)
+    bn = cheapest("newton", [newton(n) for n in (10, 20, 40, 80)], ref_n.u, target_n, rows_n)
+    out = {"t_end": tn, "target": target_n, "ours": bo, "newton": bn, "rows": rows_n}
+    if bo and bn:
+        out["speedup"] = bn["wall_s"] / bo["wall_s"]
+        print(f"  speed-up vs monolithic Newton at equal accuracy: {out['speedup']:.0f}x")
     return out
 
 
@@ -286,7 +301,7 @@ def scaling(sizes=(0.12, 0.075, 0.058, 0.045), steps=20):
 
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--only", choices=["turing", "stiff", "scaling"])
+    p.add_argument("--only", choices=["turing", "newton", "stiff", "scaling"])
     p.add_argument("--json", help="write the results here")
     p.add_argument("--worker", nargs=2, help=argparse.SUPPRESS)
     args = p.parse_args()
@@ -303,18 +318,19 @@ def main() -> None:
             "versions": ngorgano.observers.package_versions(),
         }
     }
-    if args.only in (None, "turing"):
+    if args.only in (None, "turing", "newton"):
         results["turing"] = compare(
             TURING,
             lambda sim: turing_rates(sim.case.parameters),
-            (1000, 2000, 4000, 8000, 16000, 32000),
+            (2000, 4000, 8000, 16000, 32000),
             include_newton=True,
+            newton_only=args.only == "newton",
         )
     if args.only in (None, "stiff"):
         results["stiff"] = compare(
             STIFF,
             lambda sim: stiff_rates(sim.case.parameters, sim.disc.points[:, 0]),
-            (5000, 10000, 20000, 40000),
+            (20000, 40000, 80000),
             include_newton=False,
         )
     if args.only in (None, "scaling"):
