@@ -32,7 +32,7 @@ from .discretization import Discretization
 from .errors import CaseError, GeometryError, NgorganoError, NumericalError
 from .geometry import build_mesh, element_quality, summarize, tetrahedra
 from .model import Model, build_model
-from .steppers import Scheme, get_scheme
+from .steppers import Scheme, StepResult, get_scheme
 
 LADDER = 2.0**0.25
 
@@ -159,11 +159,14 @@ class Simulation:
     def _clip_negative(self, u: np.ndarray) -> None:
         r"""Set negative values to 0 and rescale the species to its mass before the clip.
 
-        P1 diffusion on meshes with obtuse dihedral angles is not monotone: a steep front
-        can undershoot zero by a discretization error, and fast kinetics amplify it
-        (binding at k⁺/k⁻ = 2·10⁴ turns a 10⁻⁶ dip of a ligand into a −0.04 complex). The
-        fix keeps :math:`\int X_i\,dx` of every species, hence every conserved linear
-        combination, exactly; it changes nothing while the solution is non-negative.
+        Neither the schemes nor P1 diffusion on meshes with obtuse dihedral angles are
+        positivity preserving for nonlinear stiff kinetics: with binding at k⁺ = 2·10⁴ and
+        dt = 0.01 a ROS2 step can undershoot zero by a few percent of the complex's range
+        (P1 diffusion alone, by about 10⁻⁵). The fix keeps :math:`\int X_i\,dx` of every
+        species, hence every conserved linear combination, exactly; it changes nothing
+        while the solution is non-negative. A species whose mass is not positive is left
+        alone (it is not a concentration: set ``[solver] positive = false`` for signed
+        fields).
         """
         for i in np.flatnonzero((u < 0).any(axis=1)):
             fixed = self.disc.dirichlet[i][0]
@@ -176,11 +179,11 @@ class Simulation:
             free = np.ones(len(row), bool)
             free[fixed] = False
             before = float(m[free] @ row[free])
+            if before <= 0:
+                continue
             self.stats.clipped = max(self.stats.clipped, float(-row[neg].min()))
             row[neg] = 0.0
-            after = float(m[free] @ row[free])
-            if before > 0 and after > 0:
-                row[free] *= before / after
+            row[free] *= before / float(m[free] @ row[free])
             self.stats.clips += 1
 
     def run(self) -> None:
@@ -216,8 +219,11 @@ class Simulation:
                     break
                 n = max(1, math.ceil(remaining / h_target * (1 - 1e-9)))
                 h = remaining / n
-                with ngs.TaskManager(), np.errstate(all="ignore"):  # non-finite values are checked below
-                    result = self.scheme.step(self.t, h, self.u)
+                try:
+                    with ngs.TaskManager(), np.errstate(all="ignore"):  # non-finite values are checked below
+                        result = self.scheme.step(self.t, h, self.u)
+                except np.linalg.LinAlgError:  # a singular stage matrix: the step is too large
+                    result = StepResult(self.u, None, converged=False)
                 finite = np.isfinite(result.u).all(axis=1)
                 bad = None if finite.all() else self.names[int(np.argmin(finite))]
                 if not tt.adaptive:

@@ -11,9 +11,9 @@ by one step and returns the new state with an estimate of its local error (or
 name       order  method
 =========  =====  =============================================================
 ``ros2``   2      Rosenbrock–W method ROS2 (Verwer et al. 1999) with the matrix
-                  :math:`W = (I-\gamma h J_D)(I-\gamma h J_f)` factored into an
-                  implicit diffusion solve per species and a batched per-vertex
-                  reaction solve. L-stable; the default.
+                  :math:`W = (I-\gamma h J_f)(I-\gamma h J_D)` factored into a
+                  batched per-vertex reaction solve followed by an implicit
+                  diffusion solve per species; the default.
 ``imex``   1      semi-implicit Euler: implicit diffusion, explicit reactions.
 ``newton`` 1      implicit Euler, all species coupled in one compound space,
                   solved by Newton's method (the classical robust approach).
@@ -31,10 +31,15 @@ ROS2 with :math:`\gamma = 1 + 1/\sqrt 2`:
 where :math:`e` is the difference to the embedded first-order solution. ROS2 is
 second order for *any* matrix :math:`W` (it is a W-method), so the approximate
 factorization costs no order. It preserves linear invariants (total mass of the
-conserved combinations of mass-action kinetics) exactly, and for this :math:`\gamma` its
-stability function is :math:`R(z) = (1 + (1-2\gamma) z)/(1-\gamma z)^2`, which is positive
-on the whole negative real axis and tends to 0 at infinity, so stiff decay neither
-oscillates nor crosses zero.
+conserved combinations of mass-action kinetics) exactly. For this :math:`\gamma` its
+stability function with the exact W is :math:`R(z) = (1 + (1-2\gamma) z)/(1-\gamma z)^2`,
+positive on the whole negative real axis and 0 at infinity (L-stable). With the factored
+W that holds for each factor alone but not for the coupled system: the error term
+:math:`\gamma^2h^2 J_f J_D` is large for stiff binding with species-dependent D. Applying the
+reaction factor first keeps it bounded (the reverse order blew up at k⁺ = 2·10⁴,
+dt = 0.01); a step can still undershoot zero by a few percent there, which the
+simulation's positivity fix removes. The pole at :math:`h\lambda = 1/\gamma` for growing
+modes makes explosive kinetics need small or adaptive steps.
 """
 
 from __future__ import annotations
@@ -146,21 +151,23 @@ class ROS2(Scheme):
     gamma = 1.0 + 1.0 / math.sqrt(2.0)
 
     def _w_solve(self, gh: float, jinv: np.ndarray | None, rhs: np.ndarray, fixed: list) -> np.ndarray:
+        """Solve W k = rhs with W = (I - γh J_f)(I - γh J_D): reactions first, then diffusion."""
         disc = self.disc
-        z = rhs.copy()
+        if jinv is None:
+            z = rhs.copy()
+        elif jinv.ndim == 2:  # diagonal reactions: (ns, nv) of 1/(1 - gh J_ii)
+            z = rhs * jinv
+        else:
+            z = np.einsum("vij,jv->iv", jinv, rhs)
         # W is free in a W-method: round gamma*h up to a ladder of ratio sqrt(2) so that a
         # handful of factorizations serve the whole run (R(-inf) stays in [0, 0.26]).
         gh = W_LADDER ** math.ceil(math.log(gh, W_LADDER) - 1e-9)
         for i, d in enumerate(self.D):
             if d > 0:
-                z[i] = disc.solver(gh * d, i)(disc.mass * rhs[i], fixed[i])
+                z[i] = disc.solver(gh * d, i)(disc.mass * z[i], fixed[i])
             elif fixed[i] is not None:
                 z[i, disc.dirichlet[i][0]] = fixed[i]
-        if jinv is None:
-            return z
-        if jinv.ndim == 2:  # diagonal reactions: (ns, nv) of 1/(1 - gh J_ii)
-            return z * jinv
-        return np.einsum("vij,jv->iv", jinv, z)
+        return z
 
     def step(self, t: float, h: float, u: np.ndarray) -> StepResult:
         gh = self.gamma * h
