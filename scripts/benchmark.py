@@ -51,10 +51,12 @@ TURING = {
     "target": 1e-2,
     "target_newton": 1e-4,
 }
-STIFF = {"case": "complex_formation", "maxh": 0.12, "t_end": 2.0, "target": 1e-3}
+STIFF = {"case": "complex_formation", "maxh": 0.12, "t_end": 0.5, "target": 1e-3}
 
 
-REFERENCE = ["time.rtol=1e-7", "time.atol=1e-10"]  # ROS2, local error ~1e-7: far below the targets
+# ROS2 references: local errors 100x below each comparison's target
+REFERENCE = ["time.rtol=1e-6", "time.atol=1e-9"]
+REFERENCE_NEWTON = ["time.rtol=1e-7", "time.atol=1e-10"]
 
 
 def turing_rates(p):
@@ -214,7 +216,7 @@ def _newton_part(spec, mesh):
     tn, target_n = spec["t_newton"], spec["target_newton"]
     nb = [f"geometry.maxh={spec['maxh']}", f"time.t_end={tn}", f"output.every={tn}"]
     print(f"  -- newton comparison on t_end {tn}, target error {target_n:.0e}")
-    ref_n, _ = run_ngorgano(spec["case"], mesh, nb + REFERENCE)
+    ref_n, _ = run_ngorgano(spec["case"], mesh, nb + REFERENCE_NEWTON)
 
     def newton(n):
         def fn():
@@ -330,7 +332,7 @@ def main() -> None:
         results["stiff"] = compare(
             STIFF,
             lambda sim: stiff_rates(sim.case.parameters, sim.disc.points[:, 0]),
-            (20000, 40000, 80000),
+            (5000, 10000, 20000),
             include_newton=False,
         )
     if args.only in (None, "scaling"):
