@@ -42,6 +42,11 @@ def vertex_intrules(ngs) -> dict:
     return {ngs.TET: _vertex_rule(ngs, "tet"), ngs.TRIG: _vertex_rule(ngs, "trig")}
 
 
+# M_L + cK with c*bound below this is so close to diagonal that Jacobi-preconditioned CG
+# converges in a few iterations: cheaper than a factorization that may be used once.
+WELL_CONDITIONED = 4.0
+
+
 class Discretization:
     """Spaces, lumped masses, stiffness and cached solvers of one mesh.
 
@@ -52,7 +57,8 @@ class Discretization:
     model
         The bound model (for the boundary conditions of each species).
     linear
-        ``"direct"`` (sparse Cholesky, factorized once per coefficient) or ``"cg"``
+        ``"direct"`` (sparse Cholesky, factorized once per coefficient; systems whose
+        condition number is at most ``1 + WELL_CONDITIONED`` use CG instead) or ``"cg"``
         (conjugate gradients with a Jacobi preconditioner, no setup).
     """
 
@@ -78,6 +84,9 @@ class Discretization:
         self._mvals = lumped.AsVector().FV().NumPy().copy()
         if self._kvals.shape != self._mvals.shape:  # pragma: no cover - NGSolve invariant
             raise RuntimeError("stiffness and lumped mass have different sparsity patterns")
+        # Gershgorin bound of the spectrum of M_L^{-1} K; cond(M_L + cK) <= 1 + c*bound
+        rows, _, vals = (np.asarray(a) for a in self.stiffness.COO())  # both triangles
+        self.stiffness_bound = float((np.bincount(rows, np.abs(vals), self.nv) / self.mass).max())
         self.boundary_mass = self._boundary_masses()
         self.dirichlet = self._dirichlet_dofs()
         self._cache: OrderedDict[tuple, Callable] = OrderedDict()
@@ -168,14 +177,14 @@ class Discretization:
         free.Set()
         for d in dofs:
             free.Clear(int(d))
-        if self.linear == "direct":
+        if self.linear == "direct" and key[0] * self.stiffness_bound > WELL_CONDITIONED:
             with ngs.TaskManager():
                 inv = mat.Inverse(free, inverse="sparsecholesky")
             self.factorizations += 1
         else:
-            from ngsolve.krylovspace import CGSolver
-
-            inv = CGSolver(mat, mat.CreateSmoother(free), tol=1e-12, maxiter=2000)
+            # well-conditioned: few iterations; to 1e-14 so that mass stays exact
+            tol = 1e-12 if self.linear == "cg" else 1e-14
+            inv = ngs.la.CGSolver(mat, mat.CreateSmoother(free), tol=tol, maxiter=5000)
         rhs = mat.CreateColVector()
         sol = mat.CreateColVector()
 
