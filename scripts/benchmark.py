@@ -51,7 +51,7 @@ TURING = {
     "target": 1e-2,
     "target_newton": 1e-4,
 }
-STIFF = {"case": "complex_formation", "maxh": 0.12, "t_end": 0.5, "target": 1e-3}
+STIFF = {"case": "complex_formation", "maxh": 0.075, "t_end": 0.5, "target": 1e-3}  # same mesh as Turing
 
 
 # ROS2 references: local errors 100x below each comparison's target
