@@ -21,6 +21,7 @@ from .case import (
 )
 from .errors import CaseError, ExpressionError, GeometryError, MeshQualityError, NgorganoError, NumericalError
 from .geometry import build_mesh
+from .observers import Snapshots
 from .simulation import Observer, Result, Simulation
 
 __version__ = "0.1.0"
@@ -39,6 +40,7 @@ __all__ = [
     "OutputSettings",
     "Result",
     "Simulation",
+    "Snapshots",
     "SolverSettings",
     "Species",
     "TimeSettings",

@@ -73,6 +73,18 @@ class History(Observer):
         return buf.getvalue()
 
 
+class Snapshots(Observer):
+    """Keeps a copy of the time and every species' vertex values at each output time."""
+
+    def __init__(self):
+        self.t: list[float] = []
+        self.u: list[np.ndarray] = []
+
+    def frame(self, sim: Simulation) -> None:
+        self.t.append(sim.t)
+        self.u.append(sim.u.copy())
+
+
 class RunDirectory(Observer):
     """Writes the run directory: frames, ``result.pvd``, ``history.csv`` and ``run.json``."""
 

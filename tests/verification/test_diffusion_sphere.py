@@ -28,7 +28,7 @@ import numpy as np
 import pytest
 
 import ngorgano
-from ngorgano import Case, Observer
+from ngorgano import Case, Snapshots
 
 TIMES = (0.05, 0.1)
 V_BALL = 4.0 * math.pi / 3.0
@@ -49,18 +49,6 @@ def empty_fraction(t: float) -> float:
     return float(6.0 / math.pi**2 * np.sum(np.exp(-(n**2) * math.pi**2 * t) / n**2))
 
 
-class Frames(Observer):
-    """Keeps a copy of the state at every output time."""
-
-    def __init__(self):
-        self.t: list[float] = []
-        self.u: list[np.ndarray] = []
-
-    def frame(self, sim) -> None:
-        self.t.append(sim.t)
-        self.u.append(sim.u.copy())
-
-
 def _run(maxh: float):
     case = Case.from_dict(
         {
@@ -73,7 +61,7 @@ def _run(maxh: float):
             "output": {"every": TIMES[0]},
         }
     )
-    frames = Frames()
+    frames = Snapshots()
     result = ngorgano.run(case, observers=[frames])
     disc = result.simulation.disc
     radius = np.linalg.norm(disc.points, axis=1)

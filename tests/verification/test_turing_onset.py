@@ -21,7 +21,7 @@ import numpy as np
 import pytest
 
 import ngorgano
-from ngorgano import Case, Observer
+from ngorgano import Case, Snapshots
 
 J = np.array([[0.8, 1.0], [-1.8, -1.0]])
 GAMMA = 10.0
@@ -33,16 +33,6 @@ D_CRITICAL = 8.5676
 
 def sigma(k2: float, d: float) -> float:
     return float(np.linalg.eigvals(GAMMA * J - k2 * np.diag([1.0, d])).real.max())
-
-
-class Frames(Observer):
-    def __init__(self):
-        self.t: list[float] = []
-        self.u: list[np.ndarray] = []
-
-    def frame(self, sim) -> None:
-        self.t.append(sim.t)
-        self.u.append(sim.u.copy())
 
 
 def test_reference_linear_stability():
@@ -73,7 +63,7 @@ def onset(request):
             "output": {"every": 0.25},
         }
     )
-    frames = Frames()
+    frames = Snapshots()
     result = ngorgano.run(case, observers=[frames])
     disc = result.simulation.disc
     c = np.cos(K * disc.points[:, 0])
