@@ -45,6 +45,7 @@ modes makes explosive kinetics need small or adaptive steps.
 from __future__ import annotations
 
 import math
+from abc import ABC, abstractmethod
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -87,7 +88,7 @@ class StepResult:
     converged: bool = True
 
 
-class Scheme:
+class Scheme(ABC):
     """Base class: one step of a time integrator on a :class:`Discretization`."""
 
     name = ""
@@ -98,8 +99,9 @@ class Scheme:
         self.kinetics = VertexKinetics(disc)
         self.D = np.array([sp.D for sp in disc.model.species])
 
+    @abstractmethod
     def step(self, t: float, h: float, u: np.ndarray) -> StepResult:
-        raise NotImplementedError
+        """Advance ``u`` from ``t`` to ``t + h``; do not change any state but the scheme's own."""
 
     def accepted(self, t: float, h: float, u_old: np.ndarray, u_new: np.ndarray) -> None:
         """Called by the simulation after a step was accepted."""

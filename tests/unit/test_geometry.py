@@ -59,6 +59,8 @@ def test_primitive_regions_volume_and_quality(geometry, domains, boundaries, vol
 def test_ellipsoid_axes_follow_x_y_z():
     mesh = build_mesh(Geometry(kind="ellipsoid", maxh=0.15, options={"radii": [1.0, 0.7, 0.4]}))
     x = np.asarray(mesh.ngmesh.Coordinates())
+    # surface vertices lie on the ellipsoid; the one nearest each pole is within a fraction
+    # of maxh = 0.15 of it, which changes |x| by < 1.5% of the smallest radius (measured)
     np.testing.assert_allclose(np.abs(x).max(axis=0), [1.0, 0.7, 0.4], rtol=0.03)
 
 
