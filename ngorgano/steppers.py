@@ -103,7 +103,7 @@ class Scheme(ABC):
     def step(self, t: float, h: float, u: np.ndarray) -> StepResult:
         """Advance ``u`` from ``t`` to ``t + h``; do not change any state but the scheme's own."""
 
-    def accepted(self, t: float, h: float, u_old: np.ndarray, u_new: np.ndarray) -> None:
+    def accepted(self, t: float, h: float, u_old: np.ndarray, u_new: np.ndarray) -> None:  # noqa: B027 - optional hook
         """Called by the simulation after a step was accepted."""
 
     # shared pieces ----------------------------------------------------------------
@@ -141,7 +141,7 @@ class _MilneEstimate(Scheme):
         predictor = u + h * (u - u_p) / h_p
         return h / (h + h_p) * (u_new - predictor)
 
-    def accepted(self, t: float, h: float, u_old: np.ndarray, u_new: np.ndarray) -> None:
+    def accepted(self, t: float, h: float, u_old: np.ndarray, u_new: np.ndarray) -> None:  # noqa: B027 - optional hook
         self._prev = (h, u_old)
 
 
