@@ -42,9 +42,13 @@ def vertex_intrules(ngs) -> dict:
     return {ngs.TET: _vertex_rule(ngs, "tet"), ngs.TRIG: _vertex_rule(ngs, "trig")}
 
 
-# M_L + cK with c*bound below this is so close to diagonal that Jacobi-preconditioned CG
-# converges in a few iterations: cheaper than a factorization that may be used once.
-WELL_CONDITIONED = 4.0
+# Solver choice for M_L + cK in "direct" mode, by the bound 1 + c*rho(M_L^-1 K) of its
+# condition number: nearly diagonal systems always use Jacobi-CG (a few iterations); up to
+# CG_FIRST_UNTIL a system starts with CG and is factorized after LAZY_USES solves, so step
+# sizes that are used a few times (while the step grows) never pay for a factorization.
+CG_ALWAYS_UNTIL = 5.0
+CG_FIRST_UNTIL = 1e3
+LAZY_USES = 16
 
 
 class Discretization:
@@ -57,8 +61,8 @@ class Discretization:
     model
         The bound model (for the boundary conditions of each species).
     linear
-        ``"direct"`` (sparse Cholesky, factorized once per coefficient; systems whose
-        condition number is at most ``1 + WELL_CONDITIONED`` use CG instead) or ``"cg"``
+        ``"direct"`` (sparse Cholesky for long-lived systems, CG for nearly diagonal or
+        short-lived ones; see ``CG_FIRST_UNTIL``) or ``"cg"``
         (conjugate gradients with a Jacobi preconditioner, no setup).
     """
 
@@ -162,54 +166,75 @@ class Discretization:
         r"""A solve with :math:`M_L + c K`, Dirichlet vertices of ``species`` prescribed.
 
         The returned function maps ``(b, g)`` to ``x`` with :math:`(M_L + cK)x = b` on the
-        free vertices and ``x = g`` on the Dirichlet vertices. Factorizations are cached
-        by (c, Dirichlet set), so a constant step size costs one factorization per species.
+        free vertices and ``x = g`` on the Dirichlet vertices. Systems are cached by
+        (c, Dirichlet set). With ``linear = "direct"`` a system is factorized only once it
+        has proved long-lived: its first solves use Jacobi-preconditioned CG (to 1e-14, so
+        mass stays exact), and systems that are nearly diagonal never factorize.
         """
         dofs = self.dirichlet[species][0]
         key = (float(f"{c:.12g}"), dofs.tobytes())
-        if key in self._cache:
-            self._cache.move_to_end(key)
-            return self._cache[key]
-        ngs = self.ngs
-        mat = self.stiffness.CreateMatrix()
-        mat.AsVector().FV().NumPy()[:] = self._mvals + key[0] * self._kvals
-        free = ngs.BitArray(self.nv)
-        free.Set()
+        if key not in self._cache:
+            self._cache[key] = _System(self, key[0], dofs)
+            if len(self._cache) > self._cache_size:
+                self._cache.popitem(last=False)
+        self._cache.move_to_end(key)
+        return self._cache[key]
+
+
+class _System:
+    """M_L + cK with its Dirichlet vertices, solved by CG or a cached Cholesky factor."""
+
+    def __init__(self, disc: Discretization, c: float, dofs: np.ndarray):
+        ngs = disc.ngs
+        self.disc, self.dofs = disc, dofs
+        self.mat = disc.stiffness.CreateMatrix()
+        self.mat.AsVector().FV().NumPy()[:] = disc._mvals + c * disc._kvals
+        self.free = ngs.BitArray(disc.nv)
+        self.free.Set()
         for d in dofs:
-            free.Clear(int(d))
-        if self.linear == "direct" and key[0] * self.stiffness_bound > WELL_CONDITIONED:
-            with ngs.TaskManager():
-                inv = mat.Inverse(free, inverse="sparsecholesky")
-            self.factorizations += 1
+            self.free.Clear(int(d))
+        self.cond = 1.0 + c * disc.stiffness_bound  # bound of the condition number
+        self.uses = 0
+        self.direct = disc.linear == "direct" and self.cond > CG_FIRST_UNTIL
+        self.inv = self._factorize() if self.direct else self._cg()
+        self.rhs = self.mat.CreateColVector()
+        self.sol = self.mat.CreateColVector()
+
+    def _factorize(self):
+        with self.disc.ngs.TaskManager():
+            inv = self.mat.Inverse(self.free, inverse="sparsecholesky")
+        self.disc.factorizations += 1
+        return inv
+
+    def _cg(self):
+        tol = 1e-12 if self.disc.linear == "cg" else 1e-14
+        return self.disc.ngs.la.CGSolver(self.mat, self.mat.CreateSmoother(self.free), tol=tol, maxiter=5000)
+
+    def __call__(self, b: np.ndarray, g: np.ndarray | None = None) -> np.ndarray:
+        disc, dofs = self.disc, self.dofs
+        self.uses += 1
+        if (
+            not self.direct
+            and disc.linear == "direct"
+            and self.cond > CG_ALWAYS_UNTIL
+            and self.uses > LAZY_USES
+        ):
+            self.inv, self.direct = self._factorize(), True  # long-lived: factorize now
+        x = np.zeros(disc.nv) if g is None or len(dofs) == 0 else _with(dofs, g, disc.nv)
+        if len(dofs):
+            # move the prescribed part to the right-hand side
+            disc._vec_in.FV().NumPy()[:] = x
+            self.rhs.data = self.mat * disc._vec_in
+            r = b - self.rhs.FV().NumPy()
         else:
-            # well-conditioned: few iterations; to 1e-14 so that mass stays exact
-            tol = 1e-12 if self.linear == "cg" else 1e-14
-            inv = ngs.la.CGSolver(mat, mat.CreateSmoother(free), tol=tol, maxiter=5000)
-        rhs = mat.CreateColVector()
-        sol = mat.CreateColVector()
-
-        def solve(b: np.ndarray, g: np.ndarray | None = None) -> np.ndarray:
-            x = np.zeros(self.nv) if g is None or len(dofs) == 0 else _with(dofs, g, self.nv)
-            if len(dofs):
-                # move the prescribed part to the right-hand side
-                self._vec_in.FV().NumPy()[:] = x
-                rhs.data = mat * self._vec_in
-                r = b - rhs.FV().NumPy()
-            else:
-                r = b
-            rhs.FV().NumPy()[:] = r
-            with ngs.TaskManager():
-                sol.data = inv * rhs
-            y = sol.FV().NumPy()
-            x[:] += y
-            if len(dofs):
-                x[dofs] = g if g is not None else 0.0
-            return x
-
-        self._cache[key] = solve
-        if len(self._cache) > self._cache_size:
-            self._cache.popitem(last=False)
-        return solve
+            r = b
+        self.rhs.FV().NumPy()[:] = r
+        with disc.ngs.TaskManager():
+            self.sol.data = self.inv * self.rhs
+        x[:] += self.sol.FV().NumPy()
+        if len(dofs):
+            x[dofs] = g if g is not None else 0.0
+        return x
 
 
 def _with(dofs: np.ndarray, g: np.ndarray, n: int) -> np.ndarray:

@@ -50,8 +50,28 @@ def test_solver_keeps_dirichlet_values_and_solves_the_free_part(disc):
     assert np.abs(residual[free]).max() < 1e-10
 
 
-def test_factorizations_are_cached(disc):
+def test_long_lived_systems_are_factorized_once_and_agree_with_cg(disc):
+    from ngorgano.discretization import CG_ALWAYS_UNTIL, LAZY_USES
+
+    c = 0.7
+    assert 1 + c * disc.stiffness_bound > CG_ALWAYS_UNTIL  # a system that will factorize
     before = disc.factorizations
-    disc.solver(0.7, 1)
-    disc.solver(0.7, 1)
+    b = disc.mass * np.sin(2 * disc.points[:, 0])
+    first = disc.solver(c, 1)(b)  # CG
+    for _ in range(LAZY_USES):
+        last = disc.solver(c, 1)(b)  # the last of these is the direct solve
     assert disc.factorizations == before + 1
+    np.testing.assert_allclose(first, last, rtol=0, atol=1e-12)
+    disc.solver(c, 1)(b)
+    assert disc.factorizations == before + 1
+
+
+def test_nearly_diagonal_systems_never_factorize(disc):
+    c = 0.5 / disc.stiffness_bound
+    before = disc.factorizations
+    b = disc.mass * np.cos(disc.points[:, 1])
+    for _ in range(40):
+        x = disc.solver(c, 1)(b)
+    assert disc.factorizations == before
+    residual = disc.mass * x + c * disc.apply_stiffness(x) - b
+    assert np.abs(residual).max() < 1e-13 * np.abs(b).max()
