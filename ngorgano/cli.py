@@ -102,10 +102,9 @@ def _cmd_check(args) -> int:
 
 
 def _cmd_mesh(args) -> int:
-    import numpy as np
 
     from .case import load_case
-    from .geometry import element_quality, tetrahedra, vertices
+    from .geometry import cell_arrays, vertices
     from .io import write_vtu
     from .simulation import mesh_summary
 
@@ -113,17 +112,10 @@ def _cmd_mesh(args) -> int:
     mesh, s = mesh_summary(case)
     if args.out.suffix != ".vtu":
         raise CaseError(f"--out {args.out}: expected a .vtu file name")
-    tets, dom = tetrahedra(mesh)
     x = vertices(mesh)
+    tets, cells, names = cell_arrays(mesh, x)
     args.out.parent.mkdir(parents=True, exist_ok=True)
-    write_vtu(
-        args.out,
-        x,
-        tets,
-        {},
-        {"region": dom.astype(np.int32), "quality": element_quality(x, tets)},
-        {"region_names": list(mesh.GetMaterials())},
-    )
+    write_vtu(args.out, x, tets, {}, cells, names)
     print(
         f"wrote {args.out}: {s.n_vertices} vertices, {s.n_elements} tetrahedra, regions {', '.join(s.domains)}"
     )

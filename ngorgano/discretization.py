@@ -26,7 +26,7 @@ from collections.abc import Callable
 
 import numpy as np
 
-from .geometry import surface_triangles, vertices
+from .geometry import surface_triangles, triangle_areas, vertices
 from .model import Model
 
 
@@ -104,8 +104,7 @@ class Discretization:
     def _boundary_masses(self) -> dict[str, np.ndarray]:
         """Lumped boundary mass m^b_v = ∫_Γb φ_v per boundary name (exact for P1)."""
         tris, index = surface_triangles(self.mesh)
-        x = self.points[tris]
-        area = 0.5 * np.linalg.norm(np.cross(x[:, 1] - x[:, 0], x[:, 2] - x[:, 0]), axis=1)
+        area = triangle_areas(self.points, tris)
         out: dict[str, np.ndarray] = {}
         names = self.mesh.GetBoundaries()
         for name in self.model.boundaries:

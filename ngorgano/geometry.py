@@ -202,6 +202,20 @@ def vertices(mesh) -> np.ndarray:
     return np.asarray(mesh.ngmesh.Coordinates())
 
 
+def tet_volumes(points: np.ndarray, tets: np.ndarray) -> np.ndarray:
+    """Unsigned volume of each tetrahedron."""
+    p = points[tets]
+    return (
+        np.abs(np.einsum("ij,ij->i", p[:, 1] - p[:, 0], np.cross(p[:, 2] - p[:, 0], p[:, 3] - p[:, 0]))) / 6.0
+    )
+
+
+def triangle_areas(points: np.ndarray, tris: np.ndarray) -> np.ndarray:
+    """Area of each triangle."""
+    q = points[tris]
+    return 0.5 * np.linalg.norm(np.cross(q[:, 1] - q[:, 0], q[:, 2] - q[:, 0]), axis=1)
+
+
 def element_quality(points: np.ndarray, tets: np.ndarray) -> np.ndarray:
     r"""Shape quality of each tetrahedron.
 
@@ -211,10 +225,17 @@ def element_quality(points: np.ndarray, tets: np.ndarray) -> np.ndarray:
     """
     p = points[tets]
     a, b, c = p[:, 1] - p[:, 0], p[:, 2] - p[:, 0], p[:, 3] - p[:, 0]
-    vol = np.abs(np.einsum("ij,ij->i", a, np.cross(b, c))) / 6.0
+    vol = tet_volumes(points, tets)
     edges = (a, b, c, b - a, c - a, c - b)
     s = sum(np.einsum("ij,ij->i", e, e) for e in edges)
     return 72.0 * math.sqrt(3.0) * vol / s**1.5
+
+
+def cell_arrays(mesh, points: np.ndarray) -> tuple[np.ndarray, dict[str, np.ndarray], dict[str, list[str]]]:
+    """Tetrahedra, the ``region`` and ``quality`` cell arrays and the region names of a frame."""
+    tets, dom = tetrahedra(mesh)
+    cells = {"region": dom.astype(np.int32), "quality": element_quality(points, tets)}
+    return tets, cells, {"region_names": list(mesh.GetMaterials())}
 
 
 @dataclass(frozen=True)
@@ -234,10 +255,8 @@ def summarize(mesh) -> MeshSummary:
     x = vertices(mesh)
     tets, dom = tetrahedra(mesh)
     tris, bnd = surface_triangles(mesh)
-    p = x[tets]
-    vol = np.abs(np.einsum("ij,ij->i", p[:, 1] - p[:, 0], np.cross(p[:, 2] - p[:, 0], p[:, 3] - p[:, 0]))) / 6
-    q = x[tris]
-    area = 0.5 * np.linalg.norm(np.cross(q[:, 1] - q[:, 0], q[:, 2] - q[:, 0]), axis=1)
+    vol = tet_volumes(x, tets)
+    area = triangle_areas(x, tris)
     domains: dict[str, dict[str, float]] = {}
     for i, name in enumerate(mesh.GetMaterials()):
         sel = dom == i

@@ -20,7 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .geometry import element_quality, tetrahedra
+from .geometry import cell_arrays
 from .io import atomic_write_text, write_pvd, write_vtu
 from .simulation import Observer, Simulation
 
@@ -113,16 +113,9 @@ class RunDirectory(Observer):
     def frame(self, sim: Simulation) -> None:
         k = len(self.entries)
         name = f"frame_{k:05d}.vtu"
-        tets, dom = tetrahedra(sim.mesh)
-        fields = sim.case.output_fields
-        write_vtu(
-            self.directory / "frames" / name,
-            sim.disc.points,
-            tets,
-            {f: sim.field(f) for f in fields},
-            {"region": dom.astype(np.int32), "quality": element_quality(sim.disc.points, tets)},
-            {"region_names": list(sim.mesh.GetMaterials())},
-        )
+        tets, cells, names = cell_arrays(sim.mesh, sim.disc.points)
+        fields = {f: sim.field(f) for f in sim.case.output_fields}
+        write_vtu(self.directory / "frames" / name, sim.disc.points, tets, fields, cells, names)
         self.entries.append((sim.t, f"frames/{name}"))
         write_pvd(self.directory / "result.pvd", self.entries)
         atomic_write_text(self.directory / "history.csv", self.history.csv())

@@ -229,13 +229,8 @@ class Simulation:
                 if not tt.adaptive:
                     if bad is not None or not result.converged:
                         raise NumericalError(
-                            f"t = {self.t:.6g}: "
-                            + (
-                                f"species '{bad}' became non-finite (NaN or inf)"
-                                if bad
-                                else "the Newton iteration did not converge"
-                            )
-                            + f" with the fixed step dt = {h:.3g}; try a smaller time.dt or time.adaptive = true",
+                            f"t = {self.t:.6g}: {_failure(bad)} with the fixed step dt = {h:.3g}; "
+                            "try a smaller time.dt or time.adaptive = true",
                             t=self.t,
                             species=bad,
                         )
@@ -259,10 +254,8 @@ class Simulation:
                 h_target = _ladder_floor(h * fac)
                 if h_target < dt_min:
                     why = (
-                        f"species '{bad}' became non-finite (NaN or inf)"
-                        if bad
-                        else "the Newton iteration did not converge"
-                        if not result.converged
+                        _failure(bad)
+                        if bad or not result.converged
                         else f"the local error is dominated by species '{self.names[worst]}'"
                     )
                     raise NumericalError(
@@ -289,6 +282,13 @@ class Simulation:
         self.stats.accepted += 1
         for obs in self.observers:
             obs.step(self)
+
+
+def _failure(bad: str | None) -> str:
+    """Why a step failed, for messages: a non-finite species or a failed stage solve."""
+    if bad:
+        return f"species '{bad}' became non-finite (NaN or inf)"
+    return "the step's solve failed (singular stage matrix or Newton iteration not converged)"
 
 
 def summarize_boundary_area(disc: Discretization) -> dict[str, float]:
