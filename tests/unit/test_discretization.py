@@ -61,6 +61,7 @@ def test_long_lived_systems_are_factorized_once_and_agree_with_cg(disc):
     for _ in range(LAZY_USES):
         last = disc.solver(c, 1)(b)  # the last of these is the direct solve
     assert disc.factorizations == before + 1
+    # CG stops at a relative residual of 1e-14 and cond(M_L + cK) < 1e3: agreement to 1e-12
     np.testing.assert_allclose(first, last, rtol=0, atol=1e-12)
     disc.solver(c, 1)(b)
     assert disc.factorizations == before + 1
