@@ -26,7 +26,8 @@ from collections.abc import Callable
 
 import numpy as np
 
-from .geometry import surface_triangles, triangle_areas, vertices
+from .errors import CaseError
+from .geometry import surface_triangles, tet_volumes, tetrahedra, triangle_areas, vertices
 from .model import Model
 
 
@@ -84,14 +85,27 @@ class Discretization:
             )
             lumped = ngs.BilinearForm(u * v * ngs.dx(intrules=ir), symmetric=True).Assemble().mat
             self.mass = ngs.LinearForm(v * ngs.dx).Assemble().vec.FV().NumPy().copy()
-        self._kvals = self.stiffness.AsVector().FV().NumPy().copy()
-        self._mvals = lumped.AsVector().FV().NumPy().copy()
-        if self._kvals.shape != self._mvals.shape:  # pragma: no cover - NGSolve invariant
+        kvals = self.stiffness.AsVector().FV().NumPy().copy()
+        mvals = lumped.AsVector().FV().NumPy().copy()
+        if kvals.shape != mvals.shape:  # pragma: no cover - NGSolve invariant
             raise RuntimeError("stiffness and lumped mass have different sparsity patterns")
+        self._values: dict[str | None, tuple[np.ndarray, np.ndarray]] = {None: (kvals, mvals)}
+        self._stiffness_of: dict[str | None, object] = {None: self.stiffness}
         # Gershgorin bound of the spectrum of M_L^{-1} K; cond(M_L + cK) <= 1 + c*bound
         rows, _, vals = (np.asarray(a) for a in self.stiffness.COO())  # both triangles
         self.stiffness_bound = float((np.bincount(rows, np.abs(vals), self.nv) / self.mass).max())
-        self.boundary_mass = self._boundary_masses()
+        self.domains = tuple(dict.fromkeys(mesh.GetMaterials()))
+        self.domain_mass = self._domain_masses()
+        self.regions = [sp.region for sp in model.species]
+        self.species_mass = [self.mass if r is None else self.domain_mass[r] for r in self.regions]
+        # a region-restricted species has no unknowns on vertices outside its domain
+        self.inactive = [
+            np.zeros(0, np.int64) if r is None else np.flatnonzero(self.domain_mass[r] == 0)
+            for r in self.regions
+        ]
+        self._faces = self._face_domains()
+        self._bmass: dict[tuple[str, str | None], np.ndarray] = {}
+        self.boundary_mass = {name: self.boundary_mass_of(name) for name in model.boundaries}
         self.dirichlet = self._dirichlet_dofs()
         self._cache: OrderedDict[tuple, Callable] = OrderedDict()
         self._cache_size = cache_size
@@ -101,32 +115,92 @@ class Discretization:
 
     # ------------------------------------------------------------------ geometry facts
 
-    def _boundary_masses(self) -> dict[str, np.ndarray]:
-        """Lumped boundary mass m^b_v = ∫_Γb φ_v per boundary name (exact for P1)."""
-        tris, index = surface_triangles(self.mesh)
-        area = triangle_areas(self.points, tris)
-        out: dict[str, np.ndarray] = {}
-        names = self.mesh.GetBoundaries()
-        for name in self.model.boundaries:
-            sel = np.isin(index, [i for i, n in enumerate(names) if n == name])
+    def _domain_masses(self) -> dict[str, np.ndarray]:
+        r"""Lumped vertex mass :math:`m^d_v = \int_{\Omega_d} \varphi_v` of each named domain."""
+        tets, index = tetrahedra(self.mesh)
+        vol = tet_volumes(self.points, tets)
+        materials = self.mesh.GetMaterials()
+        out = {name: np.zeros(self.nv) for name in self.domains}
+        for i, name in enumerate(materials):
+            sel = index == i
+            for k in range(4):
+                out[name] += np.bincount(tets[sel, k], vol[sel] / 4, self.nv)
+        return out
+
+    def _face_domains(self) -> list[tuple[str | None, str | None]]:
+        """The two domain names (None: outside) on either side of each face descriptor."""
+        ngmesh, materials = self.mesh.ngmesh, self.mesh.GetMaterials()
+        out = []
+        for i in range(len(self.mesh.GetBoundaries())):
+            fd = ngmesh.FaceDescriptor(i + 1)
+            out.append(tuple(materials[d - 1] if d > 0 else None for d in (fd.domin, fd.domout)))
+        return out
+
+    def boundary_mass_of(self, name: str, region: str | None = None) -> np.ndarray:
+        """Lumped boundary mass m^b_v = ∫_Γb φ_v (exact for P1) of the faces of ``name``.
+
+        With ``region``, only the faces that bound that domain count: a species living
+        in one tissue sees the interfaces and outer faces of that tissue only.
+        """
+        key = (name, region)
+        if key not in self._bmass:
+            tris, index = surface_triangles(self.mesh)
+            area = triangle_areas(self.points, tris)
+            ids = [
+                i
+                for i, n in enumerate(self.mesh.GetBoundaries())
+                if n == name and (region is None or region in self._faces[i])
+            ]
+            sel = np.isin(index, ids)
             mb = np.zeros(self.nv)
             for k in range(3):
-                np.add.at(mb, tris[sel, k], area[sel] / 3)
-            out[name] = mb
-        return out
+                mb += np.bincount(tris[sel, k], area[sel] / 3, self.nv)
+            self._bmass[key] = mb
+        return self._bmass[key]
 
-    def boundary_vertices(self, name: str) -> np.ndarray:
-        """Indices of the vertices on a named boundary."""
-        return np.flatnonzero(self.boundary_mass[name] > 0)
+    def boundary_vertices(self, name: str, region: str | None = None) -> np.ndarray:
+        """Indices of the vertices on a named boundary (of ``region``'s faces only, if given)."""
+        return np.flatnonzero(self.boundary_mass_of(name, region) > 0)
+
+    def region_boundaries(self, region: str) -> list[str]:
+        """Names of the boundaries that bound a domain."""
+        names = self.mesh.GetBoundaries()
+        return list(dict.fromkeys(names[i] for i, f in enumerate(self._faces) if region in f))
 
     def _dirichlet_dofs(self) -> list[tuple[np.ndarray, list]]:
-        """Per species: all Dirichlet vertices and a list of (vertices, value expression)."""
+        """Per species: all prescribed vertices and a list of (vertices, value expression).
+
+        A region-restricted species is prescribed (to 0) on the vertices outside its domain.
+        """
         out = []
-        for sp in self.model.species:
-            parts = [(self.boundary_vertices(b), e) for b, e in sp.value.items()]
-            dofs = np.unique(np.concatenate([p[0] for p in parts])) if parts else np.zeros(0, np.int64)
-            out.append((dofs, parts))
+        for i, sp in enumerate(self.model.species):
+            region = self.regions[i]
+            for b in (*sp.value, *sp.flux):
+                if region is not None and b not in self.region_boundaries(region):
+                    kind = "value" if b in sp.value else "flux"
+                    raise CaseError(
+                        f"species.{sp.name}.boundary.{b}.{kind}: boundary '{b}' does not bound "
+                        f"region '{region}' (its boundaries: {', '.join(self.region_boundaries(region))})"
+                    )
+            parts = [(self.boundary_vertices(b, region), e) for b, e in sp.value.items()]
+            dofs = np.unique(np.concatenate([self.inactive[i], *(p[0] for p in parts)]))
+            out.append((dofs.astype(np.int64), parts))
         return out
+
+    def region_weights(self, species: int) -> dict[str, np.ndarray]:
+        r"""Vertex values of ``region("R")`` for the equation of a species.
+
+        With vertex quadrature, :math:`\int_{\Omega_S} \mathbb 1_R\, f\, \varphi_v`
+        becomes :math:`m^{R\cap S}_v f_v`, so the indicator's vertex value is
+        :math:`m^{R\cap S}_v / m^S_v`: 1 inside R, 0 outside, and the volume fraction of
+        R around a vertex on its boundary. This keeps sources restricted to a tissue
+        exactly mass-consistent.
+        """
+        region = self.regions[species]
+        if region is None:
+            return {r: self.domain_mass[r] / self.mass for r in self.domains}
+        own = (self.domain_mass[region] > 0).astype(float)
+        return {r: own if r == region else np.zeros(self.nv) for r in self.domains}
 
     def dirichlet_values(self, i: int, t: float) -> np.ndarray:
         """Dirichlet values of species i at time t on its Dirichlet vertices (sorted as dofs)."""
@@ -150,15 +224,31 @@ class Discretization:
         }
 
     def integrate(self, u: np.ndarray) -> np.ndarray:
-        """∫ u_h dx for each row of ``u`` (exact for P1 with the lumped mass)."""
-        return np.asarray(u) @ self.mass
+        """∫ X_i dx over each species' domain (exact for P1 with the lumped mass); u is (ns, nv)."""
+        return np.array([row @ m for row, m in zip(np.asarray(u), self.species_mass, strict=True)])
 
     # ------------------------------------------------------------------ operators
 
-    def apply_stiffness(self, u: np.ndarray) -> np.ndarray:
-        """K u for one vertex vector."""
+    def _region_values(self, region: str | None) -> tuple[np.ndarray, np.ndarray]:
+        """Values of K and M_L over one domain, on the pattern of the full matrices."""
+        if region not in self._values:
+            ngs = self.ngs
+            u, v = self.fes.TnT()
+            chi = self.mesh.MaterialCF({region: 1.0}, default=0.0)
+            ir = vertex_intrules(ngs)
+            with ngs.TaskManager():
+                k = ngs.BilinearForm(chi * ngs.grad(u) * ngs.grad(v) * ngs.dx, symmetric=True).Assemble()
+                m = ngs.BilinearForm(chi * u * v * ngs.dx(intrules=ir), symmetric=True).Assemble()
+            self._values[region] = (k.mat.AsVector().FV().NumPy().copy(), m.mat.AsVector().FV().NumPy().copy())
+            self._stiffness_of[region] = k.mat
+        return self._values[region]
+
+    def apply_stiffness(self, u: np.ndarray, species: int | None = None) -> np.ndarray:
+        """K u for one vertex vector (K over the species' domain if it has one)."""
+        region = None if species is None else self.regions[species]
+        self._region_values(region)
         self._vec_in.FV().NumPy()[:] = u
-        self._vec_out.data = self.stiffness * self._vec_in
+        self._vec_out.data = self._stiffness_of[region] * self._vec_in
         return self._vec_out.FV().NumPy().copy()
 
     def solver(self, c: float, species: int) -> Callable[[np.ndarray, np.ndarray | None], np.ndarray]:
@@ -171,9 +261,10 @@ class Discretization:
         mass stays exact), and systems that are nearly diagonal never factorize.
         """
         dofs = self.dirichlet[species][0]
-        key = (float(f"{c:.12g}"), dofs.tobytes())
+        region = self.regions[species]
+        key = (float(f"{c:.12g}"), region, dofs.tobytes())
         if key not in self._cache:
-            self._cache[key] = _System(self, key[0], dofs)
+            self._cache[key] = _System(self, key[0], region, dofs)
             if len(self._cache) > self._cache_size:
                 self._cache.popitem(last=False)
         self._cache.move_to_end(key)
@@ -183,11 +274,12 @@ class Discretization:
 class _System:
     """M_L + cK with its Dirichlet vertices, solved by CG or a cached Cholesky factor."""
 
-    def __init__(self, disc: Discretization, c: float, dofs: np.ndarray):
+    def __init__(self, disc: Discretization, c: float, region: str | None, dofs: np.ndarray):
         ngs = disc.ngs
         self.disc, self.dofs = disc, dofs
+        kvals, mvals = disc._region_values(region)
         self.mat = disc.stiffness.CreateMatrix()
-        self.mat.AsVector().FV().NumPy()[:] = disc._mvals + c * disc._kvals
+        self.mat.AsVector().FV().NumPy()[:] = mvals + c * kvals
         self.free = ngs.BitArray(disc.nv)
         self.free.Set()
         for d in dofs:
@@ -265,11 +357,16 @@ class VertexKinetics:
         for i, sp in enumerate(model.species):
             if sp.reaction is not None and not sp.reaction.is_zero():
                 self.terms.append((i, sp.reaction, None))
+            m = disc.species_mass[i]
             for b, q in sp.flux.items():
                 if q.is_zero():
                     continue
-                w = -disc.boundary_mass[b] / disc.mass
+                mb = disc.boundary_mass_of(b, disc.regions[i])
+                w = -np.divide(mb, m, out=np.zeros_like(mb), where=m > 0)
                 self.terms.append((i, q, w))
+        # region("R") in the equation of species i: see Discretization.region_weights
+        uses_regions = any(expr.regions for _, expr, _ in self.terms)
+        self.region_values = [disc.region_weights(i) if uses_regions else {} for i in range(ns)]
         self.jac_terms = []
         for i, expr, w in self.terms:
             for j, name in enumerate(self.names):
@@ -294,7 +391,7 @@ class VertexKinetics:
         env = self._env(t, u)
         with np.errstate(all="ignore"):
             for i, expr, w in self.terms:
-                val = expr.numpy(env)
+                val = expr.numpy(env, self.region_values[i])
                 out[i] += val if w is None else w * val
         return out
 
@@ -306,7 +403,7 @@ class VertexKinetics:
         env = self._env(t, u)
         with np.errstate(all="ignore"):
             for i, j, d, w in self.jac_terms:
-                val = d.numpy(env)
+                val = d.numpy(env, self.region_values[i])
                 jac[:, i, j] += val if w is None else w * val
         for i, dofs in enumerate(self.masks):
             if len(dofs):

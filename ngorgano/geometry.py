@@ -21,8 +21,11 @@ reproducible (Netgen meshes differently when threaded).
 from __future__ import annotations
 
 import math
+import tomllib
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
+from importlib import resources
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -37,7 +40,7 @@ class Builder:
 
     kind: str
     defaults: Mapping[str, Any]
-    build: Callable[[dict[str, Any]], Any]  # options -> netgen.occ shape
+    build: Callable[[dict[str, Any]], Any]  # options -> netgen.occ shape, or a geometry with GenerateMesh
     default_maxh: Callable[[dict[str, Any]], float]
     doc: str
 
@@ -140,10 +143,74 @@ def _cylinder(o: dict[str, Any]):
     return shape
 
 
+# ----------------------------------------------------------------------------- presets
+
+
+def _preset_files() -> dict[str, Any]:
+    """Preset name -> TOML resource: installed as ``ngorgano.geometries`` from ``geometries/``."""
+    try:
+        root = resources.files("ngorgano.geometries")
+    except ModuleNotFoundError:  # a source tree that is not installed
+        root = Path(__file__).resolve().parent.parent / "geometries"
+    if not root.is_dir():
+        return {}
+    return {e.name[:-5]: e for e in sorted(root.iterdir(), key=lambda e: e.name) if e.name.endswith(".toml")}
+
+
+def presets() -> dict[str, str]:
+    """Installed geometry presets mapped to the first line of their description."""
+    out = {}
+    for name, entry in _preset_files().items():
+        first = entry.read_text(encoding="utf-8").splitlines()[0]
+        out[name] = first.lstrip("# ").strip()
+    return out
+
+
+def load_preset(name: str) -> dict[str, Any]:
+    """The keys of a preset: ``kind``, ``maxh`` and the builder's options.
+
+    Raises
+    ------
+    CaseError
+        If there is no such preset, or its file is not valid TOML.
+    """
+    files = _preset_files()
+    if name not in files:
+        raise CaseError(
+            f"geometry.preset: unknown preset '{name}'{_suggest(name, files)} "
+            f"(available: {', '.join(files) or 'none'})"
+        )
+    try:
+        data = tomllib.loads(files[name].read_text(encoding="utf-8"))
+    except tomllib.TOMLDecodeError as exc:  # pragma: no cover - presets are tested
+        raise CaseError(f"geometry.preset: preset file '{name}.toml' is not valid TOML: {exc}") from None
+    if "kind" not in data:  # pragma: no cover - presets are tested
+        raise CaseError(f"geometry.preset: preset file '{name}.toml' has no 'kind'")
+    return data
+
+
+def with_preset(geometry: Geometry) -> Geometry:
+    """Expand ``preset``: the preset's kind, maxh and keys, overridden by the case's own."""
+    if geometry.preset is None:
+        return geometry
+    data = load_preset(geometry.preset)
+    kind = data.pop("kind")
+    maxh = data.pop("maxh", None)
+    if geometry.kind is not None and geometry.kind != kind:
+        raise CaseError(
+            f"geometry.kind: preset '{geometry.preset}' is of kind '{kind}', got kind '{geometry.kind}'"
+        )
+    return Geometry(
+        kind=kind,
+        preset=geometry.preset,
+        maxh=geometry.maxh if geometry.maxh is not None else maxh,
+        options={**data, **geometry.options},
+    )
+
+
 def resolve(geometry: Geometry) -> tuple[Builder, dict[str, Any]]:
     """Check the geometry keys against the builder; return it and its full options."""
-    if geometry.kind is None:
-        raise CaseError(f"geometry.preset: unknown preset {geometry.preset!r} (no presets are installed)")
+    geometry = with_preset(geometry)
     if geometry.kind not in BUILDERS:
         raise CaseError(
             f"geometry.kind: unknown kind '{geometry.kind}'{_suggest(geometry.kind, BUILDERS)} "
@@ -167,11 +234,13 @@ def build_mesh(geometry: Geometry):
     import ngsolve as ngs
     from netgen import occ
 
+    geometry = with_preset(geometry)
     b, options = resolve(geometry)
     shape = b.build(options)  # validates the options
     maxh = float(geometry.maxh if geometry.maxh is not None else b.default_maxh(options))
+    geo = occ.OCCGeometry(shape) if isinstance(shape, occ.TopoDS_Shape) else shape
     try:
-        ngmesh = occ.OCCGeometry(shape).GenerateMesh(maxh=maxh)
+        ngmesh = geo.GenerateMesh(maxh=maxh)
     except Exception as exc:  # Netgen raises plain exceptions
         raise GeometryError(
             f"geometry: Netgen failed to mesh kind '{b.kind}' with maxh = {maxh:g}: {exc}"
@@ -278,3 +347,7 @@ def summarize(mesh) -> MeshSummary:
         min_quality=float(quality.min()),
         mean_quality=float(quality.mean()),
     )
+
+
+# organ shapes and surface files register themselves on import
+from . import organs, surfaces  # noqa: E402, F401

@@ -28,6 +28,7 @@ class SpeciesModel:
 
     name: str
     D: float
+    region: str | None  # the domain the species lives in; None: everywhere
     initial: Expression
     reaction: Expression | None
     flux: dict[str, Expression]  # boundary name -> outward flux q
@@ -69,8 +70,6 @@ def build_model(case: Case, boundaries: tuple[str, ...], domains: tuple[str, ...
                 f"species.{name}.region: unknown region '{sp.region}'{_suggest(sp.region, unique_dom)} "
                 f"(domains of this geometry: {', '.join(unique_dom)})"
             )
-        if sp.region is not None and len(unique_dom) > 1:
-            raise CaseError(f"species.{name}.region: region-restricted species are not supported yet")
         for bname in sp.boundary:
             if bname not in unique_bnd:
                 raise CaseError(
@@ -78,10 +77,23 @@ def build_model(case: Case, boundaries: tuple[str, ...], domains: tuple[str, ...
                     f"(boundaries of this geometry: {', '.join(unique_bnd)})"
                 )
         reaction = case.reactions.get(name)
+        _check_regions(f"species.{name}.initial", case.initial[name], unique_dom)
+        if reaction is not None:
+            _check_regions(f"reactions.{name}", reaction, unique_dom)
+        for (s, b), e in case.flux.items():
+            if s == name:
+                _check_regions(f"species.{name}.boundary.{b}.flux", e, unique_dom)
+        for (s, b), e in case.value.items():
+            if s == name and e.regions:
+                raise CaseError(
+                    f"species.{name}.boundary.{b}.value: region() is not allowed in a boundary value, "
+                    f"got '{e.text}'"
+                )
         species.append(
             SpeciesModel(
                 name=name,
                 D=case.diffusivity[name],
+                region=sp.region,
                 initial=case.initial[name].substitute(p),
                 reaction=None if reaction is None else reaction.substitute(p),
                 flux={b: e.substitute(p) for (s, b), e in case.flux.items() if s == name},
@@ -89,3 +101,12 @@ def build_model(case: Case, boundaries: tuple[str, ...], domains: tuple[str, ...
             )
         )
     return Model(species=tuple(species), parameters=dict(p), boundaries=unique_bnd, domains=unique_dom)
+
+
+def _check_regions(where: str, expr: Expression, domains: tuple[str, ...]) -> None:
+    for r in sorted(expr.regions):
+        if r not in domains:
+            raise CaseError(
+                f"{where}: unknown region '{r}' in region(\"{r}\"){_suggest(r, domains)} "
+                f"(domains of this geometry: {', '.join(domains)})"
+            )

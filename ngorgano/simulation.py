@@ -115,6 +115,7 @@ class Simulation:
         self.dt = 0.0
         self.u = self.initial_state()
         self.stats = Stats()
+        self._active_count = np.array([self.disc.nv - len(x) for x in self.disc.inactive], float)
         self._segment = (0.0, 0.0, 0)  # (start, h, steps) of the current run of equal steps
         self.volume = float(self.disc.mass.sum())
         self.area = float(sum(summarize_boundary_area(self.disc).values()))
@@ -127,7 +128,8 @@ class Simulation:
         u = np.empty((len(self.names), self.disc.nv))
         for i, sp in enumerate(self.model.species):
             with np.errstate(all="ignore"):
-                u[i] = sp.initial.numpy(env)
+                regions = self.disc.region_weights(i) if sp.initial.regions else None
+                u[i] = sp.initial.numpy(env, regions)
             if len(self.disc.dirichlet[i][0]):
                 u[i, self.disc.dirichlet[i][0]] = self.disc.dirichlet_values(i, 0.0)
             if not np.all(np.isfinite(u[i])):
@@ -140,8 +142,18 @@ class Simulation:
     # ------------------------------------------------------------------ queries
 
     def field(self, name: str) -> np.ndarray:
-        """Current vertex values of a species."""
+        """Current vertex values of a species (0 outside the domain of a restricted species)."""
         return self.u[self.names.index(name)]
+
+    def output_field(self, name: str) -> np.ndarray:
+        """Vertex values as written to frames: NaN where a restricted species is undefined."""
+        i = self.names.index(name)
+        inactive = self.disc.inactive[i]
+        if len(inactive) == 0:
+            return self.u[i]
+        out = self.u[i].copy()
+        out[inactive] = np.nan
+        return out
 
     def masses(self) -> dict[str, float]:
         """∫ X dx of every species."""
@@ -153,7 +165,8 @@ class Simulation:
         tt = self.case.time
         scale = tt.atol + tt.rtol * np.maximum(np.abs(u), np.abs(u_new))
         ratio2 = (err / scale) ** 2
-        per_species = ratio2.mean(axis=1)
+        # mean over the vertices where each species lives
+        per_species = ratio2.sum(axis=1) / self._active_count
         return float(math.sqrt(per_species.mean())), int(np.argmax(per_species))
 
     def _clip_negative(self, u: np.ndarray) -> None:
@@ -175,7 +188,7 @@ class Simulation:
             neg[fixed] = False
             if not neg.any():
                 continue
-            m = self.disc.mass
+            m = self.disc.species_mass[i]
             free = np.ones(len(row), bool)
             free[fixed] = False
             before = float(m[free] @ row[free])

@@ -113,7 +113,8 @@ class Scheme(ABC):
         out = self.kinetics.rates(t, u)
         for i, d in enumerate(self.D):
             if d > 0:
-                out[i] -= d * self.disc.apply_stiffness(u[i]) / self.disc.mass
+                m = self.disc.species_mass[i]
+                out[i] -= np.divide(d * self.disc.apply_stiffness(u[i], i), m, out=np.zeros_like(m), where=m > 0)
         return out
 
     def dirichlet_targets(self, t: float) -> list[np.ndarray | None]:
@@ -166,7 +167,7 @@ class ROS2(Scheme):
         gh = W_LADDER ** math.ceil(math.log(gh, W_LADDER) - 1e-9)
         for i, d in enumerate(self.D):
             if d > 0:
-                z[i] = disc.solver(gh * d, i)(disc.mass * z[i], fixed[i])
+                z[i] = disc.solver(gh * d, i)(disc.species_mass[i] * z[i], fixed[i])
             elif fixed[i] is not None:
                 z[i, disc.dirichlet[i][0]] = fixed[i]
         return z
@@ -206,7 +207,7 @@ class IMEXEuler(_MilneEstimate):
         u_new = u + h * f
         for i, d in enumerate(self.D):
             if d > 0:
-                u_new[i] = disc.solver(h * d, i)(disc.mass * u_new[i], targets[i])
+                u_new[i] = disc.solver(h * d, i)(disc.species_mass[i] * u_new[i], targets[i])
         return StepResult(u_new, self.estimate(h, u, u_new))
 
 
@@ -245,18 +246,31 @@ class ImplicitEulerNewton(_MilneEstimate):
         self.time = ngs.Parameter(0.0)
         env = {"x": ngs.x, "y": ngs.y, "z": ngs.z, "X0": ngs.x, "Y0": ngs.y, "Z0": ngs.z, "t": self.time}
         env.update(zip(model.names, trial, strict=True))
+        regions = {r: mesh.MaterialCF({r: 1.0}, default=0.0) for r in disc.domains}
         ir = vertex_intrules(ngs)
         a = ngs.BilinearForm(self.fes)
         for i, sp in enumerate(model.species):
             u, v, u_old = trial[i], test[i], self.gf_old.components[i]
-            a += (u - u_old) / self.dt * v * ngs.dx(intrules=ir)
+            where = {} if sp.region is None else {"definedon": mesh.Materials(sp.region)}
+            a += (u - u_old) / self.dt * v * ngs.dx(intrules=ir, **where)
             if sp.D > 0:
-                a += sp.D * ngs.grad(u) * ngs.grad(v) * ngs.dx
+                a += sp.D * ngs.grad(u) * ngs.grad(v) * ngs.dx(**where)
             if sp.reaction is not None and not sp.reaction.is_zero():
-                a += -sp.reaction.coefficient(env) * v * ngs.dx(intrules=ir)
+                a += -sp.reaction.coefficient(env, regions) * v * ngs.dx(intrules=ir, **where)
             for b, q in sp.flux.items():
-                a += q.coefficient(env) * v * ngs.ds(definedon=mesh.Boundaries(b), intrules=ir)
+                # a restricted species sees the faces of its own domain only
+                qcf = q.coefficient(env, regions)
+                if sp.region is not None:
+                    chi = ngs.GridFunction(ngs.H1(mesh, order=1))
+                    chi.vec.FV().NumPy()[:] = disc.boundary_mass_of(b, sp.region) > 0
+                    qcf = chi * qcf
+                a += qcf * v * ngs.ds(definedon=mesh.Boundaries(b), intrules=ir)
         self.form = a
+        # unknowns: free dofs of the compound space, minus each species' prescribed vertices
+        self.free = ngs.BitArray(self.fes.FreeDofs())
+        for i, (dofs, _) in enumerate(disc.dirichlet):
+            for d in dofs:
+                self.free.Clear(int(i * disc.nv + d))
         self.nv = disc.nv
         self.ns = len(model.species)
         self.newton_iterations = 0
@@ -280,7 +294,7 @@ class ImplicitEulerNewton(_MilneEstimate):
             for _ in range(self.max_iterations):
                 self.form.AssembleLinearization(vec)
                 self.form.Apply(vec, res)
-                inv = self.form.mat.Inverse(self.fes.FreeDofs(), inverse="umfpack")
+                inv = self.form.mat.Inverse(self.free, inverse="umfpack")
                 du.data = inv * res
                 vec.data -= du
                 self.newton_iterations += 1

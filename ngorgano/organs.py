@@ -1,0 +1,1 @@
+"""Organ-shaped geometry builders: ``lung_bud`` and ``limb_bud``."""

@@ -1,0 +1,1 @@
+"""The ``surface`` builder: a closed triangulated surface file becomes a volume mesh."""
