@@ -21,13 +21,12 @@ from __future__ import annotations
 import copy
 import difflib
 import math
+import tomllib
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
 from typing import Any
-
-import tomllib
 
 from .errors import CaseError
 from .expressions import Expression, parse

@@ -239,7 +239,10 @@ class Discretization:
             with ngs.TaskManager():
                 k = ngs.BilinearForm(chi * ngs.grad(u) * ngs.grad(v) * ngs.dx, symmetric=True).Assemble()
                 m = ngs.BilinearForm(chi * u * v * ngs.dx(intrules=ir), symmetric=True).Assemble()
-            self._values[region] = (k.mat.AsVector().FV().NumPy().copy(), m.mat.AsVector().FV().NumPy().copy())
+            self._values[region] = (
+                k.mat.AsVector().FV().NumPy().copy(),
+                m.mat.AsVector().FV().NumPy().copy(),
+            )
             self._stiffness_of[region] = k.mat
         return self._values[region]
 

@@ -15,7 +15,7 @@ import platform
 import time as _clock
 from collections.abc import Callable
 from dataclasses import dataclass
-from datetime import datetime, timezone
+from datetime import UTC, datetime
 from pathlib import Path
 
 import numpy as np
@@ -104,7 +104,7 @@ class RunDirectory(Observer):
             "versions": package_versions(),
             "scheme": sim.scheme.name,
             "mesh": {"n_vertices": sim.disc.nv, "n_elements": sim.mesh.ne},
-            "start": datetime.now(timezone.utc).isoformat(timespec="seconds"),
+            "start": datetime.now(UTC).isoformat(timespec="seconds"),
             "status": "running",
             "remesh_events": [],
         }
@@ -129,7 +129,7 @@ class RunDirectory(Observer):
         wall = _clock.time() - sim.stats.wall_start
         self.record.update(
             {
-                "end": datetime.now(timezone.utc).isoformat(timespec="seconds"),
+                "end": datetime.now(UTC).isoformat(timespec="seconds"),
                 "wall_time": wall,
                 "t": sim.t,
                 "steps_accepted": sim.stats.accepted,

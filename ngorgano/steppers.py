@@ -114,7 +114,9 @@ class Scheme(ABC):
         for i, d in enumerate(self.D):
             if d > 0:
                 m = self.disc.species_mass[i]
-                out[i] -= np.divide(d * self.disc.apply_stiffness(u[i], i), m, out=np.zeros_like(m), where=m > 0)
+                out[i] -= np.divide(
+                    d * self.disc.apply_stiffness(u[i], i), m, out=np.zeros_like(m), where=m > 0
+                )
         return out
 
     def dirichlet_targets(self, t: float) -> list[np.ndarray | None]:
