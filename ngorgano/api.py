@@ -10,17 +10,7 @@ from .case import Case, load_case
 from .errors import NgorganoError
 from .observers import History, Progress, ProgressInfo, RunDirectory
 from .simulation import Observer, Result, Simulation
-
-DEFAULT_THREADS = 1
-
-
-def set_threads(threads: int | None) -> int:
-    """Set NGSolve's thread count (default 1: its workers spin-wait, see the README)."""
-    import ngsolve as ngs
-
-    n = DEFAULT_THREADS if threads is None else int(threads)
-    ngs.SetNumThreads(max(1, n))
-    return n
+from .threads import set_threads
 
 
 def run(

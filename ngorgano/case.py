@@ -412,6 +412,10 @@ def _from_dict(data: Mapping[str, Any], source: Path | None) -> Case:
             raise CaseError(f"geometry.{key}: expected a name, got {v!r}")
     if maxh is not None:
         maxh = _number(maxh, "geometry.maxh", minimum=0.0, strict=True)
+    # a shape file named in a case file is found next to it
+    file = geo.get("file")
+    if isinstance(file, str) and source is not None and source.is_file() and not Path(file).is_absolute():
+        geo["file"] = str((source.parent / file).resolve())
     geometry = Geometry(kind=kind, preset=preset, maxh=maxh, options=geo)
 
     species: dict[str, Species] = {}

@@ -94,10 +94,15 @@ def _cmd_check(args) -> int:
     )
     print("domains:")
     for name, d in s.domains.items():
-        print(f"  {name:<20} volume {d['volume']:.6g}  elements {d['elements']}")
+        print(
+            f"  {name:<20} volume {d['volume']:.6g}  elements {d['elements']}  "
+            f"quality min {d['min_quality']:.3f} mean {d['mean_quality']:.3f}"
+        )
     print("boundaries:")
     for name, b in s.boundaries.items():
-        print(f"  {name:<20} area {b['area']:.6g}  triangles {b['triangles']}")
+        print(
+            f"  {name:<20} area {b['area']:.6g}  triangles {b['triangles']}  between {' | '.join(b['between'])}"
+        )
     return EXIT_OK
 
 
@@ -124,7 +129,7 @@ def _cmd_mesh(args) -> int:
 
 def _cmd_list(args) -> int:
     from .case import builtin_cases
-    from .geometry import BUILDERS
+    from .geometry import BUILDERS, presets
 
     print("built-in cases:")
     for name, doc in builtin_cases().items():
@@ -133,6 +138,9 @@ def _cmd_list(args) -> int:
     for name, b in BUILDERS.items():
         keys = ", ".join(f"{k} = {v}" for k, v in b.defaults.items())
         print(f"  {name:<22} {b.doc.splitlines()[0] if b.doc else ''} [{keys}]")
+    print("geometry presets (geometry.preset = NAME):")
+    for name, doc in presets().items():
+        print(f"  {name:<22} {doc}")
     return EXIT_OK
 
 

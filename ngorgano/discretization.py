@@ -29,6 +29,7 @@ import numpy as np
 from .errors import CaseError
 from .geometry import surface_triangles, tet_volumes, tetrahedra, triangle_areas, vertices
 from .model import Model
+from .threads import parallel
 
 
 def _vertex_rule(ngs, element):
@@ -79,7 +80,7 @@ class Discretization:
         self.points = vertices(mesh).copy()
         self.nv = mesh.nv
         ir = vertex_intrules(ngs)
-        with ngs.TaskManager():
+        with parallel():
             self.stiffness = (
                 ngs.BilinearForm(ngs.grad(u) * ngs.grad(v) * ngs.dx, symmetric=True).Assemble().mat
             )
@@ -236,7 +237,7 @@ class Discretization:
             u, v = self.fes.TnT()
             chi = self.mesh.MaterialCF({region: 1.0}, default=0.0)
             ir = vertex_intrules(ngs)
-            with ngs.TaskManager():
+            with parallel():
                 k = ngs.BilinearForm(chi * ngs.grad(u) * ngs.grad(v) * ngs.dx, symmetric=True).Assemble()
                 m = ngs.BilinearForm(chi * u * v * ngs.dx(intrules=ir), symmetric=True).Assemble()
             self._values[region] = (
@@ -295,7 +296,7 @@ class _System:
         self.sol = self.mat.CreateColVector()
 
     def _factorize(self):
-        with self.disc.ngs.TaskManager():
+        with parallel():
             inv = self.mat.Inverse(self.free, inverse="sparsecholesky")
         self.disc.factorizations += 1
         return inv
@@ -323,7 +324,7 @@ class _System:
         else:
             r = b
         self.rhs.FV().NumPy()[:] = r
-        with disc.ngs.TaskManager():
+        with parallel():
             self.sol.data = self.inv * self.rhs
         x[:] += self.sol.FV().NumPy()
         if len(dofs):

@@ -241,6 +241,8 @@ def build_mesh(geometry: Geometry):
     geo = occ.OCCGeometry(shape) if isinstance(shape, occ.TopoDS_Shape) else shape
     try:
         ngmesh = geo.GenerateMesh(maxh=maxh)
+    except (CaseError, GeometryError):  # a builder's own geometry already explains itself
+        raise
     except Exception as exc:  # Netgen raises plain exceptions
         raise GeometryError(
             f"geometry: Netgen failed to mesh kind '{b.kind}' with maxh = {maxh:g}: {exc}"
@@ -313,8 +315,8 @@ class MeshSummary:
 
     n_vertices: int
     n_elements: int
-    domains: dict[str, dict[str, float]]  # name -> {"volume", "elements"}
-    boundaries: dict[str, dict[str, float]]  # name -> {"area", "triangles"}
+    domains: dict[str, dict[str, float]]  # name -> {"volume", "elements", "min_quality", "mean_quality"}
+    boundaries: dict[str, dict[str, Any]]  # name -> {"area", "triangles", "between": [domain names]}
     min_quality: float
     mean_quality: float
 
@@ -326,19 +328,28 @@ def summarize(mesh) -> MeshSummary:
     tris, bnd = surface_triangles(mesh)
     vol = tet_volumes(x, tets)
     area = triangle_areas(x, tris)
+    quality = element_quality(x, tets)
+    materials = mesh.GetMaterials()
     domains: dict[str, dict[str, float]] = {}
-    for i, name in enumerate(mesh.GetMaterials()):
-        sel = dom == i
-        entry = domains.setdefault(name, {"volume": 0.0, "elements": 0})
-        entry["volume"] += float(vol[sel].sum())
-        entry["elements"] += int(sel.sum())
-    boundaries: dict[str, dict[str, float]] = {}
+    for name in dict.fromkeys(materials):
+        sel = np.isin(dom, [i for i, n in enumerate(materials) if n == name])
+        domains[name] = {
+            "volume": float(vol[sel].sum()),
+            "elements": int(sel.sum()),
+            "min_quality": float(quality[sel].min()) if sel.any() else math.nan,
+            "mean_quality": float(quality[sel].mean()) if sel.any() else math.nan,
+        }
+    boundaries: dict[str, dict[str, Any]] = {}
     for i, name in enumerate(mesh.GetBoundaries()):
         sel = bnd == i
-        entry = boundaries.setdefault(name, {"area": 0.0, "triangles": 0})
+        entry = boundaries.setdefault(name, {"area": 0.0, "triangles": 0, "between": []})
         entry["area"] += float(area[sel].sum())
         entry["triangles"] += int(sel.sum())
-    quality = element_quality(x, tets)
+        fd = mesh.ngmesh.FaceDescriptor(i + 1)
+        for d in (fd.domin, fd.domout):
+            side = materials[d - 1] if d > 0 else "outside"
+            if side not in entry["between"]:
+                entry["between"].append(side)
     return MeshSummary(
         n_vertices=mesh.nv,
         n_elements=mesh.ne,

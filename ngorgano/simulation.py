@@ -33,6 +33,7 @@ from .errors import CaseError, GeometryError, NgorganoError, NumericalError
 from .geometry import build_mesh, element_quality, summarize, tetrahedra
 from .model import Model, build_model
 from .steppers import Scheme, StepResult, get_scheme
+from .threads import parallel
 
 LADDER = 2.0**0.25
 
@@ -213,7 +214,6 @@ class Simulation:
             obs.finish(self, "completed", None)
 
     def _loop(self) -> None:
-        import ngsolve as ngs
 
         tt = self.case.time
         every = self.case.output_every
@@ -233,7 +233,7 @@ class Simulation:
                 n = max(1, math.ceil(remaining / h_target * (1 - 1e-9)))
                 h = remaining / n
                 try:
-                    with ngs.TaskManager(), np.errstate(all="ignore"):  # non-finite values are checked below
+                    with parallel(), np.errstate(all="ignore"):  # non-finite values are checked below
                         result = self.scheme.step(self.t, h, self.u)
                 except np.linalg.LinAlgError:  # a singular stage matrix: the step is too large
                     result = StepResult(self.u, None, converged=False)

@@ -54,6 +54,7 @@ import numpy as np
 from .case import _suggest
 from .discretization import Discretization, VertexKinetics, vertex_intrules
 from .errors import CaseError
+from .threads import parallel
 
 SCHEMES: dict[str, type[Scheme]] = {}
 W_LADDER = 2.0**0.5
@@ -278,7 +279,6 @@ class ImplicitEulerNewton(_MilneEstimate):
         self.newton_iterations = 0
 
     def step(self, t: float, h: float, u: np.ndarray) -> StepResult:
-        ngs = self.disc.ngs
         nv, ns = self.nv, self.ns
         self.dt.Set(h)
         self.time.Set(t + h)
@@ -292,7 +292,7 @@ class ImplicitEulerNewton(_MilneEstimate):
         res = vec.CreateVector()
         du = vec.CreateVector()
         converged = False
-        with ngs.TaskManager():
+        with parallel():
             for _ in range(self.max_iterations):
                 self.form.AssembleLinearization(vec)
                 self.form.Apply(vec, res)

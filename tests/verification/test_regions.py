@@ -1,0 +1,188 @@
+"""Species restricted to one tissue, sources restricted by ``region()``, interface fluxes.
+
+The domain is a ball of radius b = 1 split at r = a = 0.5 into a ``core`` (the
+"epithelium" role) and a ``shell`` (the "mesenchyme" role), conforming at the interface.
+"""
+
+import math
+
+import numpy as np
+import pytest
+
+from ngorgano import Simulation
+from ngorgano.case import BoundaryCondition, Case, Geometry, SolverSettings, Species, TimeSettings
+from ngorgano.errors import CaseError
+
+A, B = 0.5, 1.0
+
+
+def core_shell(maxh: float):
+    import ngsolve as ngs
+    from netgen import occ
+
+    core = occ.Sphere(occ.Pnt(0, 0, 0), A)
+    core.faces.name = "interface"
+    core.solids.name = "core"
+    ball = occ.Sphere(occ.Pnt(0, 0, 0), B)
+    ball.faces.name = "surface"
+    shell = ball - core
+    shell.solids.name = "shell"
+    return ngs.Mesh(occ.OCCGeometry(occ.Glue([shell, core])).GenerateMesh(maxh=maxh))
+
+
+@pytest.fixture(scope="module")
+def mesh():
+    return core_shell(0.15)
+
+
+def case(species, reactions, t_end=0.2, scheme="ros2", parameters=None, **time):
+    return Case(
+        name="regions",
+        parameters=parameters or {},
+        geometry=Geometry(kind="sphere"),  # replaced by the mesh given to Simulation
+        species=species,
+        reactions=reactions,
+        time=TimeSettings(t_end=t_end, dt=0.01, **time),
+        solver=SolverSettings(scheme=scheme),
+    )
+
+
+@pytest.mark.parametrize("scheme", ["ros2", "imex", "newton"])
+def test_restricted_species_keeps_its_mass_in_its_domain(mesh, scheme):
+    """dM/dt = s·|core| exactly: the species neither leaks into the shell nor loses mass."""
+    c = case(
+        {"R": Species(D=0.5, initial="1 + x", region="core"), "L": Species(D=1.0, initial="y*y")},
+        {"R": "region('core') * s - 0*L", "L": "-L"},
+        scheme=scheme,
+        parameters={"s": 2.0},
+    )
+    sim = Simulation(c, mesh=mesh)
+    core_volume = sim.disc.domain_mass["core"].sum()
+    m0 = sim.masses()["R"]
+    sim.run()
+    assert sim.masses()["R"] == pytest.approx(m0 + 0.2 * 2.0 * core_volume, rel=1e-12)
+    outside = sim.disc.inactive[0]
+    assert len(outside) > 0
+    assert np.all(sim.u[0, outside] == 0.0)
+    written = sim.output_field("R")
+    assert np.isnan(written[outside]).all()
+    assert np.isfinite(np.delete(written, outside)).all()
+    # the species lives on exactly the closure of the core: interior core vertices plus the interface
+    r = np.linalg.norm(sim.disc.points, axis=1)
+    assert r[outside].min() > A + 1e-6
+    active = np.setdiff1d(np.arange(sim.disc.nv), outside)
+    assert r[active].max() == pytest.approx(A, rel=1e-6)
+
+
+def test_initial_mass_counts_only_the_species_domain(mesh):
+    sim = Simulation(case({"R": Species(D=1.0, initial=3.0, region="shell")}, {}), mesh=mesh)
+    shell_volume = sim.disc.domain_mass["shell"].sum()
+    assert sim.masses()["R"] == pytest.approx(3.0 * shell_volume, rel=1e-12)
+    # the P1 shell: a polyhedral ball minus a polyhedral core
+    assert shell_volume == pytest.approx(4 / 3 * math.pi * (B**3 - A**3), rel=0.03)
+
+
+def test_influx_through_the_interface_enters_the_restricted_species(mesh):
+    """A flux q = -p on the interface adds p·|interface| per unit time to the core species."""
+    c = case(
+        {
+            "R": Species(
+                D=0.3, initial=0.0, region="core", boundary={"interface": BoundaryCondition(flux="-0.7")}
+            )
+        },
+        {},
+        t_end=0.5,
+    )
+    sim = Simulation(c, mesh=mesh)
+    area = sim.disc.boundary_mass_of("interface", "core").sum()
+    assert area == pytest.approx(4 * math.pi * A**2, rel=0.03)
+    sim.run()
+    assert sim.masses()["R"] == pytest.approx(0.5 * 0.7 * area, rel=1e-10)
+
+
+def test_boundary_that_does_not_bound_the_region_is_an_error(mesh):
+    c = case(
+        {"R": Species(D=1.0, initial=0.0, region="core", boundary={"surface": BoundaryCondition(value=1.0)})},
+        {},
+    )
+    with pytest.raises(CaseError) as err:
+        Simulation(c, mesh=mesh)
+    assert str(err.value) == (
+        "species.R.boundary.surface.value: boundary 'surface' does not bound region 'core' "
+        "(its boundaries: interface)"
+    )
+
+
+def test_unknown_region_in_an_expression_is_an_error(mesh):
+    c = case({"L": Species(D=1.0, initial=0.0)}, {"L": "region('shel') - L"})
+    with pytest.raises(CaseError) as err:
+        Simulation(c, mesh=mesh)
+    assert str(err.value) == (
+        "reactions.L: unknown region 'shel' in region(\"shel\"); did you mean 'shell'? "
+        "(domains of this geometry: shell, core)"
+    )
+
+
+def test_material_coordinates_equal_spatial_ones_on_a_fixed_domain(mesh):
+    c = case({"u": Species(D=1.0, initial="X0 + 2*Y0 - Z0"), "v": Species(D=1.0, initial="x + 2*y - z")}, {})
+    sim = Simulation(c, mesh=mesh)
+    np.testing.assert_array_equal(sim.u[0], sim.u[1])
+
+
+def radial_reference(s: float, k: float, D: float):
+    r"""Steady state of :math:`-D\Delta L + kL = s\,\mathbb 1_{a<r<b}`, zero flux at r = b.
+
+    With :math:`\lambda = \sqrt{k/D}`: :math:`L = \alpha\,\sinh(\lambda r)/r` in the core and
+    :math:`L = s/k + \beta\,\sinh(\lambda r)/r + \gamma\,\cosh(\lambda r)/r` in the shell;
+    L and L' are continuous at r = a and L'(b) = 0.
+    """
+    lam = math.sqrt(k / D)
+
+    def f(r):  # sinh(λr)/r, cosh(λr)/r and their derivatives
+        sh, ch = math.sinh(lam * r), math.cosh(lam * r)
+        return (sh / r, ch / r, lam * ch / r - sh / r**2, lam * sh / r - ch / r**2)
+
+    sa, ca, dsa, dca = f(A)
+    _, _, dsb, dcb = f(B)
+    m = np.array([[sa, -sa, -ca], [dsa, -dsa, -dca], [0.0, dsb, dcb]])
+    alpha, beta, gamma = np.linalg.solve(m, [s / k, 0.0, 0.0])
+
+    def L(r):
+        r = np.maximum(r, 1e-12)
+        core = alpha * np.sinh(lam * r) / r
+        shell = s / k + beta * np.sinh(lam * r) / r + gamma * np.cosh(lam * r) / r
+        return np.where(r < A, core, shell)
+
+    return L
+
+
+def steady_error(maxh: float) -> float:
+    s, k, D = 1.0, 4.0, 0.5
+    c = case(
+        {"L": Species(D=D, initial=0.0)},
+        {"L": f"{s}*region('shell') - {k}*L"},
+        # 32 decay times. The steady state of the L-stable ROS2 step is that of the
+        # semi-discrete system whatever the step size, so loose tolerances suffice.
+        t_end=8.0,
+        rtol=1e-3,
+        atol=1e-8,
+    )
+    mesh = core_shell(maxh)
+    sim = Simulation(c, mesh=mesh)
+    sim.run()
+    ref = radial_reference(s, k, D)(np.linalg.norm(sim.disc.points, axis=1))
+    err = sim.u[0] - ref
+    # L2 norm of the nodal error with the lumped mass, relative to the reference
+    return float(math.sqrt((err**2) @ sim.disc.mass / ((ref**2) @ sim.disc.mass)))
+
+
+def test_ligand_from_the_shell_diffuses_into_the_core_as_the_radial_solution_says():
+    """A source in the shell only: the core is fed by diffusion across the interface.
+
+    The nodal L2 error against the radially symmetric steady state is small and falls
+    at about second order when the mesh is refined.
+    """
+    coarse, fine = steady_error(0.2), steady_error(0.1)  # measured: 0.048 and 0.0048
+    assert coarse < 0.06
+    assert fine < 0.008
+    assert coarse / fine > 3.0  # observed order > 1.6 when maxh halves
