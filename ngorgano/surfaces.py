@@ -1,1 +1,741 @@
-"""The ``surface`` builder: a closed triangulated surface file becomes a volume mesh."""
+"""The ``surface`` builder: a closed triangulated surface file becomes a volume mesh.
+
+``[geometry] kind = "surface"`` reads ``file``, a closed triangulated surface, and fills it
+with tetrahedra: domain ``tissue``, boundary ``surface``.
+
+Keys
+----
+file
+    Path of the surface (relative paths are taken from the current directory; the case
+    loader makes them relative to the case file). STL (ascii or binary) is read here;
+    every other format goes through meshio (OBJ, PLY, OFF, VTK, VTU, VTP, ...). Quads and
+    polygons are split into triangles; files with volume cells are refused.
+scale = 1
+    Factor applied to the coordinates (e.g. 0.001 to turn micrometres into millimetres).
+merge_tolerance = 1e-9
+    Vertices closer than this fraction of the bounding-box diagonal are merged (STL is
+    a triangle soup: each triangle carries its own copies of its vertices). 0 merges only
+    identical coordinates.
+
+The default ``maxh`` is the bounding-box diagonal / 15 (of the scaled surface). Netgen
+remeshes the surface to ``maxh``: the new vertices lie on the given triangles, so the
+mesh of a convex shape is slightly smaller than the polyhedron in the file.
+
+Checks
+------
+Before Netgen sees the surface it is checked with numpy; every failure names the file and
+what was found, e.g. ``geometry.file: lung.stl: open surface: 12 edges belong to only one
+triangle (e.g. the edge from (0.1, 0, 1) to (0.2, 0, 1))``.
+
+* :class:`~ngorgano.errors.CaseError` (the file is not a usable input): the file is
+  missing or unreadable, is not a surface (unknown format, garbage, volume cells, 2D
+  points), has no triangles or non-finite coordinates; bad ``scale`` or
+  ``merge_tolerance``.
+* :class:`~ngorgano.errors.GeometryError` (a readable surface that bounds no valid
+  volume): degenerate (zero-area) or duplicate triangles; open (an edge of only one
+  triangle); non-manifold (an edge of more than two triangles, or sheets touching at a
+  vertex); inconsistently oriented (an edge traversed in the same direction by both of its
+  triangles); self-intersecting (two triangles crossing, including two overlapping closed
+  components); a component enclosing no volume; Netgen failing or producing no or
+  a wrong-sized volume mesh.
+
+Both give exit code 2 on the command line.
+
+Orientation and components
+--------------------------
+Several closed components are allowed as long as they do not intersect. Components
+lying side by side become separate pieces of ``tissue``; a component inside another
+is a cavity (a hollow organ), one inside that an island, and so on. Orientation is fixed
+silently: each component's triangles are flipped if needed so that the normals point out
+of the tissue (outwards for outer surfaces, into the cavity for cavity walls).
+
+Triangles with a repeated vertex (after merging) are dropped silently: their two
+remaining edges cancel, so the rest stays closed. Other zero-area triangles are errors.
+
+The self-intersection test is exact up to a relative tolerance of about 1e-12: an edge
+passing through another triangle's edge or vertex counts as crossing. Not detected:
+a vertex merely resting on another triangle, coplanar overlapping triangles, and folds
+between two triangles sharing an edge. Netgen may then fail (a
+:class:`~ngorgano.errors.GeometryError`) or mesh them wrongly.
+
+:func:`load_surface` gives the checked :class:`Surface` (cached by path, modification
+time and options); the builder returns a :class:`SurfaceGeometry` whose
+``GenerateMesh(maxh)`` gives the named Netgen mesh.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import functools
+import io
+import math
+import os
+import re
+import tempfile
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from .case import _number
+from .errors import CaseError, GeometryError
+from .geometry import builder
+
+DEFAULTS = {"file": "", "scale": 1.0, "merge_tolerance": 1e-9}
+MAXH_DIVISOR = 15.0  # default maxh = bounding-box diagonal / 15
+_AREA_TOL = 1e-12  # zero area: below this fraction of diagonal^2
+_CELLS_PER_TRIANGLE = 8  # broad phase: grid cells per triangle on average
+
+
+# --------------------------------------------------------------------------- result
+
+
+@dataclass(frozen=True, eq=False)
+class Surface:
+    """A checked closed surface, oriented with its normals pointing out of the tissue."""
+
+    path: Path
+    points: np.ndarray  # (nv, 3) float64, the coordinates Netgen will see (float32-exact)
+    triangles: np.ndarray  # (nt, 3) int64, every vertex used
+    n_components: int
+    volume: float  # enclosed volume (cavities subtracted)
+
+    @property
+    def diagonal(self) -> float:
+        """Length of the bounding-box diagonal."""
+        return float(np.linalg.norm(self.points.max(axis=0) - self.points.min(axis=0)))
+
+
+@dataclass(frozen=True, eq=False)
+class SurfaceGeometry:
+    """What the builder returns: ``GenerateMesh(maxh)`` fills the surface with tetrahedra."""
+
+    surface: Surface
+
+    def GenerateMesh(self, maxh: float | None = None, **kwargs: Any):
+        """Volume mesh of the surface (``netgen.meshing.Mesh``): domain ``tissue``, boundary ``surface``.
+
+        ``maxh`` defaults to the bounding-box diagonal / 15. Other keyword arguments go to
+        Netgen's ``STLGeometry.GenerateMesh`` and must not be lengths (``grading``,
+        ``yangle``, ``optsteps3d``, ...): Netgen meshes the surface scaled by a power of two
+        to a diagonal between 0.7 and 1.4, so that its absolute tolerances do not depend on
+        the units, and the mesh is scaled back exactly.
+        """
+        from netgen.stl import STLGeometry
+
+        s = self.surface
+        if maxh is None:
+            maxh = s.diagonal / MAXH_DIVISOR
+        where = f"geometry.file: {s.path}"
+        unit = 2.0 ** round(math.log2(s.diagonal))
+        with tempfile.TemporaryDirectory(prefix="ngorgano-") as tmp:
+            stl = Path(tmp) / "surface.stl"
+            write_binary_stl(stl, s.points / unit, s.triangles)
+            try:
+                ngmesh = STLGeometry(str(stl)).GenerateMesh(maxh=float(maxh) / unit, **kwargs)
+            except Exception as exc:  # Netgen raises plain exceptions
+                raise GeometryError(f"{where}: Netgen failed to mesh the surface: {_one_line(exc)}") from None
+        if ngmesh is None or len(ngmesh.Elements3D()) == 0:
+            raise GeometryError(f"{where}: Netgen produced no tetrahedra with maxh = {maxh:g}")
+        x = np.asarray(ngmesh.Coordinates()) * unit
+        tets = ngmesh.Elements3D().NumPy()["nodes"][:, :4].astype(np.int64) - 1
+        p = x[tets]
+        volume = float(
+            np.abs(
+                np.einsum("ij,ij->i", p[:, 1] - p[:, 0], np.cross(p[:, 2] - p[:, 0], p[:, 3] - p[:, 0]))
+            ).sum()
+            / 6.0
+        )
+        if not abs(volume - s.volume) <= 0.5 * s.volume:
+            raise GeometryError(
+                f"{where}: Netgen's volume mesh is wrong: its volume is {volume:.6g} but the surface "
+                f"encloses {s.volume:.6g} (maxh = {maxh:g})"
+            )
+        if unit != 1.0:
+            ngmesh.Scale(unit)
+        for i in range(ngmesh.GetNFaceDescriptors()):
+            ngmesh.SetBCName(i, "surface")
+        ngmesh.SetMaterial(1, "tissue")
+        return ngmesh
+
+
+# --------------------------------------------------------------------------- builder
+
+
+def _options(o: dict[str, Any]) -> tuple[Path, float, float]:
+    file = o.get("file", "")
+    if isinstance(file, os.PathLike):
+        file = os.fspath(file)
+    if not isinstance(file, str):
+        raise CaseError(f"geometry.file: expected a path, got {type(file).__name__} {file!r}")
+    if not file.strip():
+        raise CaseError(
+            "geometry.file: give the path of a closed triangulated surface (STL, OBJ, PLY, OFF, VTK, ...)"
+        )
+    scale = _number(o.get("scale", 1.0), "geometry.scale", minimum=0.0, strict=True)
+    tol = _number(o.get("merge_tolerance", 1e-9), "geometry.merge_tolerance", minimum=0.0)
+    if tol >= 1e-2:
+        raise CaseError(
+            f"geometry.merge_tolerance: must be < 0.01 (a fraction of the bounding-box diagonal), got {tol:g}"
+        )
+    return Path(file).expanduser(), scale, tol
+
+
+def load_surface(file: str | os.PathLike, scale: float = 1.0, merge_tolerance: float = 1e-9) -> Surface:
+    """Read and check a closed surface; cached by path, modification time, size and options.
+
+    Raises
+    ------
+    CaseError
+        The file is missing, unreadable or not a surface.
+    GeometryError
+        The surface is open, non-manifold, inconsistently oriented, degenerate or
+        self-intersecting.
+    """
+    path, scale, tol = _options({"file": file, "scale": scale, "merge_tolerance": merge_tolerance})
+    try:
+        st = path.stat()
+    except FileNotFoundError:
+        raise CaseError(f"geometry.file: {path}: no such file") from None
+    except OSError as exc:
+        raise CaseError(f"geometry.file: {path}: cannot read the file: {exc.strerror}") from None
+    if path.is_dir():
+        raise CaseError(f"geometry.file: {path}: is a directory, expected a surface file")
+    return _load_cached(str(path), str(path.resolve()), st.st_mtime_ns, st.st_size, scale, tol)
+
+
+@functools.lru_cache(maxsize=8)
+def _load_cached(shown: str, resolved: str, mtime_ns: int, size: int, scale: float, tol: float) -> Surface:
+    path = Path(shown)
+    soup = read_triangles(path)
+    return check_surface(soup * scale, path, merge_tolerance=tol)
+
+
+def _default_maxh(o: dict[str, Any]) -> float:
+    path, scale, tol = _options(o)
+    return load_surface(path, scale, tol).diagonal / MAXH_DIVISOR
+
+
+@builder("surface", DEFAULTS, _default_maxh)
+def _surface(o: dict[str, Any]):
+    """Closed triangulated surface read from ``file`` (STL, OBJ, PLY, ...): domain ``tissue``, boundary ``surface``."""
+    path, scale, tol = _options(o)
+    return SurfaceGeometry(load_surface(path, scale, tol))
+
+
+# --------------------------------------------------------------------------- reading
+
+
+def _one_line(exc: BaseException) -> str:
+    text = " ".join(str(exc).split())
+    return text or type(exc).__name__
+
+
+_FLOAT = r"[-+]?(?:\d+\.?\d*|\.\d+)(?:[eE][-+]?\d+)?|[-+]?(?:nan|inf(?:inity)?)"
+_VERTEX = re.compile(rf"\bvertex\s+({_FLOAT})\s+({_FLOAT})\s+({_FLOAT})", re.IGNORECASE)
+_VERTEX_WORD = re.compile(rb"\bvertex\b", re.IGNORECASE)
+_FACET_WORD = re.compile(rb"\bfacet\b", re.IGNORECASE)
+
+
+def read_triangles(path: Path) -> np.ndarray:
+    """The triangles of a surface file as an (n, 3, 3) float64 array (a triangle soup)."""
+    where = f"geometry.file: {path}"
+    if path.suffix.lower() == ".stl":
+        try:
+            data = path.read_bytes()
+        except OSError as exc:
+            raise CaseError(f"{where}: cannot read the file: {exc.strerror}") from None
+        soup = _parse_stl(data, where)
+    else:
+        soup = _read_meshio(path, where)
+    if len(soup) == 0:
+        raise CaseError(f"{where}: not a surface: the file has no triangles")
+    bad = ~np.isfinite(soup).all(axis=(1, 2))
+    if bad.any():
+        raise CaseError(
+            f"{where}: {int(bad.sum())} triangle{'s have' if bad.sum() > 1 else ' has'} non-finite coordinates "
+            f"(first: triangle {int(np.flatnonzero(bad)[0])}, counting from 0)"
+        )
+    return soup
+
+
+def _parse_stl(data: bytes, where: str) -> np.ndarray:
+    n = int(np.frombuffer(data, "<u4", count=1, offset=80)[0]) if len(data) >= 84 else -1
+    head = data[:1024].lstrip().lower()
+    if n >= 0 and len(data) == 84 + 50 * n:
+        return _binary_stl(data, n)
+    if head.startswith(b"solid") and (_FACET_WORD.search(data) or b"endsolid" in data.lower()):
+        return _ascii_stl(data, where)
+    if n > 0 and len(data) > 84 + 50 * n and not head.startswith(b"solid"):
+        return _binary_stl(data, n)  # trailing bytes after the triangles
+    if n >= 0 and not head.startswith(b"solid"):
+        raise CaseError(
+            f"{where}: not an STL file: not ascii (starting with 'solid') and not binary (its header "
+            f"announces {n} triangles, {84 + 50 * n} bytes, but the file has {len(data)} bytes)"
+        )
+    raise CaseError(
+        f"{where}: not an STL file: neither ascii (starting with 'solid ... facet') nor binary "
+        f"(80-byte header, triangle count, 50 bytes per triangle; the file has {len(data)} bytes)"
+    )
+
+
+def _binary_stl(data: bytes, n: int) -> np.ndarray:
+    dtype = np.dtype([("normal", "<f4", 3), ("v", "<f4", (3, 3)), ("attr", "<u2")])
+    records = np.frombuffer(data, dtype, count=n, offset=84)
+    return records["v"].astype(np.float64)
+
+
+def _ascii_stl(data: bytes, where: str) -> np.ndarray:
+    text = data.decode("latin-1")
+    values = _VERTEX.findall(text)
+    n_words = len(_VERTEX_WORD.findall(data))
+    if n_words != len(values):
+        raise CaseError(
+            f"{where}: invalid ascii STL: {n_words - len(values)} of {n_words} 'vertex' lines "
+            "do not have three numbers"
+        )
+    if len(values) % 3:
+        raise CaseError(f"{where}: invalid ascii STL: {len(values)} vertices is not a multiple of 3")
+    try:
+        xyz = np.array(values, dtype=np.float64) if values else np.zeros((0, 3))
+    except ValueError as exc:
+        raise CaseError(f"{where}: invalid ascii STL: {_one_line(exc)}") from None
+    return xyz.reshape(-1, 3, 3)
+
+
+_SURFACE_CELLS = {"triangle", "triangle6", "triangle7", "quad", "quad8", "quad9", "polygon"}
+_VOLUME_CELLS = {"tetra", "hexahedron", "wedge", "pyramid", "tetra10", "hexahedron20", "hexahedron27"}
+
+
+def _read_meshio(path: Path, where: str) -> np.ndarray:
+    import meshio
+
+    captured = io.StringIO()
+    try:
+        with contextlib.redirect_stderr(captured), contextlib.redirect_stdout(captured):
+            m = meshio.read(path)
+    except (Exception, SystemExit) as exc:  # meshio raises anything on bad files; its PLY reader exits
+        said = _one_line(exc) if not isinstance(exc, SystemExit) else " ".join(captured.getvalue().split())
+        said = said or f"not a valid {path.suffix or 'surface'} file"
+        raise CaseError(f"{where}: cannot read as a surface: {said}") from None
+    points = np.asarray(m.points, dtype=np.float64)
+    kinds = [c.type for c in m.cells]
+    if any(k in _VOLUME_CELLS for k in kinds):
+        raise CaseError(
+            f"{where}: not a surface: the file has volume cells ({', '.join(sorted(set(kinds)))}); "
+            "give the closed surface that bounds the tissue"
+        )
+    if points.ndim != 2 or points.shape[1] != 3:
+        if len(points) and points.ndim == 2 and points.shape[1] == 2:
+            raise CaseError(f"{where}: not a 3D surface: the points have 2 coordinates")
+        if len(points) == 0:
+            raise CaseError(f"{where}: not a surface: the file has no points")
+        raise CaseError(f"{where}: not a surface: points of shape {points.shape}")
+    faces = []
+    for block in m.cells:
+        if block.type not in _SURFACE_CELLS:
+            continue
+        if block.type == "polygon":
+            polys = [np.asarray(block.data)]
+        elif isinstance(block.data, list):
+            polys = [np.asarray(p) for p in block.data]
+        else:
+            polys = [np.asarray(block.data)]
+        for poly in polys:
+            if poly.ndim != 2 or poly.shape[1] < 3:
+                continue
+            if block.type.startswith("triangle"):
+                poly = poly[:, :3]
+            elif block.type.startswith("quad"):
+                poly = poly[:, :4]
+            k = poly.shape[1]
+            # fan triangulation (v0, vi, vi+1)
+            for i in range(1, k - 1):
+                faces.append(poly[:, [0, i, i + 1]])
+    if not faces:
+        found = ", ".join(sorted(set(kinds))) or "none"
+        raise CaseError(f"{where}: not a surface: the file has no triangles (cells: {found})")
+    tris = np.concatenate(faces).astype(np.int64)
+    if tris.min() < 0 or tris.max() >= len(points):
+        raise CaseError(f"{where}: invalid file: triangles refer to points that do not exist")
+    return points[tris]
+
+
+def write_binary_stl(path: Path, points: np.ndarray, triangles: np.ndarray) -> None:
+    """Write triangles as a binary STL file with their unit normals."""
+    p = points[triangles]
+    normal = np.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0])
+    length = np.linalg.norm(normal, axis=1, keepdims=True)
+    normal = normal / np.where(length > 0, length, 1.0)
+    dtype = np.dtype([("normal", "<f4", 3), ("v", "<f4", (3, 3)), ("attr", "<u2")])
+    records = np.zeros(len(triangles), dtype)
+    records["normal"] = normal
+    records["v"] = p
+    with open(path, "wb") as f:
+        f.write(b"ngorgano surface".ljust(80, b" "))
+        f.write(np.array([len(triangles)], "<u4").tobytes())
+        f.write(records.tobytes())
+
+
+# --------------------------------------------------------------------------- checks
+
+
+def _fmt(p: np.ndarray) -> str:
+    return "(" + ", ".join(f"{v:.4g}" for v in p) + ")"
+
+
+def _components(n: int, i: np.ndarray, j: np.ndarray) -> np.ndarray:
+    """Connected components of a graph with n nodes and edges (i, j): labels 0..k-1."""
+    parent = np.arange(n)
+    if len(i):
+        while True:
+            pi, pj = parent[i], parent[j]
+            differ = pi != pj
+            if not differ.any():
+                break
+            pi, pj = pi[differ], pj[differ]
+            np.minimum.at(parent, np.maximum(pi, pj), np.minimum(pi, pj))
+            while True:  # shortcut to the roots
+                nxt = parent[parent]
+                if np.array_equal(nxt, parent):
+                    break
+                parent = nxt
+    return np.unique(parent, return_inverse=True)[1].reshape(-1)
+
+
+def _row_groups(rows: np.ndarray) -> np.ndarray:
+    """Group identical rows of an (n, 3) array: a label per row (faster than np.unique(axis=0))."""
+    ranks = [np.unique(col, return_inverse=True)[1].reshape(-1).astype(np.int64) for col in rows.T]
+    sizes = [int(r.max()) + 1 for r in ranks]
+    if math.prod(sizes) >= 2**62:
+        return np.unique(rows, axis=0, return_inverse=True)[1].reshape(-1)
+    key = (ranks[0] * sizes[1] + ranks[1]) * sizes[2] + ranks[2]
+    return np.unique(key, return_inverse=True)[1].reshape(-1)
+
+
+def _merge_vertices(pts: np.ndarray, tol: float) -> tuple[np.ndarray, np.ndarray]:
+    """Merge points closer than about ``tol``: the merged points and each input point's index."""
+    exact = _row_groups(pts)
+    rep = np.full(int(exact.max()) + 1, len(pts))
+    np.minimum.at(rep, exact, np.arange(len(pts)))
+    upts = pts[rep]
+    if tol > 0:
+        # quantize on 8 grids shifted by half a cell along each axis: points within tol/2
+        # of each other share a cell in at least one of them; merge across the grids
+        scaled = (upts - upts.min(axis=0)) / tol
+        edges_i, edges_j = [], []
+        for shift in np.ndindex(2, 2, 2):
+            inv = _row_groups(np.floor(scaled + 0.5 * np.asarray(shift)).astype(np.int64))
+            order = np.argsort(inv, kind="stable")
+            same = inv[order[1:]] == inv[order[:-1]]
+            edges_i.append(order[1:][same])
+            edges_j.append(order[:-1][same])
+        groups = _components(len(upts), np.concatenate(edges_i), np.concatenate(edges_j))
+        if groups.max() + 1 < len(upts):
+            rep = np.full(int(groups.max()) + 1, len(upts))
+            np.minimum.at(rep, groups, np.arange(len(upts)))
+            upts = upts[rep]
+            exact = groups[exact]
+    return upts, exact
+
+
+def _signed_volumes(v: np.ndarray) -> np.ndarray:
+    """Signed volume contribution of each triangle (v: (n, 3, 3)) w.r.t. the origin."""
+    return np.einsum("ij,ij->i", v[:, 0], np.cross(v[:, 1], v[:, 2])) / 6.0
+
+
+def check_surface(soup: np.ndarray, path: Path, merge_tolerance: float = 1e-9) -> Surface:
+    """Merge the vertices of a triangle soup and check it bounds a volume; orient it outwards."""
+    where = f"geometry.file: {path}"
+    with np.errstate(over="ignore"):
+        soup = soup.astype(np.float32).astype(np.float64)  # what Netgen will read from the binary STL
+    if not np.isfinite(soup).all():
+        raise CaseError(f"{where}: coordinates beyond the float32 range of STL (check geometry.scale)")
+    pts = soup.reshape(-1, 3)
+    lo, hi = pts.min(axis=0), pts.max(axis=0)
+    diag = float(np.linalg.norm(hi - lo))
+    if not diag > 0:
+        raise GeometryError(f"{where}: degenerate surface: all {len(pts)} vertices coincide")
+    center = 0.5 * (lo + hi)
+    points, groups = _merge_vertices(pts, merge_tolerance * diag)
+    tris = groups.reshape(-1, 3).astype(np.int64)
+    # triangles with a repeated vertex (collapsed by the merge, or written so) are dropped:
+    # their edges a->b and b->a cancel, so the rest stays closed and consistently oriented
+    kept = (tris[:, 0] != tris[:, 1]) & (tris[:, 1] != tris[:, 2]) & (tris[:, 0] != tris[:, 2])
+    file_index = np.flatnonzero(kept)  # for messages: triangle numbers in the file
+    tris, soup = tris[kept], soup[kept]
+    nt = len(tris)
+    if nt == 0:
+        raise GeometryError(f"{where}: degenerate surface: every triangle has a repeated vertex")
+
+    # degenerate and duplicate triangles
+    v = points[tris] - center
+    area = 0.5 * np.linalg.norm(np.cross(v[:, 1] - v[:, 0], v[:, 2] - v[:, 0]), axis=1)
+    degenerate = area <= _AREA_TOL * diag**2
+    if degenerate.any():
+        k = int(degenerate.sum())
+        first = int(np.flatnonzero(degenerate)[0])
+        raise GeometryError(
+            f"{where}: degenerate surface: {k} triangle{'s have' if k > 1 else ' has'} zero area "
+            f"(first: triangle {int(file_index[first])}, counting from 0, at {_fmt(soup[first].mean(axis=0))})"
+        )
+    key = np.sort(tris, axis=1)
+    _, first_idx, counts = np.unique(key, axis=0, return_index=True, return_counts=True)
+    if (counts > 1).any():
+        k = int((counts - 1)[counts > 1].sum())
+        first = int(first_idx[np.flatnonzero(counts > 1)[0]])
+        raise GeometryError(
+            f"{where}: {k} duplicate triangle{'s' if k > 1 else ''} (the same three vertices as another; "
+            f"e.g. at {_fmt(soup[first].mean(axis=0))})"
+        )
+
+    # edges: closed, manifold, consistently oriented
+    start = tris.reshape(-1)
+    end = tris[:, [1, 2, 0]].reshape(-1)
+    a, b = np.minimum(start, end), np.maximum(start, end)
+    ekey = a * len(points) + b
+    order = np.argsort(ekey, kind="stable")
+    uniq, estart, ecount = np.unique(ekey[order], return_index=True, return_counts=True)
+    problems = []
+    if (ecount == 1).any():
+        k = int((ecount == 1).sum())
+        e = order[estart[np.flatnonzero(ecount == 1)[0]]]
+        problems.append(
+            f"open surface: {k} edge{'s belong' if k > 1 else ' belongs'} to only one triangle "
+            f"(e.g. the edge from {_fmt(points[start[e]])} to {_fmt(points[end[e]])})"
+        )
+    if (ecount > 2).any():
+        k = int((ecount > 2).sum())
+        e = order[estart[np.flatnonzero(ecount > 2)[0]]]
+        problems.append(
+            f"non-manifold surface: {k} edge{'s are' if k > 1 else ' is'} shared by more than two "
+            f"triangles (e.g. the edge from {_fmt(points[start[e]])} to {_fmt(points[end[e]])})"
+        )
+    pairs = np.flatnonzero(ecount == 2)
+    h1, h2 = order[estart[pairs]], order[estart[pairs] + 1]  # the two half-edges of each edge
+    same_dir = start[h1] == start[h2]
+    if same_dir.any():
+        k = int(same_dir.sum())
+        e = h1[np.flatnonzero(same_dir)[0]]
+        problems.append(
+            f"inconsistently oriented surface: {k} edge{'s are' if k > 1 else ' is'} traversed in the same "
+            f"direction by both of {'their' if k > 1 else 'its'} triangles (e.g. the edge from "
+            f"{_fmt(points[start[e]])} to {_fmt(points[end[e]])}; make all normals point the same way)"
+        )
+    if problems:
+        raise GeometryError(f"{where}: " + "; ".join(problems))
+
+    # vertex manifoldness: the triangles around each vertex form one fan
+    # corner 3t+k sits at vertex tris[t, k]; half-edge 3t+k starts there and ends at corner 3t+(k+1)%3
+    nxt = (np.arange(3 * nt) // 3) * 3 + (np.arange(3 * nt) % 3 + 1) % 3
+    ci = np.concatenate([h1, nxt[h1]])
+    cj = np.concatenate([nxt[h2], h2])
+    fans = _components(3 * nt, ci, cj)
+    fan_vertex = np.zeros(fans.max() + 1, np.int64)
+    fan_vertex[fans] = start
+    vert, nfans = np.unique(fan_vertex, return_counts=True)
+    if (nfans > 1).any():
+        k = int((nfans > 1).sum())
+        raise GeometryError(
+            f"{where}: non-manifold surface: {k} vertex{'es' if k > 1 else ''} where separate sheets "
+            f"touch (e.g. at {_fmt(points[vert[np.flatnonzero(nfans > 1)[0]]])})"
+        )
+
+    # self-intersection
+    ti, tj = _intersecting_pairs(points - center, tris, diag)
+    if len(ti):
+        k = len(ti)
+        mid = 0.5 * (soup[ti[0]].mean(axis=0) + soup[tj[0]].mean(axis=0))
+        raise GeometryError(
+            f"{where}: self-intersecting surface: {k} pair{'s' if k > 1 else ''} of triangles cross "
+            f"(e.g. triangles {int(file_index[ti[0]])} and {int(file_index[tj[0]])}, counting from 0, "
+            f"near {_fmt(mid)})"
+        )
+
+    # components, nesting and orientation
+    comp = _components(nt, h1 // 3, h2 // 3)
+    ncomp = int(comp.max()) + 1
+    vol = np.bincount(comp, weights=_signed_volumes(v), minlength=ncomp)
+    flat = np.abs(vol) <= 1e-12 * diag**3
+    if flat.any():
+        c = int(np.flatnonzero(flat)[0])
+        raise GeometryError(
+            f"{where}: a closed component encloses no volume (near {_fmt(soup[np.flatnonzero(comp == c)[0]][0])})"
+        )
+    depth = _nesting_depth(v, tris, comp, ncomp) if ncomp > 1 else np.zeros(1, np.int64)
+    want = np.where(depth % 2 == 0, 1.0, -1.0)
+    flip = (np.sign(vol) != want)[comp]
+    tris = np.where(flip[:, None], tris[:, [0, 2, 1]], tris)
+    volume = float(np.abs(vol) @ want)
+    if not volume > 0:
+        raise GeometryError(f"{where}: the surface encloses no volume")
+
+    used = np.unique(tris)
+    remap = np.zeros(len(points), np.int64)
+    remap[used] = np.arange(len(used))
+    points = np.ascontiguousarray(points[used])
+    tris = remap[tris]
+    points.setflags(write=False)
+    tris.setflags(write=False)
+    return Surface(path=path, points=points, triangles=tris, n_components=ncomp, volume=volume)
+
+
+def _nesting_depth(v: np.ndarray, tris: np.ndarray, comp: np.ndarray, ncomp: int) -> np.ndarray:
+    """How many other components enclose each component (generalized winding number)."""
+    first = np.zeros(ncomp, np.int64)
+    first[comp[::-1]] = np.arange(len(comp))[::-1]
+    query = v[first, 0]  # one vertex of each component
+    depth = np.zeros(ncomp, np.int64)
+    order = np.argsort(comp, kind="stable")
+    bounds = np.searchsorted(comp[order], np.arange(ncomp + 1))
+    for c in range(ncomp):
+        tv = v[order[bounds[c] : bounds[c + 1]]]
+        lo, hi = tv.reshape(-1, 3).min(axis=0), tv.reshape(-1, 3).max(axis=0)
+        cand = np.flatnonzero(((query >= lo) & (query <= hi)).all(axis=1) & (np.arange(ncomp) != c))
+        for q in cand:
+            r = tv - query[q]
+            n = np.linalg.norm(r, axis=2)
+            a, b, cc = r[:, 0], r[:, 1], r[:, 2]
+            det = np.einsum("ij,ij->i", a, np.cross(b, cc))
+            den = (
+                n[:, 0] * n[:, 1] * n[:, 2]
+                + np.einsum("ij,ij->i", a, b) * n[:, 2]
+                + np.einsum("ij,ij->i", a, cc) * n[:, 1]
+                + np.einsum("ij,ij->i", b, cc) * n[:, 0]
+            )
+            winding = np.arctan2(det, den).sum() / (2 * math.pi)
+            if abs(winding) > 0.5:
+                depth[q] += 1
+    return depth
+
+
+# --------------------------------------------------------------------------- self-intersection
+
+
+def _candidate_pairs(lo: np.ndarray, hi: np.ndarray, diag: float) -> tuple[np.ndarray, np.ndarray]:
+    """Pairs (i < j) of triangles whose bounding boxes overlap, via a uniform grid."""
+    n = len(lo)
+    ext = (hi - lo).max(axis=1)
+    h = max(float(ext.mean()), 1e-9 * diag)
+    origin = lo.min(axis=0)
+    while True:
+        c0 = np.floor((lo - origin) / h).astype(np.int64)
+        c1 = np.floor((hi - origin) / h).astype(np.int64)
+        size = c1 - c0 + 1
+        ncells = size.prod(axis=1)
+        if ncells.sum() <= _CELLS_PER_TRIANGLE * n or h >= diag:
+            break
+        h *= 1.5
+    dims = c1.max(axis=0) + 1
+    total = int(ncells.sum())
+    tri = np.repeat(np.arange(n), ncells)
+    k = np.arange(total) - np.repeat(np.cumsum(ncells) - ncells, ncells)
+    sx, sy = size[tri, 0], size[tri, 1]
+    cell = c0[tri] + np.stack([k % sx, (k // sx) % sy, k // (sx * sy)], axis=1)
+    ckey = (cell[:, 0] * dims[1] + cell[:, 1]) * dims[2] + cell[:, 2]
+    order = np.argsort(ckey, kind="stable")
+    ckey, tri = ckey[order], tri[order]
+    # all pairs within each cell: entry p pairs with p+1 .. end of its run
+    run_start = np.flatnonzero(np.r_[True, ckey[1:] != ckey[:-1]])
+    run_end = np.r_[run_start[1:], len(ckey)]
+    end_of = np.repeat(run_end, run_end - run_start)
+    count = end_of - np.arange(len(ckey)) - 1
+    npairs = int(count.sum())
+    if npairs == 0:
+        return np.zeros(0, np.int64), np.zeros(0, np.int64)
+    p = np.repeat(np.arange(len(ckey)), count)
+    q = p + 1 + np.arange(npairs) - np.repeat(np.cumsum(count) - count, count)
+    i, j = tri[p], tri[q]
+    overlap = ((lo[i] <= hi[j]) & (lo[j] <= hi[i])).all(axis=1)
+    i, j, here = i[overlap], j[overlap], ckey[p[overlap]]
+    # a pair shares every cell its boxes' overlap touches: keep it only in the cell of the
+    # overlap's lower corner, so that each pair appears once
+    corner = np.maximum(c0[i], c0[j])
+    once = (corner[:, 0] * dims[1] + corner[:, 1]) * dims[2] + corner[:, 2] == here
+    i, j = i[once], j[once]
+    return np.minimum(i, j), np.maximum(i, j)
+
+
+def _orient(a, b, c, d):
+    """Six times the signed volume of the tetrahedron (a, b, c, d), row-wise."""
+    return np.einsum("ij,ij->i", b - a, np.cross(c - a, d - a))
+
+
+def _intersecting_pairs(points: np.ndarray, tris: np.ndarray, diag: float) -> tuple[np.ndarray, np.ndarray]:
+    """Pairs of triangles that cross each other (touching does not count)."""
+    v = points[tris]
+    lo, hi = v.min(axis=1), v.max(axis=1)
+    i, j = _candidate_pairs(lo, hi, diag)
+    if len(i) == 0:
+        return i, j
+    shared = (tris[i][:, :, None] == tris[j][:, None, :]).sum(axis=(1, 2))
+    hits = []
+
+    # no shared vertex: some edge of one triangle crosses the other
+    sel = shared == 0
+    i0, j0 = i[sel], j[sel]
+    if len(i0):
+        A, B = v[i0], v[j0]
+        scale = np.maximum((hi[i0] - lo[i0]).max(axis=1), (hi[j0] - lo[j0]).max(axis=1))
+        eps = 1e-12 * scale**3
+        dA = np.stack([_orient(B[:, 0], B[:, 1], B[:, 2], A[:, k]) for k in range(3)], axis=1)
+        dB = np.stack([_orient(A[:, 0], A[:, 1], A[:, 2], B[:, k]) for k in range(3)], axis=1)
+        e = eps[:, None]
+        separated = (
+            (dA > e).all(axis=1) | (dA < -e).all(axis=1) | (dB > e).all(axis=1) | (dB < -e).all(axis=1)
+        )
+        keep = ~separated
+        A, B, dA, dB, eps, i0, j0 = A[keep], B[keep], dA[keep], dB[keep], eps[keep], i0[keep], j0[keep]
+        crossing = np.zeros(len(i0), bool)
+        for S, T, dS in ((A, B, dA), (B, A, dB)):
+            for k in range(3):
+                k2 = (k + 1) % 3
+                p, q = S[:, k], S[:, k2]
+                s1, s2 = dS[:, k], dS[:, k2]
+                straddle = ((s1 > eps) & (s2 < -eps)) | ((s1 < -eps) & (s2 > eps))
+                t = np.stack([_orient(p, q, T[:, m], T[:, (m + 1) % 3]) for m in range(3)], axis=1)
+                # through the triangle or its boundary (an edge crossing an edge is a crossing too)
+                inside = (t > -eps[:, None]).all(axis=1) | (t < eps[:, None]).all(axis=1)
+                crossing |= straddle & inside
+        hits.append((i0[crossing], j0[crossing]))
+
+    # one shared vertex: the planes meet in a line through it; the triangles cross iff the
+    # same ray of that line lies inside both triangles' angles at the shared vertex
+    sel = shared == 1
+    i1, j1 = i[sel], j[sel]
+    if len(i1):
+        eq = tris[i1][:, :, None] == tris[j1][:, None, :]
+        ka = eq.any(axis=2).argmax(axis=1)
+        kb = eq.any(axis=1).argmax(axis=1)
+        r = np.arange(3)
+        ia = tris[i1][np.arange(len(i1))[:, None], (ka[:, None] + r) % 3]
+        ib = tris[j1][np.arange(len(j1))[:, None], (kb[:, None] + r) % 3]
+        P, Q = points[ia], points[ib]
+
+        def unit(x):
+            return x / np.maximum(np.linalg.norm(x, axis=1, keepdims=True), 1e-300)
+
+        ea1, ea2 = unit(P[:, 1] - P[:, 0]), unit(P[:, 2] - P[:, 0])
+        eb1, eb2 = unit(Q[:, 1] - Q[:, 0]), unit(Q[:, 2] - Q[:, 0])
+        na, nb = unit(np.cross(ea1, ea2)), unit(np.cross(eb1, eb2))
+        d = np.cross(na, nb)
+        dn = np.linalg.norm(d, axis=1)
+        ok = dn > 1e-10
+        d = d / np.maximum(dn, 1e-300)[:, None]
+        tol = 1e-10
+
+        def side(e1, e2, n):
+            s = np.einsum("ij,ij->i", np.cross(e1, d), n)
+            t = np.einsum("ij,ij->i", np.cross(d, e2), n)
+            return (s > tol) & (t > tol), (s < -tol) & (t < -tol)
+
+        ap, am = side(ea1, ea2, na)
+        bp, bm = side(eb1, eb2, nb)
+        crossing = ok & ((ap & bp) | (am & bm))
+        hits.append((i1[crossing], j1[crossing]))
+
+    ii = np.concatenate([h[0] for h in hits]) if hits else np.zeros(0, np.int64)
+    jj = np.concatenate([h[1] for h in hits]) if hits else np.zeros(0, np.int64)
+    order = np.lexsort((jj, ii))
+    return ii[order], jj[order]
