@@ -1,0 +1,87 @@
+"""Render the README pictures of the built-in organ cases (pyvista, off-screen).
+
+Runs each case through the public API unless its run directory already exists, then
+renders the last frame:
+
+* ``lung_turing``: the receptor R on the epithelium (it is not defined in the mesenchyme);
+* ``limb_patterning``: AER-FGF, SHH and GREM1 on the dorsal-ventral mid-plane y = 0
+  (grey: where a species is not defined, the ectoderm for SHH and GREM1).
+
+Usage::
+
+    python scripts/figures.py                 # writes scripts/figures/*.png
+    python scripts/figures.py --runs runs     # where the run directories are (or go)
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+import pyvista as pv
+
+import ngorgano
+
+HERE = Path(__file__).resolve().parent
+
+
+def last_frame(run: Path) -> pv.UnstructuredGrid:
+    reader = pv.get_reader(str(run / "result.pvd"))
+    reader.set_active_time_point(len(reader.time_values) - 1)
+    data = reader.read()
+    return data[0] if isinstance(data, pv.MultiBlock) else data
+
+
+def region_cells(mesh: pv.UnstructuredGrid, name: str) -> pv.UnstructuredGrid:
+    names = [str(n) for n in mesh.field_data["region_names"]]
+    k = names.index(name)
+    return mesh.threshold([k - 0.5, k + 0.5], scalars="region")
+
+
+def ensure_run(case: str, runs: Path) -> Path:
+    out = runs / case
+    if not (out / "result.pvd").is_file():
+        print(f"running {case} ...", flush=True)
+        ngorgano.run(case, out)
+    return out
+
+
+def lung(run: Path, png: Path) -> None:
+    mesh = last_frame(run)
+    epi = region_cells(mesh, "epithelium").extract_surface(algorithm="dataset_surface")
+    p = pv.Plotter(off_screen=True, window_size=(900, 700))
+    p.add_mesh(epi, scalars="R", cmap="viridis", scalar_bar_args={"title": "receptor R"})
+    outer = mesh.extract_surface(algorithm="dataset_surface")
+    p.add_mesh(outer, color="white", opacity=0.12)
+    p.view_vector((1.0, 0.7, 0.35))
+    p.camera.zoom(1.3)
+    p.screenshot(str(png))
+
+
+def limb(run: Path, png: Path) -> None:
+    mesh = last_frame(run)
+    cut = mesh.slice(normal="y", origin=(0.0, 0.0, 0.0))
+    p = pv.Plotter(off_screen=True, shape=(1, 3), window_size=(1500, 520))
+    for k, (field, title) in enumerate((("F", "AER-FGF"), ("S", "SHH"), ("G", "GREM1"))):
+        p.subplot(0, k)
+        p.add_mesh(
+            cut.copy(), scalars=field, cmap="viridis", nan_color="lightgray", scalar_bar_args={"title": title}
+        )
+        p.view_xz()
+        p.add_text(f"{title}  (posterior to the right)", font_size=10)
+    p.screenshot(str(png))
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--runs", type=Path, default=Path("runs"), help="run directories (default: runs)")
+    args = ap.parse_args()
+    pv.OFF_SCREEN = True
+    for case, render in (("lung_turing", lung), ("limb_patterning", limb)):
+        png = HERE / "figures" / f"{case}.png"
+        render(ensure_run(case, args.runs), png)
+        print(f"wrote {png.relative_to(HERE.parent)}")
+
+
+if __name__ == "__main__":
+    main()
