@@ -168,8 +168,56 @@ class SolverSettings:
     positive: bool = True
 
 
+@dataclass(frozen=True)
+class GrowthSettings:
+    """How the domain moves (SPEC §3 ``[growth]``); ``kind = None``: a fixed domain.
+
+    ``kind = "velocity"``: every tissue point moves with ``velocity`` (three expressions
+    of x, y, z, t, material coordinates, species and parameters).
+    ``kind = "normal"``: the boundary ``boundary`` moves along its outward unit normal
+    with ``speed`` (an expression that may use species values there); the boundaries in
+    ``fixed`` stay put, all others slide tangentially; the interior follows by
+    ``mesh_motion`` (``"laplace"`` or ``"elastic"``). On an interface the normal points
+    out of ``region`` (default: the smaller of its two domains).
+    """
+
+    kind: str | None = None
+    velocity: tuple[str | float, ...] | None = None
+    boundary: str | None = None
+    speed: str | float | None = None
+    fixed: tuple[str, ...] = ()
+    mesh_motion: str = "laplace"
+    region: str | None = None
+
+
+@dataclass(frozen=True)
+class RemeshSettings:
+    """When elements degrade: ``min_quality`` is the worst element quality tolerated
+    (SPEC quality: 1 for a regular tetrahedron); below it the mesh is rebuilt if
+    ``enabled``, else the run stops."""
+
+    min_quality: float = 0.1
+    enabled: bool = True
+
+
+GROWTH_KINDS = ("velocity", "normal")
+MESH_MOTIONS = ("laplace", "elastic")
+
 SECTION_KEYS = {
-    "": ("name", "parameters", "geometry", "species", "reactions", "time", "output", "solver"),
+    "": (
+        "name",
+        "parameters",
+        "geometry",
+        "species",
+        "reactions",
+        "time",
+        "output",
+        "solver",
+        "growth",
+        "remesh",
+    ),
+    "growth": ("kind", "velocity", "boundary", "speed", "fixed", "mesh_motion", "region"),
+    "remesh": ("min_quality", "enabled"),
     "species": ("D", "initial", "region", "boundary"),
     "boundary": ("flux", "value"),
     "time": ("t_end", "dt", "rtol", "atol", "dt_min", "dt_max", "adaptive"),
@@ -210,12 +258,16 @@ class Case:
     time: TimeSettings = field(default_factory=TimeSettings)
     output: OutputSettings = field(default_factory=OutputSettings)
     solver: SolverSettings = field(default_factory=SolverSettings)
+    growth: GrowthSettings = field(default_factory=GrowthSettings)
+    remesh: RemeshSettings = field(default_factory=RemeshSettings)
     source: Path | None = None
 
     def __post_init__(self) -> None:
         _validate(self)
 
     # derived, filled by _validate
+    growth_velocity: tuple[Expression, ...] | None = field(init=False, repr=False, default=None)
+    growth_speed: Expression | None = field(init=False, repr=False, default=None)
     diffusivity: Mapping[str, float] = field(init=False, repr=False, default_factory=dict)
     initial: Mapping[str, Expression] = field(init=False, repr=False, default_factory=dict)
     flux: Mapping[tuple[str, str], Expression] = field(init=False, repr=False, default_factory=dict)
@@ -281,6 +333,18 @@ class Case:
             "linear": self.solver.linear,
             "positive": self.solver.positive,
         }
+        g = self.growth
+        if g.kind is not None:
+            growth = {"kind": g.kind}
+            if g.kind == "velocity":
+                growth["velocity"] = [e.text for e in self.growth_velocity]
+            else:
+                growth.update(boundary=g.boundary, speed=self.growth_speed.text, fixed=list(g.fixed))
+                growth["mesh_motion"] = g.mesh_motion
+                if g.region is not None:
+                    growth["region"] = g.region
+            out["growth"] = growth
+        out["remesh"] = {"min_quality": self.remesh.min_quality, "enabled": self.remesh.enabled}
         return out
 
 
@@ -387,11 +451,64 @@ def _validate(case: Case) -> None:
             f"solver.linear: unknown linear solver {s.linear!r}{_suggest(str(s.linear), LINEAR_SOLVERS)} (available: {', '.join(LINEAR_SOLVERS)})"
         )
 
+    _validate_growth(case, params, names, space)
+    r = case.remesh
+    _number(r.min_quality, "remesh.min_quality", minimum=0.0)
+    if not r.min_quality < 1:
+        raise CaseError(f"remesh.min_quality: must be below 1 (a regular tetrahedron), got {r.min_quality:g}")
+    if not isinstance(r.enabled, bool):
+        raise CaseError(f"remesh.enabled: expected true or false, got {r.enabled!r}")
+
     g = case.geometry
     if g.kind is None and g.preset is None:
         raise CaseError("geometry: give a 'kind' (sphere, box, ...) or a 'preset'")
     if g.maxh is not None:
         _number(g.maxh, "geometry.maxh", minimum=0.0, strict=True)
+
+
+def _validate_growth(case: Case, params: dict[str, float], names: list[str], space: tuple[str, ...]) -> None:
+    g = case.growth
+    if g.kind is None:
+        for key in ("velocity", "boundary", "speed", "region"):
+            if getattr(g, key) is not None:
+                raise CaseError(f"growth.{key}: set growth.kind ({' or '.join(GROWTH_KINDS)}) first")
+        return
+    if g.kind not in GROWTH_KINDS:
+        raise CaseError(
+            f"growth.kind: unknown kind {g.kind!r}{_suggest(str(g.kind), GROWTH_KINDS)} "
+            f"(available: {', '.join(GROWTH_KINDS)})"
+        )
+    allowed = (*params, *names, *space)
+    if g.kind == "velocity":
+        for key in ("boundary", "speed"):
+            if getattr(g, key) is not None:
+                raise CaseError(f"growth.{key}: only for growth.kind = 'normal'")
+        v = g.velocity
+        if not isinstance(v, list | tuple) or len(v) != 3:
+            raise CaseError(f"growth.velocity: expected a list of three expressions, got {v!r}")
+        exprs = tuple(_expression(e, f"growth.velocity[{i}]", allowed) for i, e in enumerate(v))
+        object.__setattr__(case, "growth_velocity", exprs)
+        return
+    if g.velocity is not None:
+        raise CaseError("growth.velocity: only for growth.kind = 'velocity'")
+    if not isinstance(g.boundary, str):
+        raise CaseError(f"growth.boundary: expected the name of the moving boundary, got {g.boundary!r}")
+    if g.speed is None:
+        raise CaseError("growth.speed: required for growth.kind = 'normal' (an expression, e.g. \"k*R^2*L\")")
+    object.__setattr__(case, "growth_speed", _expression(g.speed, "growth.speed", allowed))
+    fixed = g.fixed
+    if isinstance(fixed, str) or not all(isinstance(f, str) for f in fixed):
+        raise CaseError(f"growth.fixed: expected a list of boundary names, got {fixed!r}")
+    object.__setattr__(g, "fixed", tuple(fixed))
+    if g.boundary in g.fixed:
+        raise CaseError(f"growth.fixed: the moving boundary '{g.boundary}' cannot also be fixed")
+    if g.mesh_motion not in MESH_MOTIONS:
+        raise CaseError(
+            f"growth.mesh_motion: unknown mesh motion {g.mesh_motion!r}{_suggest(str(g.mesh_motion), MESH_MOTIONS)} "
+            f"(available: {', '.join(MESH_MOTIONS)})"
+        )
+    if g.region is not None and not isinstance(g.region, str):
+        raise CaseError(f"growth.region: expected a domain name, got {g.region!r}")
 
 
 def _from_dict(data: Mapping[str, Any], source: Path | None) -> Case:
@@ -454,6 +571,17 @@ def _from_dict(data: Mapping[str, Any], source: Path | None) -> Case:
     _check_keys(st, SECTION_KEYS["solver"], "solver")
     solver = SolverSettings(**st)
 
+    gt = dict(_table(data.get("growth", {}), "growth"))
+    _check_keys(gt, SECTION_KEYS["growth"], "growth")
+    for key in ("velocity", "fixed"):
+        if isinstance(gt.get(key), list):
+            gt[key] = tuple(gt[key])
+    growth = GrowthSettings(**gt)
+
+    rt = _table(data.get("remesh", {}), "remesh")
+    _check_keys(rt, SECTION_KEYS["remesh"], "remesh")
+    remesh = RemeshSettings(**rt)
+
     return Case(
         name=name,
         parameters=params,
@@ -463,6 +591,8 @@ def _from_dict(data: Mapping[str, Any], source: Path | None) -> Case:
         time=time,
         output=output,
         solver=solver,
+        growth=growth,
+        remesh=remesh,
         source=source,
     )
 

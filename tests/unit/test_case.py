@@ -31,7 +31,7 @@ from ngorgano.case import (
 from ngorgano.errors import CaseError, ExpressionError, NgorganoError
 from ngorgano.expressions import Expression
 
-TOP_KEYS = "name, parameters, geometry, species, reactions, time, output, solver"
+TOP_KEYS = "name, parameters, geometry, species, reactions, time, output, solver, growth, remesh"
 SPECIES_KEYS = "D, initial, region, boundary"
 TIME_KEYS = "t_end, dt, rtol, atol, dt_min, dt_max, adaptive"
 
@@ -749,4 +749,5 @@ def test_to_dict_resolves_defaults() -> None:
         "time": {"t_end": 1.0, "rtol": 1e-3, "atol": 1e-6, "adaptive": True},
         "output": {"every": 0.05, "fields": ["u"]},
         "solver": {"scheme": "ros2", "linear": "direct", "positive": True},
+        "remesh": {"min_quality": 0.1, "enabled": True},
     }
