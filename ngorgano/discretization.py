@@ -27,7 +27,7 @@ from collections.abc import Callable
 import numpy as np
 
 from .errors import CaseError
-from .geometry import surface_triangles, tet_volumes, tetrahedra, triangle_areas, vertices
+from .geometry import surface_triangles, tetrahedra, triangle_areas, vertices
 from .model import Model
 from .threads import parallel
 
@@ -77,56 +77,79 @@ class Discretization:
         self.linear = linear
         self.fes = ngs.H1(mesh, order=1)
         u, v = self.fes.TnT()
-        self.points = vertices(mesh).copy()
         self.nv = mesh.nv
-        ir = vertex_intrules(ngs)
-        with parallel():
-            self.stiffness = (
-                ngs.BilinearForm(ngs.grad(u) * ngs.grad(v) * ngs.dx, symmetric=True).Assemble().mat
-            )
-            lumped = ngs.BilinearForm(u * v * ngs.dx(intrules=ir), symmetric=True).Assemble().mat
-            self.mass = ngs.LinearForm(v * ngs.dx).Assemble().vec.FV().NumPy().copy()
-        kvals = self.stiffness.AsVector().FV().NumPy().copy()
-        mvals = lumped.AsVector().FV().NumPy().copy()
-        if kvals.shape != mvals.shape:  # pragma: no cover - NGSolve invariant
-            raise RuntimeError("stiffness and lumped mass have different sparsity patterns")
-        self._values: dict[str | None, tuple[np.ndarray, np.ndarray]] = {None: (kvals, mvals)}
+        # the matrix pattern comes from NGSolve; the values are computed in numpy (below),
+        # so that moving the vertices costs one vectorized pass, not a re-assembly
+        self.stiffness = ngs.BilinearForm(ngs.grad(u) * ngs.grad(v) * ngs.dx, symmetric=True).Assemble().mat
+        self.tets, self._tet_domain = tetrahedra(mesh)
+        self.tris, self._tri_boundary = surface_triangles(mesh)
+        self._pair_index = _pair_positions(self.stiffness, self.tets, self.nv)
+        self._diag_index = _pair_positions(self.stiffness, np.arange(self.nv)[:, None], self.nv)[:, 0, 0]
+        self.domains = tuple(dict.fromkeys(mesh.GetMaterials()))
+        materials = mesh.GetMaterials()
+        self._tet_domain_name = np.array([self.domains.index(n) for n in materials])[self._tet_domain]
+        self._faces = self._face_domains()
+        self.regions = [sp.region for sp in model.species]
+        self._cache: OrderedDict[tuple, Callable] = OrderedDict()
+        self._cache_size = cache_size
+        self._vec_in = self.stiffness.CreateColVector()
+        self._vec_out = self.stiffness.CreateColVector()
+        self.factorizations = 0
+        self.set_points(vertices(mesh).copy())
+        self.dirichlet = self._dirichlet_dofs()
+
+    # ------------------------------------------------------------------ geometry facts
+
+    def set_points(self, points: np.ndarray) -> None:
+        r"""Compute every geometric quantity for the vertex positions ``points`` (nv, 3).
+
+        Element stiffness :math:`K^e_{ij} = |T|\,\nabla\lambda_i\cdot\nabla\lambda_j` and
+        the lumped mass :math:`m_v = \sum_{T \ni v} |T|/4` are summed per domain, so a
+        species restricted to one tissue gets its own K and M_L on the same pattern.
+        Cached systems are dropped; the NGSolve mesh itself is not touched.
+        """
+        self.points = points
+        p = points[self.tets]
+        edges = p[:, 1:] - p[:, :1]  # (ne, 3, 3): rows x1-x0, x2-x0, x3-x0
+        self.signed_volumes = np.linalg.det(edges) / 6.0
+        vol = np.abs(self.signed_volumes)
+        # barycentric gradients: the columns of edges^{-1} are grad λ1..λ3
+        g = np.linalg.inv(edges)
+        grads = np.concatenate([-g.sum(axis=2, keepdims=True), g], axis=2)  # (ne, 3, 4)
+        ke = np.einsum("eki,ekj->eij", grads, grads) * vol[:, None, None]  # (ne, 4, 4)
+        nnz = len(self.stiffness.AsVector())
+        self._values = {}
+        self.domain_mass = {}
+        for d, name in enumerate(self.domains):
+            sel = self._tet_domain_name == d
+            k = np.bincount(self._pair_index[sel].ravel(), ke[sel].ravel(), nnz)
+            dm = np.zeros(self.nv)
+            for j in range(4):
+                dm += np.bincount(self.tets[sel, j], vol[sel] / 4, self.nv)
+            m = np.zeros(nnz)
+            m[self._diag_index] = dm
+            self._values[name] = (k, m)
+            self.domain_mass[name] = dm
+        self.mass = sum(self.domain_mass.values())
+        mall = np.zeros(nnz)
+        mall[self._diag_index] = self.mass
+        self._values[None] = (sum(v[0] for v in self._values.values()), mall)
+        self.stiffness.AsVector().FV().NumPy()[:] = self._values[None][0]
         self._stiffness_of: dict[str | None, object] = {None: self.stiffness}
         # Gershgorin bound of the spectrum of M_L^{-1} K; cond(M_L + cK) <= 1 + c*bound
-        rows, _, vals = (np.asarray(a) for a in self.stiffness.COO())  # both triangles
-        self.stiffness_bound = float((np.bincount(rows, np.abs(vals), self.nv) / self.mass).max())
-        self.domains = tuple(dict.fromkeys(mesh.GetMaterials()))
-        self.domain_mass = self._domain_masses()
-        self.regions = [sp.region for sp in model.species]
+        rowsum = np.zeros(self.nv)
+        for i in range(4):
+            rowsum += np.bincount(self.tets[:, i], np.abs(ke[:, i, :]).sum(axis=1), self.nv)
+        self.stiffness_bound = float((rowsum / self.mass).max())
         self.species_mass = [self.mass if r is None else self.domain_mass[r] for r in self.regions]
         # a region-restricted species has no unknowns on vertices outside its domain
         self.inactive = [
             np.zeros(0, np.int64) if r is None else np.flatnonzero(self.domain_mass[r] == 0)
             for r in self.regions
         ]
-        self._faces = self._face_domains()
         self._bmass: dict[tuple[str, str | None], np.ndarray] = {}
-        self.boundary_mass = {name: self.boundary_mass_of(name) for name in model.boundaries}
-        self.dirichlet = self._dirichlet_dofs()
-        self._cache: OrderedDict[tuple, Callable] = OrderedDict()
-        self._cache_size = cache_size
-        self._vec_in = self.stiffness.CreateColVector()
-        self._vec_out = self.stiffness.CreateColVector()
-        self.factorizations = 0
-
-    # ------------------------------------------------------------------ geometry facts
-
-    def _domain_masses(self) -> dict[str, np.ndarray]:
-        r"""Lumped vertex mass :math:`m^d_v = \int_{\Omega_d} \varphi_v` of each named domain."""
-        tets, index = tetrahedra(self.mesh)
-        vol = tet_volumes(self.points, tets)
-        materials = self.mesh.GetMaterials()
-        out = {name: np.zeros(self.nv) for name in self.domains}
-        for i, name in enumerate(materials):
-            sel = index == i
-            for k in range(4):
-                out[name] += np.bincount(tets[sel, k], vol[sel] / 4, self.nv)
-        return out
+        self.boundary_mass = {name: self.boundary_mass_of(name) for name in self.model.boundaries}
+        self._cache.clear()
 
     def _face_domains(self) -> list[tuple[str | None, str | None]]:
         """The two domain names (None: outside) on either side of each face descriptor."""
@@ -145,7 +168,7 @@ class Discretization:
         """
         key = (name, region)
         if key not in self._bmass:
-            tris, index = surface_triangles(self.mesh)
+            tris, index = self.tris, self._tri_boundary
             area = triangle_areas(self.points, tris)
             ids = [
                 i
@@ -232,25 +255,15 @@ class Discretization:
 
     def _region_values(self, region: str | None) -> tuple[np.ndarray, np.ndarray]:
         """Values of K and M_L over one domain, on the pattern of the full matrices."""
-        if region not in self._values:
-            ngs = self.ngs
-            u, v = self.fes.TnT()
-            chi = self.mesh.MaterialCF({region: 1.0}, default=0.0)
-            ir = vertex_intrules(ngs)
-            with parallel():
-                k = ngs.BilinearForm(chi * ngs.grad(u) * ngs.grad(v) * ngs.dx, symmetric=True).Assemble()
-                m = ngs.BilinearForm(chi * u * v * ngs.dx(intrules=ir), symmetric=True).Assemble()
-            self._values[region] = (
-                k.mat.AsVector().FV().NumPy().copy(),
-                m.mat.AsVector().FV().NumPy().copy(),
-            )
-            self._stiffness_of[region] = k.mat
         return self._values[region]
 
     def apply_stiffness(self, u: np.ndarray, species: int | None = None) -> np.ndarray:
         """K u for one vertex vector (K over the species' domain if it has one)."""
         region = None if species is None else self.regions[species]
-        self._region_values(region)
+        if region not in self._stiffness_of:
+            mat = self.stiffness.CreateMatrix()
+            mat.AsVector().FV().NumPy()[:] = self._values[region][0]
+            self._stiffness_of[region] = mat
         self._vec_in.FV().NumPy()[:] = u
         self._vec_out.data = self._stiffness_of[region] * self._vec_in
         return self._vec_out.FV().NumPy().copy()
@@ -330,6 +343,24 @@ class _System:
         if len(dofs):
             x[dofs] = g if g is not None else 0.0
         return x
+
+
+def _pair_positions(mat, elements: np.ndarray, nv: int) -> np.ndarray:
+    """Positions in ``mat``'s value array of every (row, column) pair of each element's vertices.
+
+    Returns an (n_elements, k, k) array for elements of k vertices. The pattern is NGSolve's
+    (all pairs of vertices sharing an element), so every pair is found.
+    """
+    _, cols, rowptr = mat.CSR()
+    cols = np.asarray(cols, np.int64)
+    rows = np.repeat(np.arange(nv, dtype=np.int64), np.diff(np.asarray(rowptr, np.int64)))
+    keys = rows * nv + cols  # sorted: CSR rows in order, columns sorted within a row
+    e = elements.astype(np.int64)
+    want = e[:, :, None] * nv + e[:, None, :]
+    pos = np.searchsorted(keys, want)
+    if not np.array_equal(keys[np.minimum(pos, len(keys) - 1)], want):  # pragma: no cover - NGSolve invariant
+        raise RuntimeError("an element's vertex pair is missing from the matrix pattern")
+    return pos
 
 
 def _with(dofs: np.ndarray, g: np.ndarray, n: int) -> np.ndarray:
