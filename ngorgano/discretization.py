@@ -95,7 +95,9 @@ class Discretization:
         self._vec_in = self.stiffness.CreateColVector()
         self._vec_out = self.stiffness.CreateColVector()
         self.factorizations = 0
-        self.set_points(vertices(mesh).copy())
+        # material coordinates X0, Y0, Z0: the vertex positions at t = 0 (the tissue moves with the mesh)
+        self.material = vertices(mesh).copy()
+        self.set_points(self.material.copy())
         self.dirichlet = self._dirichlet_dofs()
 
     # ------------------------------------------------------------------ geometry facts
@@ -241,9 +243,9 @@ class Discretization:
             "x": x[:, 0],
             "y": x[:, 1],
             "z": x[:, 2],
-            "X0": x[:, 0],
-            "Y0": x[:, 1],
-            "Z0": x[:, 2],
+            "X0": self.material[verts, 0],
+            "Y0": self.material[verts, 1],
+            "Z0": self.material[verts, 2],
             "t": t,
         }
 
@@ -387,31 +389,40 @@ class VertexKinetics:
         self.names = model.names
         ns = len(self.names)
         self.ns = ns
-        # terms: list of (row i, expression, weight array or None)
-        self.terms: list[tuple[int, object, np.ndarray | None]] = []
+        # terms: (row i, expression, boundary name or None for a reaction)
+        self.terms: list[tuple[int, object, str | None]] = []
         for i, sp in enumerate(model.species):
             if sp.reaction is not None and not sp.reaction.is_zero():
                 self.terms.append((i, sp.reaction, None))
-            m = disc.species_mass[i]
             for b, q in sp.flux.items():
-                if q.is_zero():
-                    continue
-                mb = disc.boundary_mass_of(b, disc.regions[i])
-                w = -np.divide(mb, m, out=np.zeros_like(mb), where=m > 0)
-                self.terms.append((i, q, w))
-        # region("R") in the equation of species i: see Discretization.region_weights
-        uses_regions = any(expr.regions for _, expr, _ in self.terms)
-        self.region_values = [disc.region_weights(i) if uses_regions else {} for i in range(ns)]
+                if not q.is_zero():
+                    self.terms.append((i, q, b))
+        self.uses_regions = any(expr.regions for _, expr, _ in self.terms)
         self.jac_terms = []
-        for i, expr, w in self.terms:
+        for k, (i, expr, _) in enumerate(self.terms):
             for j, name in enumerate(self.names):
                 d = expr.derivative(name)
                 if not d.is_zero():
-                    self.jac_terms.append((i, j, d, w))
+                    self.jac_terms.append((i, j, d, k))
         self.empty = not self.terms
         self.diagonal = all(i == j for i, j, _, _ in self.jac_terms)
         # Dirichlet vertices of each species: their rates are prescribed, not computed
         self.masks = [d[0] for d in disc.dirichlet]
+        self.refresh()
+
+    def refresh(self) -> None:
+        """Recompute the geometric weights (after the vertices moved)."""
+        disc = self.disc
+        self.weights: list[np.ndarray | None] = []
+        for i, _, b in self.terms:
+            if b is None:
+                self.weights.append(None)
+                continue
+            m = disc.species_mass[i]
+            mb = disc.boundary_mass_of(b, disc.regions[i])
+            self.weights.append(-np.divide(mb, m, out=np.zeros_like(mb), where=m > 0))
+        # region("R") in the equation of species i: see Discretization.region_weights
+        self.region_values = [disc.region_weights(i) if self.uses_regions else {} for i in range(self.ns)]
 
     def _env(self, t: float, u: np.ndarray) -> dict:
         env = self.disc.env(t)
@@ -425,7 +436,7 @@ class VertexKinetics:
             return out
         env = self._env(t, u)
         with np.errstate(all="ignore"):
-            for i, expr, w in self.terms:
+            for (i, expr, _), w in zip(self.terms, self.weights, strict=True):
                 val = expr.numpy(env, self.region_values[i])
                 out[i] += val if w is None else w * val
         return out
@@ -437,7 +448,8 @@ class VertexKinetics:
             return jac
         env = self._env(t, u)
         with np.errstate(all="ignore"):
-            for i, j, d, w in self.jac_terms:
+            for i, j, d, k in self.jac_terms:
+                w = self.weights[k]
                 val = d.numpy(env, self.region_values[i])
                 jac[:, i, j] += val if w is None else w * val
         for i, dofs in enumerate(self.masks):

@@ -115,6 +115,8 @@ class RunDirectory(Observer):
         name = f"frame_{k:05d}.vtu"
         tets, cells, names = cell_arrays(sim.mesh, sim.disc.points)
         fields = {f: sim.output_field(f) for f in sim.case.output_fields}
+        if sim.growth is not None:
+            fields["velocity"] = sim.velocity
         write_vtu(self.directory / "frames" / name, sim.disc.points, tets, fields, cells, names)
         self.entries.append((sim.t, f"frames/{name}"))
         write_pvd(self.directory / "result.pvd", self.entries)

@@ -29,8 +29,9 @@ import numpy as np
 
 from .case import Case
 from .discretization import Discretization
-from .errors import CaseError, GeometryError, NgorganoError, NumericalError
-from .geometry import build_mesh, element_quality, summarize, tetrahedra
+from .errors import CaseError, GeometryError, MeshQualityError, NgorganoError, NumericalError
+from .geometry import build_mesh, element_quality, summarize
+from .growth import Growth, make_growth
 from .model import Model, build_model
 from .steppers import Scheme, StepResult, get_scheme
 from .threads import parallel
@@ -110,6 +111,15 @@ class Simulation:
         scheme_cls = get_scheme(case.solver.scheme)
         self.disc = Discretization(self.mesh, self.model, linear=case.solver.linear)
         self.scheme: Scheme = scheme_cls(self.disc)
+        self.growth: Growth | None = make_growth(case, self.disc)
+        if self.growth is not None and not self.scheme.moving:
+            raise CaseError(
+                f"solver.scheme: '{case.solver.scheme}' cannot run on a growing domain "
+                f"(growth.kind = '{case.growth.kind}'); use ros2 or imex"
+            )
+        self.velocity = np.zeros((self.disc.nv, 3))  # mesh (= tissue) velocity of the last step
+        self._slope: np.ndarray | None = None  # du/dt of the last step, to extrapolate the species
+        self._orientation = np.sign(self.disc.signed_volumes)
         self.observers = list(observers)
         self.names = self.model.names
         self.t = 0.0
@@ -118,10 +128,13 @@ class Simulation:
         self.stats = Stats()
         self._active_count = np.array([self.disc.nv - len(x) for x in self.disc.inactive], float)
         self._segment = (0.0, 0.0, 0)  # (start, h, steps) of the current run of equal steps
+        self._measure()
+
+    def _measure(self) -> None:
+        """Volume, boundary area and worst element quality of the current mesh."""
         self.volume = float(self.disc.mass.sum())
         self.area = float(sum(summarize_boundary_area(self.disc).values()))
-        tets, _ = tetrahedra(self.mesh)
-        self.min_quality = float(element_quality(self.disc.points, tets).min())
+        self.min_quality = float(element_quality(self.disc.points, self.disc.tets).min())
 
     def initial_state(self) -> np.ndarray:
         """Initial vertex values (ns, nv) from the case's expressions and Dirichlet data."""
@@ -232,11 +245,12 @@ class Simulation:
                     break
                 n = max(1, math.ceil(remaining / h_target * (1 - 1e-9)))
                 h = remaining / n
+                x_old = self.disc.points
                 try:
                     with parallel(), np.errstate(all="ignore"):  # non-finite values are checked below
-                        result = self.scheme.step(self.t, h, self.u)
+                        result, geo_norm = self._attempt(h)
                 except np.linalg.LinAlgError:  # a singular stage matrix: the step is too large
-                    result = StepResult(self.u, None, converged=False)
+                    result, geo_norm = StepResult(self.u, None, converged=False), 0.0
                 finite = np.isfinite(result.u).all(axis=1)
                 bad = None if finite.all() else self.names[int(np.argmin(finite))]
                 if not tt.adaptive:
@@ -247,22 +261,25 @@ class Simulation:
                             t=self.t,
                             species=bad,
                         )
-                    self._accept(h, result.u, t_out if n == 1 else None)
+                    self._accept(h, result.u, t_out if n == 1 else None, x_old)
                     continue
                 if bad is not None or not result.converged:
                     norm, worst = math.inf, self.names.index(bad) if bad else 0
                 elif result.error is None:
-                    norm, worst = 0.5, 0
+                    norm, worst = max(0.5, geo_norm), 0
                 else:
                     norm, worst = self._error_norm(result.error, self.u, result.u)
+                    norm = max(norm, geo_norm)
                 if norm <= 1.0:
-                    self._accept(h, result.u, t_out if n == 1 else None)
+                    self._accept(h, result.u, t_out if n == 1 else None, x_old)
                     fac = 5.0 if norm == 0 else min(5.0, 0.9 * norm**-0.5)
                     proposal = min(h * fac, dt_max)
                     if proposal >= 1.25 * h_target or proposal < h:
                         h_target = min(_ladder_floor(proposal), dt_max)
                     continue
                 self.stats.rejected += 1
+                if self.growth is not None:
+                    self._move_to(x_old)
                 fac = 0.25 if not math.isfinite(norm) else max(0.2, 0.9 * norm**-0.5)
                 h_target = _ladder_floor(h * fac)
                 if h_target < dt_min:
@@ -280,7 +297,29 @@ class Simulation:
             for obs in self.observers:
                 obs.frame(self)
 
-    def _accept(self, h: float, u_new: np.ndarray, t_land: float | None) -> None:
+    def _attempt(self, h: float) -> tuple[StepResult, float]:
+        """One step; on a growing domain the mesh moves first. Returns the result and the
+        position error relative to its tolerance (``rtol`` times the domain's diameter)."""
+        if self.growth is None:
+            return self.scheme.step(self.t, h, self.u), 0.0
+        moved = self.scheme.before_move(self.t, self.u)
+        u_end = self.u if self._slope is None else self.u + h * self._slope
+        x_new, err_x = self.growth.advance(self.t, h, self.u, u_end)
+        if not np.isfinite(x_new).all():
+            return StepResult(self.u, None, converged=False), math.inf
+        self._move_to(x_new)
+        if np.any(np.sign(self.disc.signed_volumes) != self._orientation):  # an element inverted
+            return StepResult(self.u, None, converged=False), math.inf
+        geo = float(np.abs(err_x).max()) / (self.case.time.rtol * self.growth.length)
+        return self.scheme.step(self.t, h, self.u, moved), geo
+
+    def _move_to(self, points: np.ndarray) -> None:
+        self.disc.set_points(points)
+        self.scheme.kinetics.refresh()
+
+    def _accept(self, h: float, u_new: np.ndarray, t_land: float | None, x_old: np.ndarray) -> None:
+        if self.growth is not None:
+            self._accept_geometry(h, u_new, x_old)
         self.scheme.accepted(self.t, h, self.u, u_new)
         if self.case.solver.positive:
             self._clip_negative(u_new)
@@ -295,6 +334,29 @@ class Simulation:
         self.stats.accepted += 1
         for obs in self.observers:
             obs.step(self)
+
+    def _accept_geometry(self, h: float, u_new: np.ndarray, x_old: np.ndarray) -> None:
+        """Book-keeping of an accepted step on a growing domain; stop if elements degrade."""
+        x = self.disc.points
+        quality = element_quality(x, self.disc.tets)
+        worst = float(quality.min())
+        limit = self.case.remesh.min_quality
+        if worst < limit:
+            self._move_to(x_old)
+            raise MeshQualityError(
+                f"t = {self.t + h:.6g}: the worst element quality fell to {worst:.3g}, below "
+                f"remesh.min_quality = {limit:g} (element {int(quality.argmin())}); remeshing is not "
+                "available yet: stop earlier (time.t_end), grow more slowly, or use "
+                "growth.mesh_motion = 'elastic'",
+                t=self.t + h,
+                species=None,
+            )
+        self.velocity = (x - x_old) / h
+        self._slope = (u_new - self.u) / h
+        coords = self.mesh.ngmesh.Coordinates()
+        coords[:] = x
+        self.mesh.ngmesh.Update()
+        self._measure()
 
 
 def _failure(bad: str | None) -> str:

@@ -89,6 +89,16 @@ class StepResult:
     converged: bool = True
 
 
+@dataclass(frozen=True)
+class Moved:
+    """Start-of-step data of a step on a moving mesh: species masses (ns, nv) and the
+    reaction and diffusion rates as amounts per vertex, ``M f(u)`` and ``-D K u``."""
+
+    masses: np.ndarray
+    reaction: np.ndarray
+    diffusion: np.ndarray
+
+
 class Scheme(ABC):
     """Base class: one step of a time integrator on a :class:`Discretization`."""
 
@@ -100,9 +110,47 @@ class Scheme(ABC):
         self.kinetics = VertexKinetics(disc)
         self.D = np.array([sp.D for sp in disc.model.species])
 
+    #: whether the scheme can step on a moving mesh (see :meth:`before_move`)
+    moving = False
+
     @abstractmethod
-    def step(self, t: float, h: float, u: np.ndarray) -> StepResult:
-        """Advance ``u`` from ``t`` to ``t + h``; do not change any state but the scheme's own."""
+    def step(self, t: float, h: float, u: np.ndarray, moved: Moved | None = None) -> StepResult:
+        """Advance ``u`` from ``t`` to ``t + h``; do not change any state but the scheme's own.
+
+        On a moving mesh the discretization already has the end-of-step geometry and
+        ``moved`` carries what was computed on the start-of-step one.
+        """
+
+    def before_move(self, t: float, u: np.ndarray) -> Moved:
+        r"""What a step on a moving mesh needs from the start-of-step geometry.
+
+        With the tissue moving with the mesh, the amount :math:`w_v = m_v u_v` at a vertex
+        changes only by diffusion and reactions (Reynolds' transport theorem for the
+        transported basis functions):
+
+        .. math:: \dot w = -D K(t)\,u + M(t) f(u),
+
+        so the step works with amounts: the masses and both rates at the start.
+        """
+        disc = self.disc
+        m = np.array(disc.species_mass)
+        reaction = m * self.kinetics.rates(t, u)
+        diffusion = np.zeros_like(u)
+        for i, d in enumerate(self.D):
+            if d > 0:
+                diffusion[i] = -d * disc.apply_stiffness(u[i], i)
+        return Moved(m, reaction, diffusion)
+
+    def start_state(self, u: np.ndarray, moved: Moved | None) -> np.ndarray:
+        """The start values expressed on the end-of-step geometry: u·m_old/m_new (dilution)."""
+        if moved is None:
+            return u
+        m_new = np.array(self.disc.species_mass)
+        return np.divide(moved.masses * u, m_new, out=np.zeros_like(u), where=m_new > 0)
+
+    def per_new_mass(self, amount: np.ndarray) -> np.ndarray:
+        m_new = np.array(self.disc.species_mass)
+        return np.divide(amount, m_new, out=np.zeros_like(amount), where=m_new > 0)
 
     def accepted(self, t: float, h: float, u_old: np.ndarray, u_new: np.ndarray) -> None:  # noqa: B027 - optional hook
         """Called by the simulation after a step was accepted."""
@@ -175,8 +223,14 @@ class ROS2(Scheme):
                 z[i, disc.dirichlet[i][0]] = fixed[i]
         return z
 
-    def step(self, t: float, h: float, u: np.ndarray) -> StepResult:
+    moving = True
+
+    def step(self, t: float, h: float, u: np.ndarray, moved: Moved | None = None) -> StepResult:
         gh = self.gamma * h
+        u0 = self.start_state(u, moved)
+        # stage 1 rate: on a moving mesh the start-of-step amounts rate per end-of-step mass
+        f1 = self.rhs(t, u) if moved is None else self.per_new_mass(moved.reaction + moved.diffusion)
+        u = u0
         kin = self.kinetics
         jinv = None
         if not kin.empty:
@@ -190,7 +244,7 @@ class ROS2(Scheme):
         rates = [
             None if g is None else (g - u[i, self.disc.dirichlet[i][0]]) / h for i, g in enumerate(targets)
         ]
-        k1 = self._w_solve(gh, jinv, self.rhs(t, u), rates)
+        k1 = self._w_solve(gh, jinv, f1, rates)
         f2 = self.rhs(t + h, u + h * k1) - 2.0 * k1
         k2 = self._w_solve(gh, jinv, f2, [None if r is None else -r for r in rates])
         u_new = u + h * (1.5 * k1 + 0.5 * k2)
@@ -203,14 +257,21 @@ class IMEXEuler(_MilneEstimate):
 
     order = 1
 
-    def step(self, t: float, h: float, u: np.ndarray) -> StepResult:
+    moving = True
+
+    def step(self, t: float, h: float, u: np.ndarray, moved: Moved | None = None) -> StepResult:
         disc = self.disc
-        f = self.kinetics.rates(t, u)
         targets = self.dirichlet_targets(t + h)
-        u_new = u + h * f
+        if moved is None:
+            amount = np.array(disc.species_mass) * (u + h * self.kinetics.rates(t, u))
+        else:  # (M_new + hDK_new) u_new = M_old u + h M_old f(u)
+            amount = moved.masses * u + h * moved.reaction
+        u_new = self.per_new_mass(amount)
         for i, d in enumerate(self.D):
             if d > 0:
-                u_new[i] = disc.solver(h * d, i)(disc.species_mass[i] * u_new[i], targets[i])
+                u_new[i] = disc.solver(h * d, i)(amount[i], targets[i])
+            elif targets[i] is not None:
+                u_new[i, disc.dirichlet[i][0]] = targets[i]
         return StepResult(u_new, self.estimate(h, u, u_new))
 
 
@@ -278,7 +339,7 @@ class ImplicitEulerNewton(_MilneEstimate):
         self.ns = len(model.species)
         self.newton_iterations = 0
 
-    def step(self, t: float, h: float, u: np.ndarray) -> StepResult:
+    def step(self, t: float, h: float, u: np.ndarray, moved: Moved | None = None) -> StepResult:
         nv, ns = self.nv, self.ns
         self.dt.Set(h)
         self.time.Set(t + h)

@@ -1,0 +1,340 @@
+r"""Growing domains: where the vertices go in one step.
+
+The tissue moves with the mesh (material velocity = mesh velocity), so every vertex is
+a material point and the P1 basis functions are transported with it. Two growth laws:
+
+``velocity``
+    every vertex follows :math:`\dot x = v(x, t, X)` from three expressions.
+``normal``
+    the vertices of one boundary move along its outward unit normal with a speed
+    :math:`s(X, x, t)`; the vertices of the boundaries listed in ``fixed`` stay put;
+    those of the other outer boundaries slide (their normal displacement is zero); the
+    interior follows the boundary by a mesh-motion problem solved for the total
+    displacement on the reference (initial) mesh,
+
+    .. math:: -\nabla\cdot\sigma(d) = 0, \qquad d = x - X \text{ on the moving, fixed
+              and sliding vertices},
+
+    with :math:`\sigma(d) = \nabla d` (``laplace``: three scalar problems with one
+    factorized matrix) or the linear elastic stress stiffened by :math:`1/|T|`
+    (``elastic``: small elements resist distortion). Because the reference matrices do
+    not change, they are factorized once per mesh and each step costs back-substitutions
+    only; the interior depends on the boundary position alone, so no distortion builds up
+    from the history of the motion.
+
+Time integration of the boundary is Heun's method (explicit trapezoidal rule, order 2):
+the speed is evaluated at the start of the step and at the predicted end, with the
+species extrapolated to the end of the step from the previous step (so the coupling to
+the pattern keeps second order); ``h/2·(v_end − v_start)`` is the local error of the
+positions, which the step-size control weighs together with that of the species.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .case import Case
+from .discretization import Discretization
+from .errors import CaseError
+
+#: a vertex normal closer than this to a coordinate axis makes a sliding face "flat"
+_AXIS = 1.0 - 1e-9
+
+
+class Growth:
+    """Base class: ``advance`` proposes the vertex positions at the end of a step."""
+
+    def __init__(self, case: Case, disc: Discretization):
+        self.case = case
+        self.disc = disc
+        self.reference = disc.material  # material coordinates X0, Y0, Z0 (the mesh at t = 0)
+        self.parameters = dict(case.parameters)
+        extent = self.reference.max(axis=0) - self.reference.min(axis=0)
+        self.length = float(np.linalg.norm(extent))  # scale of the position error
+
+    def env(self, x: np.ndarray, t: float, u: np.ndarray, verts=slice(None)) -> dict:
+        env = {
+            "x": x[:, 0],
+            "y": x[:, 1],
+            "z": x[:, 2],
+            "X0": self.reference[verts, 0],
+            "Y0": self.reference[verts, 1],
+            "Z0": self.reference[verts, 2],
+            "t": t,
+        }
+        env.update(zip(self.disc.model.names, u[:, verts], strict=True))
+        return env
+
+    def advance(self, t: float, h: float, u: np.ndarray, u_end: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Positions at t + h and their local error estimate, both (nv, 3)."""
+        raise NotImplementedError
+
+
+class VelocityGrowth(Growth):
+    """Every vertex follows the prescribed velocity field."""
+
+    def __init__(self, case: Case, disc: Discretization):
+        super().__init__(case, disc)
+        self.velocity = [e.substitute(self.parameters) for e in case.growth_velocity]
+
+    def field(self, x: np.ndarray, t: float, u: np.ndarray) -> np.ndarray:
+        env = self.env(x, t, u)
+        with np.errstate(all="ignore"):
+            return np.stack([np.broadcast_to(e.numpy(env), (len(x),)) for e in self.velocity], axis=1)
+
+    def advance(self, t, h, u, u_end):
+        x = self.disc.points
+        v0 = self.field(x, t, u)
+        v1 = self.field(x + h * v0, t + h, u_end)
+        return x + 0.5 * h * (v0 + v1), 0.5 * h * (v1 - v0)
+
+
+class NormalGrowth(Growth):
+    """One boundary moves along its outward normal; the interior follows."""
+
+    def __init__(self, case: Case, disc: Discretization):
+        super().__init__(case, disc)
+        g = case.growth
+        names = list(dict.fromkeys(disc.mesh.GetBoundaries()))
+        for b in (g.boundary, *g.fixed):
+            if b not in names:
+                from .case import _suggest
+
+                key = "growth.boundary" if b == g.boundary else "growth.fixed"
+                raise CaseError(
+                    f"{key}: unknown boundary '{b}'{_suggest(b, names)} (boundaries of this geometry: {', '.join(names)})"
+                )
+        self.speed = case.growth_speed.substitute(self.parameters)
+        faces = disc._faces  # (side 1, side 2) domain names per face descriptor
+        ids = [i for i, n in enumerate(disc.mesh.GetBoundaries()) if n == g.boundary]
+        sides = {s for i in ids for s in faces[i]} - {None}
+        region = g.region
+        if region is None:
+            outer = any(None in faces[i] for i in ids)
+            if outer or len(sides) == 1:
+                region = next(iter(sides))
+            else:  # an interface: the normal points out of the smaller tissue
+                region = min(sides, key=lambda d: disc.domain_mass[d].sum())
+        elif region not in sides:
+            raise CaseError(
+                f"growth.region: boundary '{g.boundary}' does not bound region '{region}' "
+                f"(it lies between {' and '.join(sorted(sides))})"
+            )
+        self.region = region
+        tris, index = disc.tris, disc._tri_boundary
+        self.tris = tris[np.isin(index, ids)]
+        self.tri_sign = _outward_signs(disc, self.tris, region)
+        self.moving = np.unique(self.tris)
+        bnames = disc.mesh.GetBoundaries()
+        fixed_ids = [i for i, n in enumerate(bnames) if n in g.fixed]
+        fixed = np.unique(tris[np.isin(index, fixed_ids)])
+        # sliding: outer faces that neither move nor are fixed
+        slide_ids = [
+            i for i, n in enumerate(bnames) if n != g.boundary and n not in g.fixed and None in faces[i]
+        ]
+        self.sliding_tris = [tris[index == i] for i in slide_ids]
+        self.fixed = fixed
+        sliding = (
+            np.unique(np.concatenate([t.ravel() for t in self.sliding_tris]))
+            if slide_ids
+            else np.zeros(0, int)
+        )
+        self.sliding = np.setdiff1d(sliding, np.union1d(self.moving, fixed))
+        # constraints of every vertex on a sliding face (including moving ones on the rim):
+        # the unit normals of its sliding faces, computed on the reference mesh
+        self._slide_normals = [_vertex_normals(self.reference, t, disc.nv) for t in self.sliding_tris]
+        self.motion = _make_motion(
+            case.growth.mesh_motion, disc, self.reference, self.moving, fixed, self.sliding
+        )
+
+    def boundary_velocity(self, x: np.ndarray, t: float, u: np.ndarray) -> np.ndarray:
+        """Velocity of the moving vertices, (len(moving), 3), with the rim constraints applied."""
+        n = _vertex_normals(x, self.tris, self.disc.nv, self.tri_sign)[self.moving]
+        env = self.env(x[self.moving], t, u, self.moving)
+        with np.errstate(all="ignore"):
+            s = np.broadcast_to(self.speed.numpy(env), (len(self.moving),))
+        v = s[:, None] * n
+        v[np.isin(self.moving, self.fixed)] = 0.0
+        return self._slide(v, self.moving)
+
+    def _slide(self, v: np.ndarray, verts: np.ndarray) -> np.ndarray:
+        """Remove the normal components of every sliding face a vertex lies on."""
+        for normals in self._slide_normals:
+            nv = normals[verts]
+            on = np.linalg.norm(nv, axis=1) > 0
+            v[on] -= np.einsum("ij,ij->i", v[on], nv[on])[:, None] * nv[on]
+        return v
+
+    def advance(self, t, h, u, u_end):
+        x = self.disc.points
+        xb = x.copy()
+        v0 = self.boundary_velocity(x, t, u)
+        xb[self.moving] = x[self.moving] + h * v0
+        v1 = self.boundary_velocity(xb, t + h, u_end)
+        moved = x[self.moving] + 0.5 * h * (v0 + v1)
+        disp = self.motion.extend(moved - self.reference[self.moving], self._slide)
+        err = np.zeros_like(x)
+        err[self.moving] = 0.5 * h * (v1 - v0)
+        return self.reference + disp, err
+
+
+def make_growth(case: Case, disc: Discretization) -> Growth | None:
+    """The growth law of a case, or None for a fixed domain."""
+    kind = case.growth.kind
+    if kind is None:
+        return None
+    return VelocityGrowth(case, disc) if kind == "velocity" else NormalGrowth(case, disc)
+
+
+# ----------------------------------------------------------------------------- geometry
+
+
+def _vertex_normals(x: np.ndarray, tris: np.ndarray, nv: int, sign: np.ndarray | None = None) -> np.ndarray:
+    """Area-weighted unit vertex normals of a triangle set (zero off the set), (nv, 3)."""
+    fn = np.cross(x[tris[:, 1]] - x[tris[:, 0]], x[tris[:, 2]] - x[tris[:, 0]])
+    if sign is not None:
+        fn *= sign[:, None]
+    out = np.zeros((nv, 3))
+    for k in range(3):
+        for c in range(3):
+            out[:, c] += np.bincount(tris[:, k], fn[:, c], nv)
+    norm = np.linalg.norm(out, axis=1)
+    on = norm > 0
+    out[on] /= norm[on, None]
+    return out
+
+
+def _outward_signs(disc: Discretization, tris: np.ndarray, region: str) -> np.ndarray:
+    """+1 or -1 per triangle so that its normal points out of ``region``."""
+    d = disc.domains.index(region)
+    tets = disc.tets[disc._tet_domain_name == d]
+    nv = disc.nv
+    faces, opposite = [], []
+    for k in range(4):
+        others = [j for j in range(4) if j != k]
+        faces.append(np.sort(tets[:, others], axis=1))
+        opposite.append(tets[:, k])
+    faces = np.concatenate(faces)
+    opposite = np.concatenate(opposite)
+    keys = (faces[:, 0] * nv + faces[:, 1]) * nv + faces[:, 2]
+    order = np.argsort(keys)
+    keys = keys[order]
+    st = np.sort(tris, axis=1)
+    want = (st[:, 0] * nv + st[:, 1]) * nv + st[:, 2]
+    pos = np.searchsorted(keys, want)
+    if not np.array_equal(keys[np.minimum(pos, len(keys) - 1)], want):  # pragma: no cover - mesh invariant
+        raise RuntimeError(f"a boundary triangle has no tetrahedron in region '{region}'")
+    opp = disc.points[opposite[order][pos]]
+    x = disc.points
+    fn = np.cross(x[tris[:, 1]] - x[tris[:, 0]], x[tris[:, 2]] - x[tris[:, 0]])
+    return np.where(np.einsum("ij,ij->i", fn, x[tris[:, 0]] - opp) > 0, 1.0, -1.0)
+
+
+# ----------------------------------------------------------------------------- mesh motion
+
+
+class _LaplaceMotion:
+    """Harmonic extension of the boundary displacement, per component, on the reference mesh.
+
+    Two factorizations per mesh: one with the moving and fixed vertices prescribed (the
+    sliding ones free: they find their place), then, if there are sliding vertices, one
+    with them prescribed too, after their normal displacement has been removed.
+    """
+
+    def __init__(self, disc: Discretization, reference, moving, fixed, sliding):
+        ngs = disc.ngs
+        self.ngs = ngs
+        self.nv = disc.nv
+        # the stiffness of the reference mesh: the one the discretization has now, at t = 0
+        self.mat = disc.stiffness.CreateMatrix()
+        self.mat.AsVector().FV().NumPy()[:] = disc.stiffness.AsVector().FV().NumPy()
+        self.moving, self.fixed, self.sliding = moving, fixed, sliding
+        self.disc = disc
+        self.inv1 = self._inverse(np.union1d(moving, fixed))
+        self.inv2 = self._inverse(np.union1d(np.union1d(moving, fixed), sliding)) if len(sliding) else None
+        self.rhs = self.mat.CreateColVector()
+        self.sol = self.mat.CreateColVector()
+
+    def _inverse(self, prescribed: np.ndarray):
+        free = self.ngs.BitArray(self.nv)
+        free.Set()
+        for d in prescribed:
+            free.Clear(int(d))
+        self.disc.factorizations += 1
+        return self.mat.Inverse(free, inverse="sparsecholesky")
+
+    def _solve(self, inv, prescribed: np.ndarray, values: np.ndarray) -> np.ndarray:
+        out = np.zeros((self.nv, 3))
+        for c in range(3):
+            g = np.zeros(self.nv)
+            g[prescribed] = values[:, c]
+            self.sol.FV().NumPy()[:] = g
+            self.rhs.data = self.mat * self.sol
+            self.rhs.FV().NumPy()[:] *= -1.0
+            self.sol.data = inv * self.rhs
+            out[:, c] = g + self.sol.FV().NumPy()
+            out[prescribed, c] = values[:, c]
+        return out
+
+    def extend(self, moving_disp: np.ndarray, slide) -> np.ndarray:
+        fixed_only = np.setdiff1d(self.fixed, self.moving)
+        pres = np.concatenate([self.moving, fixed_only])
+        vals = np.concatenate([moving_disp, np.zeros((len(fixed_only), 3))])
+        d = self._solve(self.inv1, pres, vals)
+        if self.inv2 is None:
+            return d
+        ds = slide(d[self.sliding].copy(), self.sliding)
+        pres2 = np.concatenate([pres, self.sliding])
+        return self._solve(self.inv2, pres2, np.concatenate([vals, ds]))
+
+
+class _ElasticMotion(_LaplaceMotion):
+    """Linear elasticity stiffened by 1/|T| on the reference mesh, solved by CG from the last solution."""
+
+    def __init__(self, disc: Discretization, reference, moving, fixed, sliding):
+        ngs = disc.ngs
+        self.ngs = ngs
+        self.nv = disc.nv
+        self.disc = disc
+        self.moving, self.fixed, self.sliding = moving, fixed, sliding
+        fes = ngs.VectorH1(disc.mesh, order=1)
+        u, v = fes.TnT()
+        eps = lambda w: 0.5 * (ngs.grad(w) + ngs.grad(w).trans)  # noqa: E731
+        stiff = ngs.specialcf.mesh_size ** (-3)  # ~ 1/|T|: small elements resist
+        self.form = ngs.BilinearForm(
+            stiff * (2 * ngs.InnerProduct(eps(u), eps(v)) + ngs.div(u) * ngs.div(v)) * ngs.dx, symmetric=True
+        ).Assemble()
+        self.mat = self.form.mat
+        self.fes = fes
+        self.rhs = self.mat.CreateColVector()
+        self.sol = self.mat.CreateColVector()
+        self.last = np.zeros(3 * self.nv)
+        self.inv1 = self._cg(np.union1d(moving, fixed))
+        self.inv2 = self._cg(np.union1d(np.union1d(moving, fixed), sliding)) if len(sliding) else None
+
+    def _cg(self, prescribed: np.ndarray):
+        free = self.ngs.BitArray(3 * self.nv)
+        free.Set()
+        for c in range(3):  # VectorH1 is component-blocked
+            for d in prescribed:
+                free.Clear(int(c * self.nv + d))
+        return self.ngs.la.CGSolver(self.mat, self.mat.CreateSmoother(free), tol=1e-10, maxiter=10000)
+
+    def _solve(self, inv, prescribed, values):
+        g = self.last.reshape(3, -1).copy()  # initial guess: the previous displacement
+        g[:, prescribed] = values.T
+        self.sol.FV().NumPy()[:] = g.ravel()
+        self.rhs.data = self.mat * self.sol
+        self.rhs.FV().NumPy()[:] *= -1.0
+        dx = self.rhs.CreateVector()
+        dx.data = inv * self.rhs
+        out = g.ravel() + dx.FV().NumPy()
+        self.last = out.copy()
+        d = out.reshape(3, -1).T.copy()
+        d[prescribed] = values
+        return d
+
+
+def _make_motion(kind: str, disc, reference, moving, fixed, sliding):
+    cls = _ElasticMotion if kind == "elastic" else _LaplaceMotion
+    return cls(disc, reference, moving, fixed, sliding)
