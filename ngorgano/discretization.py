@@ -92,6 +92,8 @@ class Discretization:
         self.regions = [sp.region for sp in model.species]
         self._cache: OrderedDict[tuple, Callable] = OrderedDict()
         self._cache_size = cache_size
+        self._free: dict[bytes, object] = {}
+        self._bsel: dict[tuple[str, str | None], np.ndarray] = {}
         self._vec_in = self.stiffness.CreateColVector()
         self._vec_out = self.stiffness.CreateColVector()
         self.factorizations = 0
@@ -112,30 +114,38 @@ class Discretization:
         """
         self.points = points
         p = points[self.tets]
-        edges = p[:, 1:] - p[:, :1]  # (ne, 3, 3): rows x1-x0, x2-x0, x3-x0
-        self.signed_volumes = np.linalg.det(edges) / 6.0
+        e1, e2, e3 = p[:, 1] - p[:, 0], p[:, 2] - p[:, 0], p[:, 3] - p[:, 0]
+        c23, c31, c12 = np.cross(e2, e3), np.cross(e3, e1), np.cross(e1, e2)
+        det = np.einsum("ij,ij->i", e1, c23)
+        self.signed_volumes = det / 6.0
         vol = np.abs(self.signed_volumes)
-        # barycentric gradients: the columns of edges^{-1} are grad λ1..λ3
-        g = np.linalg.inv(edges)
-        grads = np.concatenate([-g.sum(axis=2, keepdims=True), g], axis=2)  # (ne, 3, 4)
-        ke = np.einsum("eki,ekj->eij", grads, grads) * vol[:, None, None]  # (ne, 4, 4)
+        # barycentric gradients: grad λ1 = (e2×e3)/det, ..., grad λ0 = -(sum of the others)
+        g = np.stack([c23, c31, c12], axis=1) / det[:, None, None]  # (ne, 3 vertices, 3 coords)
+        grads = np.concatenate([-g.sum(axis=1, keepdims=True), g], axis=1)  # (ne, 4, 3)
+        ke = (grads @ grads.transpose(0, 2, 1)) * vol[:, None, None]  # (ne, 4, 4)
         nnz = len(self.stiffness.AsVector())
         self._values = {}
         self.domain_mass = {}
+        self.domain_mass = {}
         for d, name in enumerate(self.domains):
             sel = self._tet_domain_name == d
-            k = np.bincount(self._pair_index[sel].ravel(), ke[sel].ravel(), nnz)
             dm = np.zeros(self.nv)
             for j in range(4):
                 dm += np.bincount(self.tets[sel, j], vol[sel] / 4, self.nv)
-            m = np.zeros(nnz)
-            m[self._diag_index] = dm
-            self._values[name] = (k, m)
             self.domain_mass[name] = dm
         self.mass = sum(self.domain_mass.values())
-        mall = np.zeros(nnz)
-        mall[self._diag_index] = self.mass
-        self._values[None] = (sum(v[0] for v in self._values.values()), mall)
+
+        def values(sel, mass):
+            k = np.bincount(self._pair_index[sel].ravel(), ke[sel].ravel(), nnz)
+            m = np.zeros(nnz)
+            m[self._diag_index] = mass
+            return k, m
+
+        # the whole domain, and each domain a species is restricted to
+        self._values = {None: values(slice(None), self.mass)}
+        for name in {r for r in self.regions if r is not None}:
+            sel = self._tet_domain_name == self.domains.index(name)
+            self._values[name] = values(sel, self.domain_mass[name])
         self.stiffness.AsVector().FV().NumPy()[:] = self._values[None][0]
         self._stiffness_of: dict[str | None, object] = {None: self.stiffness}
         # Gershgorin bound of the spectrum of M_L^{-1} K; cond(M_L + cK) <= 1 + c*bound
@@ -150,6 +160,7 @@ class Discretization:
             for r in self.regions
         ]
         self._bmass: dict[tuple[str, str | None], np.ndarray] = {}
+        self._areas = None
         self.boundary_mass = {name: self.boundary_mass_of(name) for name in self.model.boundaries}
         self._cache.clear()
 
@@ -162,6 +173,15 @@ class Discretization:
             out.append(tuple(materials[d - 1] if d > 0 else None for d in (fd.domin, fd.domout)))
         return out
 
+    def free_dofs(self, prescribed: np.ndarray):
+        """An NGSolve BitArray of the vertices not in ``prescribed`` (cached per set)."""
+        key = np.asarray(prescribed, np.int64).tobytes()
+        if key not in self._free:
+            mask = np.ones(self.nv, bool)
+            mask[prescribed] = False
+            self._free[key] = self.ngs.BitArray(mask.tolist())
+        return self._free[key]
+
     def boundary_mass_of(self, name: str, region: str | None = None) -> np.ndarray:
         """Lumped boundary mass m^b_v = ∫_Γb φ_v (exact for P1) of the faces of ``name``.
 
@@ -170,17 +190,19 @@ class Discretization:
         """
         key = (name, region)
         if key not in self._bmass:
-            tris, index = self.tris, self._tri_boundary
-            area = triangle_areas(self.points, tris)
-            ids = [
-                i
-                for i, n in enumerate(self.mesh.GetBoundaries())
-                if n == name and (region is None or region in self._faces[i])
-            ]
-            sel = np.isin(index, ids)
+            if self._areas is None:
+                self._areas = triangle_areas(self.points, self.tris)
+            if key not in self._bsel:
+                ids = [
+                    i
+                    for i, n in enumerate(self.mesh.GetBoundaries())
+                    if n == name and (region is None or region in self._faces[i])
+                ]
+                self._bsel[key] = np.flatnonzero(np.isin(self._tri_boundary, ids))
+            sel = self._bsel[key]
             mb = np.zeros(self.nv)
             for k in range(3):
-                mb += np.bincount(tris[sel, k], area[sel] / 3, self.nv)
+                mb += np.bincount(self.tris[sel, k], self._areas[sel] / 3, self.nv)
             self._bmass[key] = mb
         return self._bmass[key]
 
@@ -294,15 +316,11 @@ class _System:
     """M_L + cK with its Dirichlet vertices, solved by CG or a cached Cholesky factor."""
 
     def __init__(self, disc: Discretization, c: float, region: str | None, dofs: np.ndarray):
-        ngs = disc.ngs
         self.disc, self.dofs = disc, dofs
         kvals, mvals = disc._region_values(region)
         self.mat = disc.stiffness.CreateMatrix()
         self.mat.AsVector().FV().NumPy()[:] = mvals + c * kvals
-        self.free = ngs.BitArray(disc.nv)
-        self.free.Set()
-        for d in dofs:
-            self.free.Clear(int(d))
+        self.free = disc.free_dofs(dofs)
         self.cond = 1.0 + c * disc.stiffness_bound  # bound of the condition number
         self.uses = 0
         self.direct = disc.linear == "direct" and self.cond > CG_FIRST_UNTIL

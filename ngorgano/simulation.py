@@ -130,11 +130,13 @@ class Simulation:
         self._segment = (0.0, 0.0, 0)  # (start, h, steps) of the current run of equal steps
         self._measure()
 
-    def _measure(self) -> None:
+    def _measure(self, quality: np.ndarray | None = None) -> None:
         """Volume, boundary area and worst element quality of the current mesh."""
         self.volume = float(self.disc.mass.sum())
         self.area = float(sum(summarize_boundary_area(self.disc).values()))
-        self.min_quality = float(element_quality(self.disc.points, self.disc.tets).min())
+        if quality is None:
+            quality = element_quality(self.disc.points, self.disc.tets)
+        self.min_quality = float(quality.min())
 
     def initial_state(self) -> np.ndarray:
         """Initial vertex values (ns, nv) from the case's expressions and Dirichlet data."""
@@ -356,7 +358,7 @@ class Simulation:
         coords = self.mesh.ngmesh.Coordinates()
         coords[:] = x
         self.mesh.ngmesh.Update()
-        self._measure()
+        self._measure(quality)
 
 
 def _failure(bad: str | None) -> str:

@@ -22,7 +22,7 @@ more meshes, each in a fresh process for its peak memory), and peak RSS.
 Run::
 
     python scripts/benchmark.py                 # everything, ~20-30 min on 2 cores
-    python scripts/benchmark.py --only scaling  # one part
+    python scripts/benchmark.py --only scaling  # one part (turing, newton, stiff, scaling, growth)
     python scripts/benchmark.py --json bench.json
 """
 
@@ -301,9 +301,73 @@ def scaling(sizes=(0.12, 0.075, 0.058, 0.045), steps=20):
     return {"rows": rows, "exponent": slope}
 
 
+# ----------------------------------------------------------------------------- growth
+
+
+class _Timer:
+    """Wrap a bound method and add its wall time to a bucket."""
+
+    def __init__(self, buckets: dict, key: str, func):
+        self.buckets, self.key, self.func = buckets, key, func
+
+    def __call__(self, *args, **kwargs):
+        t0 = time.perf_counter()
+        try:
+            return self.func(*args, **kwargs)
+        finally:
+            self.buckets[self.key] = self.buckets.get(self.key, 0.0) + time.perf_counter() - t0
+
+
+def growth(maxh: float = 20.0, t_end: float = 80.0, runs: int = 3):
+    print(f"\n== growth: lung_growth (maxh {maxh}, t_end {t_end}), share of step time, median of {runs} runs")
+    rows = []
+    for motion in ("laplace", "elastic"):
+        shares, walls, steps = [], [], []
+        for _ in range(runs):
+            case = ngorgano.load_case(
+                "lung_growth",
+                [f"geometry.maxh={maxh}", f"time.t_end={t_end}", f"growth.mesh_motion='{motion}'"],
+            )
+            mesh = ngorgano.build_mesh(case.geometry)
+            sim = ngorgano.Simulation(case, mesh=mesh)
+            b: dict[str, float] = {}
+            # mesh motion: the boundary's Heun step and the extension solve, then the new
+            # geometry (K, M_L, boundary masses) for the step
+            sim.growth.advance = _Timer(b, "motion", sim.growth.advance)
+            sim.disc.set_points = _Timer(b, "geometry", sim.disc.set_points)
+            # reaction-diffusion: the start-of-step rates and the ROS2 stages
+            sim.scheme.before_move = _Timer(b, "rd", sim.scheme.before_move)
+            sim.scheme.step = _Timer(b, "rd", sim.scheme.step)
+            t0 = time.perf_counter()
+            sim.run()
+            wall = time.perf_counter() - t0
+            total = sum(b.values())
+            shares.append({k: v / total for k, v in b.items()})
+            walls.append(wall)
+            steps.append(sim.stats.accepted + sim.stats.rejected)
+        med = {k: statistics.median(s[k] for s in shares) for k in shares[0]}
+        row = {
+            "mesh_motion": motion,
+            "tets": mesh.ne,
+            "steps": statistics.median(steps),
+            "wall_s": statistics.median(walls),
+            "share_motion": med["motion"],
+            "share_geometry": med["geometry"],
+            "share_rd": med["rd"],
+        }
+        rows.append(row)
+        print(
+            f"  {motion:<8} {row['tets']} tets  {row['steps']:.0f} steps  wall {row['wall_s']:.1f} s  "
+            f"mesh motion {100 * row['share_motion']:.1f}%  geometry update {100 * row['share_geometry']:.1f}%  "
+            f"reaction-diffusion {100 * row['share_rd']:.1f}%",
+            flush=True,
+        )
+    return rows
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--only", choices=["turing", "newton", "stiff", "scaling"])
+    p.add_argument("--only", choices=["turing", "newton", "stiff", "scaling", "growth"])
     p.add_argument("--json", help="write the results here")
     p.add_argument("--worker", nargs=2, help=argparse.SUPPRESS)
     args = p.parse_args()
@@ -337,6 +401,8 @@ def main() -> None:
         )
     if args.only in (None, "scaling"):
         results["scaling"] = scaling()
+    if args.only in (None, "growth"):
+        results["growth"] = growth()
     results["peak_rss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     print(f"\npeak RSS of this process: {results['peak_rss_mb']:.0f} MB")
     if args.json:
