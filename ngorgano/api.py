@@ -9,7 +9,7 @@ from pathlib import Path
 from .case import Case, load_case
 from .errors import NgorganoError
 from .observers import History, Progress, ProgressInfo, RunDirectory
-from .simulation import Observer, Result, Simulation
+from .simulation import Observer, Result, Simulation, located
 from .threads import set_threads
 
 
@@ -56,7 +56,8 @@ def run(
         obs.append(Progress(progress))
     obs.extend(observers)
     start = _clock.time()
-    sim = Simulation(case, mesh=mesh, observers=obs)
+    with located(case):
+        sim = Simulation(case, mesh=mesh, observers=obs)
     status, message = "completed", None
     try:
         sim.run()

@@ -200,7 +200,7 @@ class RemeshSettings:
     enabled: bool = True
 
 
-GROWTH_KINDS = ("velocity", "normal")
+GROWTH_KINDS = ("velocity", "normal")  # or "none" (the default): a fixed domain
 MESH_MOTIONS = ("laplace", "elastic")
 
 SECTION_KEYS = {
@@ -468,10 +468,14 @@ def _validate(case: Case) -> None:
 
 def _validate_growth(case: Case, params: dict[str, float], names: list[str], space: tuple[str, ...]) -> None:
     g = case.growth
+    if g.kind == "none":  # the documented default, spelt out
+        object.__setattr__(g, "kind", None)
     if g.kind is None:
         for key in ("velocity", "boundary", "speed", "region"):
             if getattr(g, key) is not None:
                 raise CaseError(f"growth.{key}: set growth.kind ({' or '.join(GROWTH_KINDS)}) first")
+        if g.fixed:
+            raise CaseError(f"growth.fixed: set growth.kind ({' or '.join(GROWTH_KINDS)}) first")
         return
     if g.kind not in GROWTH_KINDS:
         raise CaseError(
@@ -480,12 +484,19 @@ def _validate_growth(case: Case, params: dict[str, float], names: list[str], spa
         )
     allowed = (*params, *names, *space)
     if g.kind == "velocity":
-        for key in ("boundary", "speed"):
+        for key in ("boundary", "speed", "region"):
             if getattr(g, key) is not None:
                 raise CaseError(f"growth.{key}: only for growth.kind = 'normal'")
+        if g.fixed:
+            raise CaseError("growth.fixed: only for growth.kind = 'normal'")
+        if g.mesh_motion != "laplace":
+            raise CaseError(
+                "growth.mesh_motion: only for growth.kind = 'normal' (the velocity moves every vertex)"
+            )
         v = g.velocity
         if not isinstance(v, list | tuple) or len(v) != 3:
-            raise CaseError(f"growth.velocity: expected a list of three expressions, got {v!r}")
+            shown = list(v) if isinstance(v, tuple) else v
+            raise CaseError(f"growth.velocity: expected a list of three expressions, got {shown!r}")
         exprs = tuple(_expression(e, f"growth.velocity[{i}]", allowed) for i, e in enumerate(v))
         object.__setattr__(case, "growth_velocity", exprs)
         return

@@ -69,18 +69,25 @@ class Growth:
         """Positions at t + h and their local error estimate, both (nv, 3)."""
         raise NotImplementedError
 
+    def velocity(self, t: float, u: np.ndarray) -> np.ndarray:
+        """The vertex velocities (nv, 3) of the current state."""
+        raise NotImplementedError
+
 
 class VelocityGrowth(Growth):
     """Every vertex follows the prescribed velocity field."""
 
     def __init__(self, case: Case, disc: Discretization):
         super().__init__(case, disc)
-        self.velocity = [e.substitute(self.parameters) for e in case.growth_velocity]
+        self.components = [e.substitute(self.parameters) for e in case.growth_velocity]
 
     def field(self, x: np.ndarray, t: float, u: np.ndarray) -> np.ndarray:
         env = self.env(x, t, u)
         with np.errstate(all="ignore"):
-            return np.stack([np.broadcast_to(e.numpy(env), (len(x),)) for e in self.velocity], axis=1)
+            return np.stack([np.broadcast_to(e.numpy(env), (len(x),)) for e in self.components], axis=1)
+
+    def velocity(self, t, u):
+        return self.field(self.disc.points, t, u)
 
     def advance(self, t, h, u, u_end):
         x = self.disc.points
@@ -164,6 +171,10 @@ class NormalGrowth(Growth):
             on = np.linalg.norm(nv, axis=1) > 0
             v[on] -= np.einsum("ij,ij->i", v[on], nv[on])[:, None] * nv[on]
         return v
+
+    def velocity(self, t, u):
+        # the extension is linear: that of the boundary velocity is the interior velocity
+        return self.motion.extend(self.boundary_velocity(self.disc.points, t, u), self._slide, keep=False)
 
     def advance(self, t, h, u, u_end):
         x = self.disc.points
@@ -276,7 +287,9 @@ class _LaplaceMotion:
             out[prescribed, c] = values[:, c]
         return out
 
-    def extend(self, moving_disp: np.ndarray, slide) -> np.ndarray:
+    def extend(self, moving_disp: np.ndarray, slide, keep: bool = True) -> np.ndarray:
+        """Extend the moving vertices' displacement to every vertex (``keep``: it is the
+        motion's new state; else a one-off, e.g. of a velocity)."""
         fixed_only = np.setdiff1d(self.fixed, self.moving)
         pres = np.concatenate([self.moving, fixed_only])
         vals = np.concatenate([moving_disp, np.zeros((len(fixed_only), 3))])
@@ -319,6 +332,13 @@ class _ElasticMotion(_LaplaceMotion):
             for d in prescribed:
                 free.Clear(int(c * self.nv + d))
         return self.ngs.la.CGSolver(self.mat, self.mat.CreateSmoother(free), tol=1e-10, maxiter=10000)
+
+    def extend(self, moving_disp: np.ndarray, slide, keep: bool = True) -> np.ndarray:
+        last = self.last
+        out = super().extend(moving_disp, slide, keep)
+        if not keep:
+            self.last = last
+        return out
 
     def _solve(self, inv, prescribed, values):
         g = self.last.reshape(3, -1).copy()  # initial guess: the previous displacement

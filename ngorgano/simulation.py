@@ -104,7 +104,13 @@ class Simulation:
 
     def __init__(self, case: Case, mesh=None, observers: Iterable[Observer] = ()):
         self.case = case
-        self.mesh = mesh if mesh is not None else build_mesh(case.geometry)
+        if mesh is None:
+            mesh = build_mesh(case.geometry)
+        elif case.growth.kind is not None:  # the run moves its mesh: leave the caller's alone
+            import ngsolve as ngs
+
+            mesh = ngs.Mesh(mesh.ngmesh.Copy())
+        self.mesh = mesh
         self.model: Model = build_model(
             case, tuple(self.mesh.GetBoundaries()), tuple(self.mesh.GetMaterials())
         )
@@ -117,7 +123,6 @@ class Simulation:
                 f"solver.scheme: '{case.solver.scheme}' cannot run on a growing domain "
                 f"(growth.kind = '{case.growth.kind}'); use ros2 or imex"
             )
-        self.velocity = np.zeros((self.disc.nv, 3))  # mesh (= tissue) velocity of the last step
         self._slope: np.ndarray | None = None  # du/dt of the last step, to extrapolate the species
         self._orientation = np.sign(self.disc.signed_volumes)
         self.observers = list(observers)
@@ -125,6 +130,10 @@ class Simulation:
         self.t = 0.0
         self.dt = 0.0
         self.u = self.initial_state()
+        # mesh (= tissue) velocity: at t = 0 that of the growth law, then that of the last step
+        self.velocity = (
+            np.zeros((self.disc.nv, 3)) if self.growth is None else self.growth.velocity(0.0, self.u)
+        )
         self.stats = Stats()
         self._active_count = np.array([self.disc.nv - len(x) for x in self.disc.inactive], float)
         self._segment = (0.0, 0.0, 0)  # (start, h, steps) of the current run of equal steps
@@ -348,8 +357,8 @@ class Simulation:
             raise MeshQualityError(
                 f"t = {self.t + h:.6g}: the worst element quality fell to {worst:.3g}, below "
                 f"remesh.min_quality = {limit:g} (element {int(quality.argmin())}); remeshing is not "
-                "available yet: stop earlier (time.t_end), grow more slowly, or use "
-                "growth.mesh_motion = 'elastic'",
+                "available yet: stop earlier (time.t_end) or grow more slowly"
+                + (", or use growth.mesh_motion = 'elastic'" if self.case.growth.kind == "normal" else ""),
                 t=self.t + h,
                 species=None,
             )
@@ -410,7 +419,7 @@ def located(case: Case):
 def mesh_summary(case: Case):
     """Check everything but time stepping: scheme, mesh, regions; summarize the mesh."""
     with located(case):
-        get_scheme(case.solver.scheme)
         mesh = build_mesh(case.geometry)
-        build_model(case, tuple(mesh.GetBoundaries()), tuple(mesh.GetMaterials()))
-    return mesh, summarize(mesh)
+        summary = summarize(mesh)
+        Simulation(case, mesh=mesh)  # binds the model, the scheme and the growth law
+    return mesh, summary
