@@ -37,8 +37,9 @@ from .case import Case
 from .discretization import Discretization
 from .errors import CaseError
 
-#: a vertex normal closer than this to a coordinate axis makes a sliding face "flat"
-_AXIS = 1.0 - 1e-9
+#: up to this many unknowns the elastic mesh-motion matrix (constant: it lives on the
+#: reference mesh) is factorized once; beyond, CG from the previous solution is cheaper
+DIRECT_ELASTIC_DOFS = 60_000
 
 
 class Growth:
@@ -322,6 +323,8 @@ class _ElasticMotion(_LaplaceMotion):
         self.rhs = self.mat.CreateColVector()
         self.sol = self.mat.CreateColVector()
         self.last = np.zeros(3 * self.nv)
+        self._unit: dict[int, float] = {}
+        self.iterations = 0
         self.inv1 = self._cg(np.union1d(moving, fixed))
         self.inv2 = self._cg(np.union1d(np.union1d(moving, fixed), sliding)) if len(sliding) else None
 
@@ -331,6 +334,9 @@ class _ElasticMotion(_LaplaceMotion):
         for c in range(3):  # VectorH1 is component-blocked
             for d in prescribed:
                 free.Clear(int(c * self.nv + d))
+        if 3 * self.nv <= DIRECT_ELASTIC_DOFS:  # the reference matrix is constant: factor it once
+            self.disc.factorizations += 1
+            return self.mat.Inverse(free, inverse="sparsecholesky")
         return self.ngs.la.CGSolver(self.mat, self.mat.CreateSmoother(free), tol=1e-10, maxiter=10000)
 
     def extend(self, moving_disp: np.ndarray, slide, keep: bool = True) -> np.ndarray:
@@ -346,8 +352,20 @@ class _ElasticMotion(_LaplaceMotion):
         self.sol.FV().NumPy()[:] = g.ravel()
         self.rhs.data = self.mat * self.sol
         self.rhs.FV().NumPy()[:] *= -1.0
+        # Converge to 1e-8 of the residual a zero guess would have (it scales with the
+        # boundary displacement), not of the small one left by the previous solution.
+        cg = hasattr(inv, "iterations")
+        if cg:
+            amp = float(np.abs(values).max()) if len(values) else 0.0
+            unit = self._unit.get(id(inv))
+            inv.atol = None if unit is None else 1e-8 * unit * amp
+            inv.tol = 1e-10 if unit is None else 1e-30
         dx = self.rhs.CreateVector()
         dx.data = inv * self.rhs
+        if cg:
+            if unit is None and amp > 0 and not self.last.any():  # a zero guess: calibrate
+                self._unit[id(inv)] = inv.residuals[0] / amp
+            self.iterations += inv.iterations
         out = g.ravel() + dx.FV().NumPy()
         self.last = out.copy()
         d = out.reshape(3, -1).T.copy()

@@ -186,3 +186,30 @@ def test_ligand_from_the_shell_diffuses_into_the_core_as_the_radial_solution_say
     assert coarse < 0.06
     assert fine < 0.008
     assert coarse / fine > 3.0  # observed order > 1.6 when maxh halves
+
+
+def test_epithelial_species_on_the_lung_bud_keeps_its_mass_in_the_epithelium():
+    """The organ case: a receptor living in the epithelium with a source there, zero flux."""
+    from ngorgano.geometry import build_mesh
+
+    c = Case(
+        name="lung",
+        parameters={"s": 0.5},
+        geometry=Geometry(preset="lung_bud", maxh=40.0),
+        species={
+            "R": Species(D=20.0, initial="1 + 0.5*cos(x/20)", region="epithelium"),
+            "L": Species(D=100.0, initial=0.0),
+        },
+        reactions={"R": "s*region('epithelium') - 0*L", "L": "region('mesenchyme') - 0.1*L"},
+        time=TimeSettings(t_end=2.0, dt=0.1),
+    )
+    sim = Simulation(c, mesh=build_mesh(c.geometry))
+    epi = sim.disc.domain_mass["epithelium"].sum()
+    m0 = sim.masses()["R"]
+    sim.run()
+    assert sim.masses()["R"] == pytest.approx(m0 + 2.0 * 0.5 * epi, rel=1e-12)
+    outside = sim.disc.inactive[0]
+    assert np.all(sim.u[0, outside] == 0.0) and np.isnan(sim.output_field("R")[outside]).all()
+    # the epithelium's vertices are the closure of its tetrahedra; the rest is mesenchyme
+    tets = sim.disc.tets[sim.disc._tet_domain_name == sim.disc.domains.index("epithelium")]
+    assert set(np.unique(tets)) == set(range(sim.disc.nv)) - set(outside.tolist())
