@@ -87,9 +87,19 @@ class Discretization:
         self._diag_index = _pair_positions(self.stiffness, np.arange(self.nv)[:, None], self.nv)[:, 0, 0]
         self.domains = tuple(dict.fromkeys(mesh.GetMaterials()))
         materials = mesh.GetMaterials()
-        self._tet_domain_name = np.array([self.domains.index(n) for n in materials])[self._tet_domain]
-        self._faces = self._face_domains()
         self.regions = [sp.region for sp in model.species]
+        self._tet_domain_name = np.array([self.domains.index(n) for n in materials])[self._tet_domain]
+        # per domain: its elements and their corner vertices (flat), for the lumped masses
+        self._domain_elements = {}
+        for d, name in enumerate(self.domains):
+            elements = np.flatnonzero(self._tet_domain_name == d)
+            self._domain_elements[name] = (elements, self.tets[elements].ravel())
+        self._region_pairs = {
+            r: self._pair_index[self._domain_elements[r][0]].ravel() for r in {r for r in self.regions if r}
+        }
+        _, _, rowptr = self.stiffness.CSR()
+        self._pattern_rows = np.repeat(np.arange(self.nv), np.diff(np.asarray(rowptr, np.int64)))
+        self._faces = self._face_domains()
         self._cache: OrderedDict[tuple, Callable] = OrderedDict()
         self._cache_size = cache_size
         self._free: dict[bytes, object] = {}
@@ -124,34 +134,28 @@ class Discretization:
         grads = np.concatenate([-g.sum(axis=1, keepdims=True), g], axis=1)  # (ne, 4, 3)
         ke = (grads @ grads.transpose(0, 2, 1)) * vol[:, None, None]  # (ne, 4, 4)
         nnz = len(self.stiffness.AsVector())
-        self._values = {}
+        quarter = vol / 4
         self.domain_mass = {}
-        self.domain_mass = {}
-        for d, name in enumerate(self.domains):
-            sel = self._tet_domain_name == d
-            dm = np.zeros(self.nv)
-            for j in range(4):
-                dm += np.bincount(self.tets[sel, j], vol[sel] / 4, self.nv)
-            self.domain_mass[name] = dm
+        for name, (elements, corners) in self._domain_elements.items():
+            self.domain_mass[name] = np.bincount(corners, np.repeat(quarter[elements], 4), self.nv)
         self.mass = sum(self.domain_mass.values())
 
-        def values(sel, mass):
-            k = np.bincount(self._pair_index[sel].ravel(), ke[sel].ravel(), nnz)
+        def values(elements, pairs, mass):
+            k = np.bincount(pairs, (ke if elements is None else ke[elements]).ravel(), nnz)
             m = np.zeros(nnz)
             m[self._diag_index] = mass
             return k, m
 
         # the whole domain, and each domain a species is restricted to
-        self._values = {None: values(slice(None), self.mass)}
+        self._values = {None: values(None, self._pair_index.ravel(), self.mass)}
         for name in {r for r in self.regions if r is not None}:
-            sel = self._tet_domain_name == self.domains.index(name)
-            self._values[name] = values(sel, self.domain_mass[name])
-        self.stiffness.AsVector().FV().NumPy()[:] = self._values[None][0]
+            elements = self._domain_elements[name][0]
+            self._values[name] = values(elements, self._region_pairs[name], self.domain_mass[name])
+        kall = self._values[None][0]
+        self.stiffness.AsVector().FV().NumPy()[:] = kall
         self._stiffness_of: dict[str | None, object] = {None: self.stiffness}
         # Gershgorin bound of the spectrum of M_L^{-1} K; cond(M_L + cK) <= 1 + c*bound
-        rowsum = np.zeros(self.nv)
-        for i in range(4):
-            rowsum += np.bincount(self.tets[:, i], np.abs(ke[:, i, :]).sum(axis=1), self.nv)
+        rowsum = np.bincount(self._pattern_rows, np.abs(kall), self.nv)
         self.stiffness_bound = float((rowsum / self.mass).max())
         self.species_mass = [self.mass if r is None else self.domain_mass[r] for r in self.regions]
         # a region-restricted species has no unknowns on vertices outside its domain
