@@ -76,3 +76,81 @@ def test_nearly_diagonal_systems_never_factorize(disc):
     assert disc.factorizations == before
     residual = disc.mass * x + c * disc.apply_stiffness(x) - b
     assert np.abs(residual).max() < 1e-13 * np.abs(b).max()
+
+
+@pytest.fixture(scope="module")
+def two_tissues():
+    """A ball split into a core and a shell, with a species restricted to the core."""
+    import ngsolve as ngs
+    from netgen import occ
+
+    core = occ.Sphere(occ.Pnt(0, 0, 0), 0.5)
+    core.faces.name = "interface"
+    core.solids.name = "core"
+    ball = occ.Sphere(occ.Pnt(0, 0, 0), 1.0)
+    ball.faces.name = "surface"
+    shell = ball - core
+    shell.solids.name = "shell"
+    mesh = ngs.Mesh(occ.OCCGeometry(occ.Glue([shell, core])).GenerateMesh(maxh=0.3))
+    case = Case.from_dict(
+        {
+            "geometry": {"kind": "sphere"},
+            "species": {"R": {"region": "core"}, "L": {}},
+            "time": {"t_end": 1.0},
+        }
+    )
+    model = build_model(case, tuple(mesh.GetBoundaries()), tuple(mesh.GetMaterials()))
+    return mesh, Discretization(mesh, model)
+
+
+def _assembled(mesh, region=None):
+    """K and the vertex-quadrature mass assembled by NGSolve (over one domain if given)."""
+    import ngsolve as ngs
+
+    from ngorgano.discretization import vertex_intrules
+
+    fes = ngs.H1(mesh, order=1)
+    u, v = fes.TnT()
+    chi = 1.0 if region is None else mesh.MaterialCF({region: 1.0}, default=0.0)
+    k = ngs.BilinearForm(chi * ngs.grad(u) * ngs.grad(v) * ngs.dx, symmetric=True).Assemble()
+    m = ngs.BilinearForm(chi * u * v * ngs.dx(intrules=vertex_intrules(ngs)), symmetric=True).Assemble()
+    return k.mat.AsVector().FV().NumPy().copy(), m.mat.AsVector().FV().NumPy().copy()
+
+
+@pytest.mark.parametrize("region", [None, "core"])
+def test_numpy_matrices_equal_ngsolve_assembly(two_tissues, region):
+    mesh, disc = two_tissues
+    k_ref, m_ref = _assembled(mesh, region)
+    k, m = disc._region_values(region)
+    assert np.abs(k - k_ref).max() <= 1e-13 * np.abs(k_ref).max()
+    assert np.abs(m - m_ref).max() <= 1e-13 * m_ref.max()
+
+
+def test_moved_vertices_give_the_matrices_of_the_moved_mesh(two_tissues):
+    """set_points on scaled coordinates: K scales with s (3D), M_L with s³."""
+    mesh, disc = two_tissues
+    k0, m0 = (a.copy() for a in disc._region_values(None))
+    core0 = disc.domain_mass["core"].sum()
+    points = disc.points.copy()
+    try:
+        disc.set_points(points * 1.5)
+        k, m = disc._region_values(None)
+        assert np.abs(k - 1.5 * k0).max() <= 1e-13 * np.abs(k0).max()
+        assert np.abs(m - 1.5**3 * m0).max() <= 1e-13 * m0.max()
+        assert disc.domain_mass["core"].sum() == pytest.approx(1.5**3 * core0, rel=1e-13)
+        assert disc.mass.sum() == pytest.approx(1.5**3 * m0.sum(), rel=1e-13)
+    finally:
+        disc.set_points(points)
+
+
+def test_restricted_species_has_unknowns_on_its_domain_closure_only(two_tissues):
+    _, disc = two_tissues
+    r = np.linalg.norm(disc.points, axis=1)
+    inactive = disc.inactive[disc.model.index("R")]
+    assert len(disc.inactive[disc.model.index("L")]) == 0
+    assert r[inactive].min() > 0.5 + 1e-9
+    active = np.setdiff1d(np.arange(disc.nv), inactive)
+    assert r[active].max() == pytest.approx(0.5, rel=1e-9)
+    # the restricted species' mass is the core's lumped mass; the others' the whole ball's
+    assert disc.species_mass[disc.model.index("R")].sum() == pytest.approx(disc.domain_mass["core"].sum())
+    assert disc.species_mass[disc.model.index("L")].sum() == pytest.approx(disc.mass.sum())
