@@ -87,7 +87,7 @@ def _cmd_check(args) -> int:
     from .simulation import mesh_summary
 
     case = load_case(args.case, args.overrides)
-    _, s = mesh_summary(case)
+    _, s, sim = mesh_summary(case)
     print(f"case {case.name}: {len(case.species)} species ({', '.join(case.species)}), valid")
     print(
         f"mesh: {s.n_vertices} vertices, {s.n_elements} tetrahedra, quality min {s.min_quality:.3f} mean {s.mean_quality:.3f}"
@@ -103,6 +103,14 @@ def _cmd_check(args) -> int:
         print(
             f"  {name:<20} area {b['area']:.6g}  triangles {b['triangles']}  between {' | '.join(b['between'])}"
         )
+    g = sim.growth
+    if g is not None and case.growth.kind == "normal":
+        print(
+            f"growth: '{case.growth.boundary}' moves out of '{g.region}' ({len(g.moving)} vertices); "
+            f"fixed {len(g.fixed)} vertices, sliding {len(g.sliding)}; mesh motion {case.growth.mesh_motion}"
+        )
+    elif g is not None:
+        print("growth: every vertex follows growth.velocity")
     return EXIT_OK
 
 
@@ -114,7 +122,7 @@ def _cmd_mesh(args) -> int:
     from .simulation import mesh_summary
 
     case = load_case(args.case, args.overrides)
-    mesh, s = mesh_summary(case)
+    mesh, s, _ = mesh_summary(case)
     if args.out.suffix != ".vtu":
         raise CaseError(f"--out {args.out}: expected a .vtu file name")
     x = vertices(mesh)

@@ -417,9 +417,13 @@ def located(case: Case):
 
 
 def mesh_summary(case: Case):
-    """Check everything but time stepping: scheme, mesh, regions; summarize the mesh."""
+    """Check everything but time stepping: scheme, mesh, regions, growth law.
+
+    Returns the mesh, its :class:`~ngorgano.geometry.MeshSummary` and the (unrun)
+    :class:`Simulation`.
+    """
     with located(case):
         mesh = build_mesh(case.geometry)
         summary = summarize(mesh)
-        Simulation(case, mesh=mesh)  # binds the model, the scheme and the growth law
-    return mesh, summary
+        sim = Simulation(case, mesh=mesh)  # binds the model, the scheme and the growth law
+    return mesh, summary, sim
