@@ -31,6 +31,8 @@ positions, which the step-size control weighs together with that of the species.
 
 from __future__ import annotations
 
+from abc import ABC, abstractmethod
+
 import numpy as np
 
 from .case import Case
@@ -42,7 +44,7 @@ from .errors import CaseError
 DIRECT_ELASTIC_DOFS = 60_000
 
 
-class Growth:
+class Growth(ABC):
     """Base class: ``advance`` proposes the vertex positions at the end of a step."""
 
     def __init__(self, case: Case, disc: Discretization):
@@ -66,13 +68,13 @@ class Growth:
         env.update(zip(self.disc.model.names, u[:, verts], strict=True))
         return env
 
+    @abstractmethod
     def advance(self, t: float, h: float, u: np.ndarray, u_end: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Positions at t + h and their local error estimate, both (nv, 3)."""
-        raise NotImplementedError
 
+    @abstractmethod
     def velocity(self, t: float, u: np.ndarray) -> np.ndarray:
         """The vertex velocities (nv, 3) of the current state."""
-        raise NotImplementedError
 
 
 class VelocityGrowth(Growth):

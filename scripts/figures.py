@@ -21,21 +21,9 @@ from pathlib import Path
 import pyvista as pv
 
 import ngorgano
+from ngorgano.io import read_frame, region_cells
 
 HERE = Path(__file__).resolve().parent
-
-
-def last_frame(run: Path) -> pv.UnstructuredGrid:
-    reader = pv.get_reader(str(run / "result.pvd"))
-    reader.set_active_time_point(len(reader.time_values) - 1)
-    data = reader.read()
-    return data[0] if isinstance(data, pv.MultiBlock) else data
-
-
-def region_cells(mesh: pv.UnstructuredGrid, name: str) -> pv.UnstructuredGrid:
-    names = [str(n) for n in mesh.field_data["region_names"]]
-    k = names.index(name)
-    return mesh.threshold([k - 0.5, k + 0.5], scalars="region")
 
 
 def ensure_run(case: str, runs: Path) -> Path:
@@ -47,7 +35,7 @@ def ensure_run(case: str, runs: Path) -> Path:
 
 
 def lung(run: Path, png: Path) -> None:
-    mesh = last_frame(run)
+    mesh = read_frame(run)
     epi = region_cells(mesh, "epithelium").extract_surface(algorithm="dataset_surface")
     p = pv.Plotter(off_screen=True, window_size=(900, 700))
     p.add_mesh(epi, scalars="R", cmap="viridis", scalar_bar_args={"title": "receptor R"})
@@ -59,7 +47,7 @@ def lung(run: Path, png: Path) -> None:
 
 
 def limb(run: Path, png: Path) -> None:
-    mesh = last_frame(run)
+    mesh = read_frame(run)
     cut = mesh.slice(normal="y", origin=(0.0, 0.0, 0.0))
     p = pv.Plotter(off_screen=True, shape=(1, 3), window_size=(1500, 520))
     for k, (field, title) in enumerate((("F", "AER-FGF"), ("S", "SHH"), ("G", "GREM1"))):

@@ -67,13 +67,10 @@ def render(run: Path, png: Path) -> None:
     import pyvista as pv
 
     pv.OFF_SCREEN = True
-    reader = pv.get_reader(str(run / "result.pvd"))
-    reader.set_active_time_point(len(reader.time_values) - 1)
-    data = reader.read()
-    mesh = data[0] if isinstance(data, pv.MultiBlock) else data
-    names = [str(n) for n in mesh.field_data["region_names"]]
-    k = names.index("epithelium")
-    epi = mesh.threshold([k - 0.5, k + 0.5], scalars="region").extract_surface(algorithm="dataset_surface")
+    from ngorgano.io import read_frame, region_cells
+
+    mesh = read_frame(run)
+    epi = region_cells(mesh, "epithelium").extract_surface(algorithm="dataset_surface")
     epi["R²L"] = epi["R"] ** 2 * epi["L"]
     p = pv.Plotter(off_screen=True, window_size=(900, 700))
     p.add_mesh(epi, scalars="R²L", cmap="magma", scalar_bar_args={"title": "signal R²L"})

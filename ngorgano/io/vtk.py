@@ -72,3 +72,24 @@ def write_pvd(path: Path, entries: Sequence[tuple[float, str]]) -> None:
         lines.append(f'    <DataSet timestep="{t!r}" group="" part="0" file={quoteattr(file)}/>')
     lines += ["  </Collection>", "</VTKFile>", ""]
     atomic_write_text(path, "\n".join(lines))
+
+
+def read_frame(run: str | Path, index: int = -1):
+    """One frame of a run directory as a pyvista grid (default: the last).
+
+    The grid has the species as point arrays and ``region`` / ``quality`` as cell arrays;
+    ``grid.field_data["region_names"]`` names the region indices.
+    """
+    import pyvista as pv
+
+    reader = pv.get_reader(str(Path(run) / "result.pvd"))
+    reader.set_active_time_point(range(len(reader.time_values))[index])
+    data = reader.read()
+    return data[0] if isinstance(data, pv.MultiBlock) else data
+
+
+def region_cells(grid, name: str):
+    """The cells of one named region of a frame (see :func:`read_frame`)."""
+    names = [str(n) for n in grid.field_data["region_names"]]
+    k = names.index(name)
+    return grid.threshold([k - 0.5, k + 0.5], scalars="region")

@@ -13,6 +13,8 @@ import numpy as np
 import pytest
 import pyvista as pv
 
+from ngorgano.io import read_frame
+
 
 def run(case: str, out: Path, *overrides: str) -> pv.UnstructuredGrid:
     sets = [a for o in overrides for a in ("--set", o)]
@@ -23,10 +25,7 @@ def run(case: str, out: Path, *overrides: str) -> pv.UnstructuredGrid:
         timeout=900,
     )
     assert proc.returncode == 0, proc.stderr
-    reader = pv.get_reader(str(out / "result.pvd"))
-    reader.set_active_time_point(len(reader.time_values) - 1)
-    data = reader.read()
-    return data[0] if isinstance(data, pv.MultiBlock) else data
+    return read_frame(out)
 
 
 def domain_vertices(frame: pv.UnstructuredGrid, name: str) -> np.ndarray:
