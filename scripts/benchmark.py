@@ -250,9 +250,9 @@ def _newton_part(spec, mesh):
 # ----------------------------------------------------------------------------- scaling
 
 
-def scaling_worker(maxh: float, steps: int) -> dict:
+def scaling_worker(maxh: float, steps: int, linear: str = "direct") -> dict:
     """In a fresh process: time per ROS2 step at fixed dt on the Turing model."""
-    case = ngorgano.load_case("turing_sphere", [f"geometry.maxh={maxh}"])
+    case = ngorgano.load_case("turing_sphere", [f"geometry.maxh={maxh}", f"solver.linear='{linear}'"])
     mesh = ngorgano.build_mesh(case.geometry)
     sim = ngorgano.Simulation(case, mesh=mesh)
     u = sim.u
@@ -277,28 +277,34 @@ def scaling_worker(maxh: float, steps: int) -> dict:
 
 
 def scaling(sizes=(0.12, 0.075, 0.058, 0.045), steps=20):
-    print("\n== scaling: ROS2 step on the Turing model, fixed dt = 1e-3, median of", steps, "steps")
-    rows = []
-    for maxh in sizes:
-        out = subprocess.run(
-            [sys.executable, __file__, "--worker", str(maxh), str(steps)],
-            capture_output=True,
-            text=True,
-            check=True,
-        )
-        row = json.loads(out.stdout.strip().splitlines()[-1])
-        rows.append(row)
+    out_all = {}
+    for linear in ("direct", "cg"):
         print(
-            f"  maxh {maxh:<6} tets {row['tets']:>7}  unknowns {row['unknowns']:>7}  "
-            f"{1e3 * row['s_per_step']:7.1f} ms/step  {row['us_per_unknown_step']:.2f} us/unknown/step  "
-            f"peak RSS {row['peak_rss_mb']:.0f} MB",
-            flush=True,
+            f"\n== scaling: ROS2 step on the Turing model, linear = {linear}, fixed dt = 1e-3, "
+            f"median of {steps} steps"
         )
-    n = np.array([r["unknowns"] for r in rows], float)
-    t = np.array([r["s_per_step"] for r in rows])
-    slope = float(np.polyfit(np.log(n), np.log(t), 1)[0])
-    print(f"  fitted exponent of time per step vs unknowns: {slope:.2f} (1 = linear)")
-    return {"rows": rows, "exponent": slope}
+        rows = []
+        for maxh in sizes:
+            out = subprocess.run(
+                [sys.executable, __file__, "--worker", str(maxh), str(steps), linear],
+                capture_output=True,
+                text=True,
+                check=True,
+            )
+            row = json.loads(out.stdout.strip().splitlines()[-1])
+            rows.append(row)
+            print(
+                f"  maxh {maxh:<6} tets {row['tets']:>7}  unknowns {row['unknowns']:>7}  "
+                f"{1e3 * row['s_per_step']:7.1f} ms/step  {row['us_per_unknown_step']:.2f} us/unknown/step  "
+                f"peak RSS {row['peak_rss_mb']:.0f} MB",
+                flush=True,
+            )
+        n = np.array([r["unknowns"] for r in rows], float)
+        t = np.array([r["s_per_step"] for r in rows])
+        slope = float(np.polyfit(np.log(n), np.log(t), 1)[0])
+        print(f"  fitted exponent of time per step vs unknowns: {slope:.2f} (1 = linear)")
+        out_all[linear] = {"rows": rows, "exponent": slope}
+    return out_all
 
 
 # ----------------------------------------------------------------------------- growth
@@ -369,11 +375,11 @@ def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--only", choices=["turing", "newton", "stiff", "scaling", "growth"])
     p.add_argument("--json", help="write the results here")
-    p.add_argument("--worker", nargs=2, help=argparse.SUPPRESS)
+    p.add_argument("--worker", nargs=3, help=argparse.SUPPRESS)
     args = p.parse_args()
     ngorgano.api.set_threads(1)
     if args.worker:
-        print(json.dumps(scaling_worker(float(args.worker[0]), int(args.worker[1]))))
+        print(json.dumps(scaling_worker(float(args.worker[0]), int(args.worker[1]), args.worker[2])))
         return
     import platform
 
