@@ -48,9 +48,13 @@ def vertex_intrules(ngs) -> dict:
 # condition number: nearly diagonal systems always use Jacobi-CG (a few iterations); up to
 # CG_FIRST_UNTIL a system starts with CG and is factorized after LAZY_USES solves, so step
 # sizes that are used a few times (while the step grows) never pay for a factorization.
+# On large meshes the sparse Cholesky factors fill in (at 30k vertices a solve costs as
+# much as 70-100 Jacobi-CG iterations, measured), so there the systems that start with CG
+# stay with CG.
 CG_ALWAYS_UNTIL = 5.0
 CG_FIRST_UNTIL = 1e3
 LAZY_USES = 16
+LARGE_MESH = 15_000  # vertices
 
 
 class Discretization:
@@ -64,7 +68,8 @@ class Discretization:
         The bound model (for the boundary conditions of each species).
     linear
         ``"direct"`` (sparse Cholesky for long-lived systems, CG for nearly diagonal or
-        short-lived ones; see ``CG_FIRST_UNTIL``) or ``"cg"``
+        short-lived ones, and on large meshes for all with a condition bound up to
+        ``CG_FIRST_UNTIL``; see ``LARGE_MESH``) or ``"cg"``
         (conjugate gradients with a Jacobi preconditioner, no setup).
     """
 
@@ -349,6 +354,7 @@ class _System:
             not self.direct
             and disc.linear == "direct"
             and self.cond > CG_ALWAYS_UNTIL
+            and disc.nv <= LARGE_MESH
             and self.uses > LAZY_USES
         ):
             self.inv, self.direct = self._factorize(), True  # long-lived: factorize now
