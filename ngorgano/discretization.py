@@ -162,7 +162,7 @@ class Discretization:
         # Gershgorin bound of the spectrum of M_L^{-1} K; cond(M_L + cK) <= 1 + c*bound
         rowsum = np.bincount(self._pattern_rows, np.abs(kall), self.nv)
         self.stiffness_bound = float((rowsum / self.mass).max())
-        self.species_mass = [self.mass if r is None else self.domain_mass[r] for r in self.regions]
+        self.species_mass = np.array([self.mass if r is None else self.domain_mass[r] for r in self.regions])
         # a region-restricted species has no unknowns on vertices outside its domain
         self.inactive = [
             np.zeros(0, np.int64) if r is None else np.flatnonzero(self.domain_mass[r] == 0)
@@ -186,9 +186,7 @@ class Discretization:
         """An NGSolve BitArray of the vertices not in ``prescribed`` (cached per set)."""
         key = np.asarray(prescribed, np.int64).tobytes()
         if key not in self._free:
-            mask = np.ones(self.nv, bool)
-            mask[prescribed] = False
-            self._free[key] = self.ngs.BitArray(mask.tolist())
+            self._free[key] = bit_array(self.nv, prescribed)
         return self._free[key]
 
     def boundary_mass_of(self, name: str, region: str | None = None) -> np.ndarray:
@@ -267,9 +265,14 @@ class Discretization:
             g[verts] = expr.numpy(self.env(t, verts))
         return g[dofs]
 
-    def env(self, t: float, verts: np.ndarray | slice = slice(None)) -> dict:
-        """Coordinates and time for evaluating expressions at vertices."""
-        x = self.points[verts]
+    def env(
+        self, t: float, verts: np.ndarray | slice = slice(None), points: np.ndarray | None = None
+    ) -> dict:
+        """Coordinates and time for evaluating expressions at vertices.
+
+        ``points``: positions of those vertices other than the current ones (e.g. predicted).
+        """
+        x = self.points[verts] if points is None else points
         return {
             "x": x[:, 0],
             "y": x[:, 1],
@@ -373,6 +376,15 @@ class _System:
         if len(dofs):
             x[dofs] = g if g is not None else 0.0
         return x
+
+
+def bit_array(n: int, cleared: np.ndarray):
+    """An NGSolve BitArray of length n, set except at the indices ``cleared``."""
+    import ngsolve as ngs
+
+    mask = np.ones(n, bool)
+    mask[np.asarray(cleared, np.int64)] = False
+    return ngs.BitArray(mask.tolist())
 
 
 def _pair_positions(mat, elements: np.ndarray, nv: int) -> np.ndarray:

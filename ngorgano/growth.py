@@ -35,8 +35,8 @@ from abc import ABC, abstractmethod
 
 import numpy as np
 
-from .case import Case
-from .discretization import Discretization
+from .case import Case, _suggest
+from .discretization import Discretization, bit_array
 from .errors import CaseError
 
 #: up to this many unknowns the elastic mesh-motion matrix (constant: it lives on the
@@ -56,15 +56,8 @@ class Growth(ABC):
         self.length = float(np.linalg.norm(extent))  # scale of the position error
 
     def env(self, x: np.ndarray, t: float, u: np.ndarray, verts=slice(None)) -> dict:
-        env = {
-            "x": x[:, 0],
-            "y": x[:, 1],
-            "z": x[:, 2],
-            "X0": self.reference[verts, 0],
-            "Y0": self.reference[verts, 1],
-            "Z0": self.reference[verts, 2],
-            "t": t,
-        }
+        """Expression values at vertices ``verts`` placed at ``x``, with the species ``u``."""
+        env = self.disc.env(t, verts, points=x)
         env.update(zip(self.disc.model.names, u[:, verts], strict=True))
         return env
 
@@ -108,8 +101,6 @@ class NormalGrowth(Growth):
         names = list(dict.fromkeys(disc.mesh.GetBoundaries()))
         for b in (g.boundary, *g.fixed):
             if b not in names:
-                from .case import _suggest
-
                 key = "growth.boundary" if b == g.boundary else "growth.fixed"
                 raise CaseError(
                     f"{key}: unknown boundary '{b}'{_suggest(b, names)} (boundaries of this geometry: {', '.join(names)})"
@@ -270,10 +261,7 @@ class _LaplaceMotion:
         self.sol = self.mat.CreateColVector()
 
     def _inverse(self, prescribed: np.ndarray):
-        free = self.ngs.BitArray(self.nv)
-        free.Set()
-        for d in prescribed:
-            free.Clear(int(d))
+        free = self.disc.free_dofs(prescribed)
         self.disc.factorizations += 1
         return self.mat.Inverse(free, inverse="sparsecholesky")
 
@@ -331,11 +319,9 @@ class _ElasticMotion(_LaplaceMotion):
         self.inv2 = self._cg(np.union1d(np.union1d(moving, fixed), sliding)) if len(sliding) else None
 
     def _cg(self, prescribed: np.ndarray):
-        free = self.ngs.BitArray(3 * self.nv)
-        free.Set()
-        for c in range(3):  # VectorH1 is component-blocked
-            for d in prescribed:
-                free.Clear(int(c * self.nv + d))
+        prescribed = np.asarray(prescribed, np.int64)
+        # VectorH1 is component-blocked: component c of vertex d is dof c*nv + d
+        free = bit_array(3 * self.nv, np.concatenate([c * self.nv + prescribed for c in range(3)]))
         if 3 * self.nv <= DIRECT_ELASTIC_DOFS:  # the reference matrix is constant: factor it once
             self.disc.factorizations += 1
             return self.mat.Inverse(free, inverse="sparsecholesky")

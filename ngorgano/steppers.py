@@ -52,7 +52,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .case import _suggest
-from .discretization import Discretization, VertexKinetics, vertex_intrules
+from .discretization import Discretization, VertexKinetics, bit_array, vertex_intrules
 from .errors import CaseError
 from .threads import parallel
 
@@ -133,7 +133,7 @@ class Scheme(ABC):
         so the step works with amounts: the masses and both rates at the start.
         """
         disc = self.disc
-        m = np.array(disc.species_mass)
+        m = disc.species_mass
         reaction = m * self.kinetics.rates(t, u)
         diffusion = np.zeros_like(u)
         for i, d in enumerate(self.D):
@@ -145,11 +145,11 @@ class Scheme(ABC):
         """The start values expressed on the end-of-step geometry: u·m_old/m_new (dilution)."""
         if moved is None:
             return u
-        m_new = np.array(self.disc.species_mass)
+        m_new = self.disc.species_mass
         return np.divide(moved.masses * u, m_new, out=np.zeros_like(u), where=m_new > 0)
 
     def per_new_mass(self, amount: np.ndarray) -> np.ndarray:
-        m_new = np.array(self.disc.species_mass)
+        m_new = self.disc.species_mass
         return np.divide(amount, m_new, out=np.zeros_like(amount), where=m_new > 0)
 
     def accepted(self, t: float, h: float, u_old: np.ndarray, u_new: np.ndarray) -> None:  # noqa: B027 - optional hook
@@ -263,7 +263,7 @@ class IMEXEuler(_MilneEstimate):
         disc = self.disc
         targets = self.dirichlet_targets(t + h)
         if moved is None:
-            amount = np.array(disc.species_mass) * (u + h * self.kinetics.rates(t, u))
+            amount = disc.species_mass * (u + h * self.kinetics.rates(t, u))
         else:  # (M_new + hDK_new) u_new = M_old u + h M_old f(u)
             amount = moved.masses * u + h * moved.reaction
         u_new = self.per_new_mass(amount)
@@ -331,10 +331,9 @@ class ImplicitEulerNewton(_MilneEstimate):
                 a += qcf * v * ngs.ds(definedon=mesh.Boundaries(b), intrules=ir)
         self.form = a
         # unknowns: free dofs of the compound space, minus each species' prescribed vertices
-        self.free = ngs.BitArray(self.fes.FreeDofs())
-        for i, (dofs, _) in enumerate(disc.dirichlet):
-            for d in dofs:
-                self.free.Clear(int(i * disc.nv + d))
+        fixed = [np.flatnonzero(~np.array(list(self.fes.FreeDofs()), bool))]
+        fixed += [i * disc.nv + dofs for i, (dofs, _) in enumerate(disc.dirichlet)]
+        self.free = bit_array(self.fes.ndof, np.concatenate(fixed))
         self.nv = disc.nv
         self.ns = len(model.species)
         self.newton_iterations = 0
