@@ -78,5 +78,6 @@ def run(
             steps_rejected=sim.stats.rejected,
             wall_time=_clock.time() - start,
             simulation=sim,
+            remesh_events=tuple(sim.remesh_events),
         )
     return result

@@ -193,11 +193,17 @@ class GrowthSettings:
 @dataclass(frozen=True)
 class RemeshSettings:
     """When elements degrade: ``min_quality`` is the worst element quality tolerated
-    (SPEC quality: 1 for a regular tetrahedron); below it the mesh is rebuilt if
-    ``enabled``, else the run stops."""
+    (SPEC quality: 1 for a regular tetrahedron; 0 turns the check off); below it the
+    mesh is rebuilt from the current shape if ``enabled``, else the run stops.
+    ``max_stretch``: the mesh is also rebuilt when a boundary edge has grown to this many
+    times its length when the mesh was made, so that a growing domain keeps its
+    resolution (0 turns this off). ``conservative`` rescales
+    every species after the transfer so that no mass is created or destroyed."""
 
-    min_quality: float = 0.1
+    min_quality: float = 0.2
     enabled: bool = True
+    conservative: bool = True
+    max_stretch: float = 1.5
 
 
 GROWTH_KINDS = ("velocity", "normal")  # or "none" (the default): a fixed domain
@@ -217,7 +223,7 @@ SECTION_KEYS = {
         "remesh",
     ),
     "growth": ("kind", "velocity", "boundary", "speed", "fixed", "mesh_motion", "region"),
-    "remesh": ("min_quality", "enabled"),
+    "remesh": ("min_quality", "max_stretch", "enabled", "conservative"),
     "species": ("D", "initial", "region", "boundary"),
     "boundary": ("flux", "value"),
     "time": ("t_end", "dt", "rtol", "atol", "dt_min", "dt_max", "adaptive"),
@@ -344,7 +350,12 @@ class Case:
                 if g.region is not None:
                     growth["region"] = g.region
             out["growth"] = growth
-        out["remesh"] = {"min_quality": self.remesh.min_quality, "enabled": self.remesh.enabled}
+        out["remesh"] = {
+            "min_quality": self.remesh.min_quality,
+            "enabled": self.remesh.enabled,
+            "conservative": self.remesh.conservative,
+            "max_stretch": self.remesh.max_stretch,
+        }
         return out
 
 
@@ -456,8 +467,12 @@ def _validate(case: Case) -> None:
     _number(r.min_quality, "remesh.min_quality", minimum=0.0)
     if not r.min_quality < 1:
         raise CaseError(f"remesh.min_quality: must be below 1 (a regular tetrahedron), got {r.min_quality:g}")
-    if not isinstance(r.enabled, bool):
-        raise CaseError(f"remesh.enabled: expected true or false, got {r.enabled!r}")
+    _number(r.max_stretch, "remesh.max_stretch", minimum=0.0)
+    if 0 < r.max_stretch <= 1:
+        raise CaseError(f"remesh.max_stretch: must be above 1 (or 0 to turn it off), got {r.max_stretch:g}")
+    for key in ("enabled", "conservative"):
+        if not isinstance(getattr(r, key), bool):
+            raise CaseError(f"remesh.{key}: expected true or false, got {getattr(r, key)!r}")
 
     g = case.geometry
     if g.kind is None and g.preset is None:

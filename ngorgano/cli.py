@@ -60,6 +60,16 @@ def _progress_printer(stream):
     return show
 
 
+def _remeshes(result) -> str:
+    """', 3 remeshes' and any meshing retries, for the summary line."""
+    events = result.remesh_events
+    if not events:
+        return ""
+    text = f", {len(events)} remesh{'es' if len(events) > 1 else ''}"
+    retried = [f"t = {e.t:.4g}: {'; '.join(e.retries)}" for e in events if e.retries]
+    return text + (f" (meshing retried at {', '.join(retried)})" if retried else "")
+
+
 def _cmd_run(args) -> int:
     from .api import run
     from .case import load_case
@@ -77,7 +87,8 @@ def _cmd_run(args) -> int:
     if not args.quiet:
         print(
             f"completed: {case.name} to t = {result.t:g} in {result.steps_accepted} steps "
-            f"({result.steps_rejected} rejected), wall {result.wall_time:.1f} s; results in {out}/result.pvd"
+            f"({result.steps_rejected} rejected){_remeshes(result)}, wall {result.wall_time:.1f} s; "
+            f"results in {out}/result.pvd"
         )
     return EXIT_OK
 

@@ -221,6 +221,13 @@ def resolve(geometry: Geometry) -> tuple[Builder, dict[str, Any]]:
     return b, {**b.defaults, **geometry.options}
 
 
+def mesh_size(geometry: Geometry) -> float:
+    """The ``maxh`` a geometry is meshed with: its own, or its builder's default."""
+    geometry = with_preset(geometry)
+    b, options = resolve(geometry)
+    return float(geometry.maxh if geometry.maxh is not None else b.default_maxh(options))
+
+
 def build_mesh(geometry: Geometry):
     """Build the NGSolve mesh of a case's geometry.
 
@@ -237,7 +244,7 @@ def build_mesh(geometry: Geometry):
     geometry = with_preset(geometry)
     b, options = resolve(geometry)
     shape = b.build(options)  # validates the options
-    maxh = float(geometry.maxh if geometry.maxh is not None else b.default_maxh(options))
+    maxh = mesh_size(geometry)
     geo = occ.OCCGeometry(shape) if isinstance(shape, occ.TopoDS_Shape) else shape
     try:
         ngmesh = geo.GenerateMesh(maxh=maxh)

@@ -50,7 +50,7 @@ class Growth(ABC):
     def __init__(self, case: Case, disc: Discretization):
         self.case = case
         self.disc = disc
-        self.reference = disc.material  # material coordinates X0, Y0, Z0 (the mesh at t = 0)
+        self.reference = disc.points.copy()  # the mesh as made (at t = 0 or at the last remesh)
         self.parameters = dict(case.parameters)
         extent = self.reference.max(axis=0) - self.reference.min(axis=0)
         self.length = float(np.linalg.norm(extent))  # scale of the position error

@@ -106,7 +106,6 @@ class RunDirectory(Observer):
             "mesh": {"n_vertices": sim.disc.nv, "n_elements": sim.mesh.ne},
             "start": datetime.now(UTC).isoformat(timespec="seconds"),
             "status": "running",
-            "remesh_events": [],
         }
         self._write_record(sim)
 
@@ -140,6 +139,8 @@ class RunDirectory(Observer):
                 "positivity_clips": sim.stats.clips,
                 "largest_negative_clipped": sim.stats.clipped,
                 "frames": len(self.entries),
+                "remeshes": sim.stats.remeshes,
+                "remesh_events": [e.as_dict() for e in sim.remesh_events],
             }
         )
         atomic_write_text(self.directory / "run.json", json.dumps(self.record, indent=2) + "\n")

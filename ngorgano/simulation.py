@@ -27,16 +27,22 @@ from pathlib import Path
 
 import numpy as np
 
+from . import remesh as _remesh
 from .case import Case
 from .discretization import Discretization
 from .errors import CaseError, GeometryError, MeshQualityError, NgorganoError, NumericalError
-from .geometry import build_mesh, element_quality, summarize
+from .geometry import build_mesh, element_quality, mesh_size, summarize
 from .growth import Growth, make_growth
 from .model import Model, build_model
 from .steppers import Scheme, StepResult, get_scheme
 from .threads import parallel
 
 LADDER = 2.0**0.25
+
+
+#: a fresh mesh whose worst element is already below ``remesh.min_quality`` is remeshed
+#: again only when it falls below this fraction of its quality at creation
+FRESH_MARGIN = 0.8
 
 
 def _ladder_floor(h: float) -> float:
@@ -104,6 +110,7 @@ class Simulation:
 
     def __init__(self, case: Case, mesh=None, observers: Iterable[Observer] = ()):
         self.case = case
+        supplied = mesh
         if mesh is None:
             mesh = build_mesh(case.geometry)
         elif case.growth.kind is not None:  # the run moves its mesh: leave the caller's alone
@@ -114,6 +121,34 @@ class Simulation:
         self.model: Model = build_model(
             case, tuple(self.mesh.GetBoundaries()), tuple(self.mesh.GetMaterials())
         )
+        self.observers = list(observers)
+        self.names = self.model.names
+        self.t = 0.0
+        self.dt = 0.0
+        self.stats = Stats()
+        self.remesh_events: list[_remesh.RemeshEvent] = []
+        self._setup(case)
+        self.u = self.initial_state()
+        # mesh (= tissue) velocity: at t = 0 that of the growth law, then that of the last step
+        self.velocity = (
+            np.zeros((self.disc.nv, 3)) if self.growth is None else self.growth.velocity(0.0, self.u)
+        )
+        self._segment = (0.0, 0.0, 0)  # (start, h, steps) of the current run of equal steps
+        self._measure()
+        r = case.remesh
+        # remeshing: the boundary sizes of the first mesh, the quality that triggers it
+        self._remesh_on = self.growth is not None and r.enabled and r.min_quality > 0
+        self.threshold = r.min_quality
+        if self._remesh_on:
+            if case.geometry.maxh is not None or supplied is None:
+                self._maxh = mesh_size(case.geometry)
+            else:  # a mesh from the caller: its own boundary sizes
+                self._maxh = float(_remesh.boundary_sizes(self.mesh, np.inf).max())
+            self._sizes = _remesh.boundary_sizes(self.mesh, self._maxh)
+        self._due = False
+
+    def _setup(self, case: Case) -> None:
+        """Discretization, scheme and growth law on the current mesh."""
         scheme_cls = get_scheme(case.solver.scheme)
         self.disc = Discretization(self.mesh, self.model, linear=case.solver.linear)
         self.scheme: Scheme = scheme_cls(self.disc)
@@ -125,19 +160,15 @@ class Simulation:
             )
         self._slope: np.ndarray | None = None  # du/dt of the last step, to extrapolate the species
         self._orientation = np.sign(self.disc.signed_volumes)
-        self.observers = list(observers)
-        self.names = self.model.names
-        self.t = 0.0
-        self.dt = 0.0
-        self.u = self.initial_state()
-        # mesh (= tissue) velocity: at t = 0 that of the growth law, then that of the last step
-        self.velocity = (
-            np.zeros((self.disc.nv, 3)) if self.growth is None else self.growth.velocity(0.0, self.u)
+        # the boundary edges and their lengths as made, for remesh.max_stretch
+        tris = self.disc.tris
+        self._edges = np.unique(
+            np.sort(np.concatenate([tris[:, :2], tris[:, 1:], tris[:, ::2]]), axis=1), axis=0
         )
-        self.stats = Stats()
+        self._edge_lengths = np.linalg.norm(
+            self.disc.points[self._edges[:, 0]] - self.disc.points[self._edges[:, 1]], axis=1
+        )
         self._active_count = np.array([self.disc.nv - len(x) for x in self.disc.inactive], float)
-        self._segment = (0.0, 0.0, 0)  # (start, h, steps) of the current run of equal steps
-        self._measure()
 
     def _measure(self, quality: np.ndarray | None = None) -> None:
         """Volume, boundary area and worst element quality of the current mesh."""
@@ -343,31 +374,112 @@ class Simulation:
         self.t = t_land if t_land is not None else t0 + j * h0
         self.dt = h
         self.stats.accepted += 1
+        if self._due:
+            self.remesh()
         for obs in self.observers:
             obs.step(self)
 
     def _accept_geometry(self, h: float, u_new: np.ndarray, x_old: np.ndarray) -> None:
-        """Book-keeping of an accepted step on a growing domain; stop if elements degrade."""
+        """Book-keeping of an accepted step on a growing domain; flag a remesh when an
+        element degrades below the threshold (or stop if remeshing is off)."""
         x = self.disc.points
         quality = element_quality(x, self.disc.tets)
         worst = float(quality.min())
-        limit = self.case.remesh.min_quality
-        if worst < limit:
+        if worst < self.threshold and not self._remesh_on:
             self._move_to(x_old)
             raise MeshQualityError(
                 f"t = {self.t + h:.6g}: the worst element quality fell to {worst:.3g}, below "
-                f"remesh.min_quality = {limit:g} (element {int(quality.argmin())}); remeshing is not "
-                "available yet: stop earlier (time.t_end) or grow more slowly"
-                + (", or use growth.mesh_motion = 'elastic'" if self.case.growth.kind == "normal" else ""),
+                f"remesh.min_quality = {self.threshold:g} (element {int(quality.argmin())}) and "
+                "remesh.enabled = false: enable remeshing, stop earlier (time.t_end) or grow more slowly",
                 t=self.t + h,
                 species=None,
             )
+        self._due = self._remesh_on and (worst < self.threshold or self._stretched(x))
         self.velocity = (x - x_old) / h
         self._slope = (u_new - self.u) / h
         coords = self.mesh.ngmesh.Coordinates()
         coords[:] = x
         self.mesh.ngmesh.Update()
         self._measure(quality)
+
+    def _stretched(self, x: np.ndarray) -> bool:
+        """Has some boundary edge grown beyond ``remesh.max_stretch`` times its length
+        when the mesh was made?"""
+        limit = self.case.remesh.max_stretch
+        if not limit:
+            return False
+        a, b = self._edges.T
+        return bool((np.linalg.norm(x[a] - x[b], axis=1) > limit * self._edge_lengths).any())
+
+    def remesh(self) -> None:
+        """Rebuild the mesh from the current shape and carry every field over to it."""
+        start = _clock.perf_counter()
+        old_mesh, old_disc = self.mesh, self.disc
+        event = _remesh.RemeshEvent(
+            t=self.t,
+            reason="quality" if self.min_quality < self.threshold else "stretch",
+            quality_before=self.min_quality,
+            elements_before=old_mesh.ne,
+            vertices_before=old_disc.nv,
+            volume_before=self.volume,
+            mass_before=self.masses(),
+        )
+        new_mesh, fresh = _remesh.rebuild(old_mesh, self._sizes, self._maxh, event=event)
+        t0 = _clock.perf_counter()
+        x_new = np.array(new_mesh.ngmesh.Coordinates())
+        weights = _remesh.locate(old_mesh, x_new)
+        old_u, old_slope = self.u, self._slope
+        old_masses = [
+            {d: float(old_disc.domain_mass[d] @ old_u[i]) for d in self._domains_of(old_disc, i)}
+            for i in range(len(self.names))
+        ]
+        material = weights.apply(old_disc.material.T).T
+        self.mesh = new_mesh
+        self._setup(self.case)
+        self.disc.material = material
+        disc = self.disc
+        u = np.zeros((len(self.names), disc.nv))
+        slope = None if old_slope is None else np.zeros_like(u)
+        for i in range(len(self.names)):
+            w = weights
+            if len(old_disc.inactive[i]):
+                active = np.ones(old_disc.nv, bool)
+                active[old_disc.inactive[i]] = False
+                w = weights.restricted(active)
+            u[i] = w.apply(old_u[i])
+            nonneg = (old_u[i][w.vertex] >= 0).all(axis=1)
+            u[i][nonneg] = np.maximum(u[i][nonneg], 0.0)
+            if slope is not None:
+                slope[i] = w.apply(old_slope[i])
+            u[i][disc.inactive[i]] = 0.0
+            if len(disc.dirichlet[i][0]):
+                u[i, disc.dirichlet[i][0]] = disc.dirichlet_values(i, self.t)
+            if self.case.remesh.conservative:
+                fixed = np.zeros(disc.nv, bool)
+                fixed[disc.dirichlet[i][0]] = True
+                u[i] = _remesh.conserve(u[i], old_masses[i], disc.domain_mass, fixed)
+        self.u = u
+        self._slope = slope
+        self.velocity = self.growth.velocity(self.t, self.u)
+        event.transfer_seconds = _clock.perf_counter() - t0
+        self._measure()
+        # the trigger judges a fresh mesh against the quality it was made with, so that a
+        # sliver Netgen could not remove never triggers another remesh straight away
+        self.threshold = min(self.case.remesh.min_quality, FRESH_MARGIN * fresh)
+        event.quality_after = self.min_quality
+        event.threshold_after = self.threshold
+        event.elements_after = new_mesh.ne
+        event.vertices_after = disc.nv
+        event.volume_after = self.volume
+        event.mass_after = self.masses()
+        event.wall_seconds = _clock.perf_counter() - start
+        self.remesh_events.append(event)
+        self.stats.remeshes += 1
+        self._due = False
+
+    def _domains_of(self, disc: Discretization, i: int) -> tuple[str, ...]:
+        region = disc.regions[i]
+        return disc.domains if region is None else (region,)
 
 
 def _failure(bad: str | None) -> str:
@@ -398,6 +510,7 @@ class Result:
     steps_rejected: int
     wall_time: float
     simulation: Simulation | None = None
+    remesh_events: tuple = ()  # one RemeshEvent per remesh, in order
 
     def field(self, name: str) -> np.ndarray:
         """Final vertex values of a species."""

@@ -749,5 +749,5 @@ def test_to_dict_resolves_defaults() -> None:
         "time": {"t_end": 1.0, "rtol": 1e-3, "atol": 1e-6, "adaptive": True},
         "output": {"every": 0.05, "fields": ["u"]},
         "solver": {"scheme": "ros2", "linear": "direct", "positive": True},
-        "remesh": {"min_quality": 0.1, "enabled": True},
+        "remesh": {"min_quality": 0.2, "enabled": True, "conservative": True, "max_stretch": 1.5},
     }

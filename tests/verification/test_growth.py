@@ -29,6 +29,7 @@ from ngorgano.case import (
     Geometry,
     GrowthSettings,
     OutputSettings,
+    RemeshSettings,
     SolverSettings,
     Species,
     TimeSettings,
@@ -37,6 +38,10 @@ from ngorgano.errors import CaseError
 from ngorgano.simulation import Observer
 
 SPHERE = Geometry(kind="sphere", maxh=0.3)  # unit ball, 168 vertices
+
+
+#: these tests verify the moving-mesh schemes alone: no remeshing (test_remesh.py covers it)
+MOVING_ONLY = RemeshSettings(min_quality=0.1, enabled=False, max_stretch=0)
 
 
 def sphere_case(species, growth, t_end, *, parameters=None, scheme="ros2", every=None, **time) -> Case:
@@ -49,6 +54,7 @@ def sphere_case(species, growth, t_end, *, parameters=None, scheme="ros2", every
         output=OutputSettings(every=every),
         solver=SolverSettings(scheme=scheme),
         growth=growth,
+        remesh=MOVING_ONLY,
     )
 
 
@@ -568,6 +574,7 @@ velocity = ["2*x*x", "0", "0"]
 
 [remesh]
 min_quality = 0.1
+enabled = false
 """
 
 

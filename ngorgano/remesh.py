@@ -1,0 +1,259 @@
+r"""A new mesh from the current shape, and the fields carried over to it.
+
+Remeshing keeps the labelled boundary triangulation of the current (moved) mesh as the
+description of the shape: every face descriptor, with its two sides and its boundary
+name, and every tissue keep their names and numbers. The boundary is remeshed
+isotropically to the size each boundary had when the run started (at most ``maxh``,
+finer where it bends) with its vertices on the curved (Phong) surface of the old
+triangulation (:mod:`ngorgano.triangulation`); Netgen then fills each tissue with
+tetrahedra (``GenerateVolumeMesh``), honouring the interfaces as internal faces.
+
+Fields move by linear interpolation in the old tetrahedron that contains each new vertex
+(one vectorized point search, barycentric weights reused for every field); vertices just
+outside the old polyhedron, where the new boundary lies on the curved surface, use the
+weights of the nearest element, which extrapolates linear fields exactly. A species
+restricted to a tissue is interpolated from that tissue's vertices only. By default each
+species is then rescaled in every tissue so that its mass there is exactly what it was:
+
+.. math:: u_v \leftarrow s_d\,u_v \quad (v \text{ inside tissue } d), \qquad
+          s_d = \frac{M_d^{\text{old}} - \sum_{v \in \Gamma_d} m^d_v u_v}
+                     {\sum_{v \in \text{inside } d} m^d_v u_v},
+
+where :math:`\Gamma_d` are the vertices tissue :math:`d` shares with others or that carry
+Dirichlet values (left as they are). Positive factors keep non-negative fields
+non-negative.
+"""
+
+from __future__ import annotations
+
+import time as _clock
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .errors import MeshQualityError
+from .geometry import element_quality, surface_triangles, tetrahedra, vertices
+from .triangulation import Remesher, Triangulation
+
+#: size factor of each retry of a failed volume meshing, near the worst old elements
+RETRY_FACTORS = (0.7, 0.5)
+
+
+@dataclass
+class RemeshEvent:
+    """What one remesh did (written to ``run.json``)."""
+
+    t: float
+    reason: str  # "quality" or "stretch"
+    quality_before: float
+    quality_after: float = float("nan")
+    elements_before: int = 0
+    elements_after: int = 0
+    vertices_before: int = 0
+    vertices_after: int = 0
+    volume_before: float = float("nan")
+    volume_after: float = float("nan")
+    mass_before: dict[str, float] = field(default_factory=dict)
+    mass_after: dict[str, float] = field(default_factory=dict)
+    surface_seconds: float = 0.0
+    volume_seconds: float = 0.0
+    transfer_seconds: float = 0.0
+    wall_seconds: float = 0.0
+    retries: list[str] = field(default_factory=list)
+    threshold_after: float = float("nan")
+
+    def as_dict(self) -> dict:
+        return dict(self.__dict__)
+
+
+# ----------------------------------------------------------------------------- the shape
+
+
+def boundary(mesh) -> tuple[Triangulation, np.ndarray]:
+    """The labelled boundary triangulation of a mesh (labels: face descriptor - 1) and
+    the mesh vertex number of each of its points."""
+    tris, index = surface_triangles(mesh)
+    used = np.unique(tris)
+    local = -np.ones(mesh.nv, np.int64)
+    local[used] = np.arange(len(used))
+    return Triangulation(vertices(mesh)[used], local[tris], np.asarray(index)), used
+
+
+def edge_medians(points: np.ndarray, tris: np.ndarray, labels: np.ndarray, n: int) -> np.ndarray:
+    """Median edge length of the triangles of each label ``0 .. n-1`` (NaN if none)."""
+    lengths = np.linalg.norm(points[tris] - points[np.roll(tris, -1, axis=1)], axis=2)
+    out = np.full(n, np.nan)
+    for k in range(n):
+        sel = lengths[labels == k]
+        if len(sel):
+            out[k] = float(np.median(sel))
+    return out
+
+
+def boundary_sizes(mesh, maxh: float) -> np.ndarray:
+    """Median edge length of each face descriptor's triangles, at most ``maxh``."""
+    tri, _ = boundary(mesh)
+    med = edge_medians(tri.points, tri.tris, tri.labels, mesh.ngmesh.GetNFaceDescriptors())
+    return np.fmin(med, float(maxh))
+
+
+def volume_mesh(mesh, surface: Triangulation, maxh: float):
+    """Tetrahedra for every tissue bounded by ``surface`` (labels = old face descriptors)."""
+    import netgen.meshing as nm
+    import ngsolve as ngs
+
+    old = mesh.ngmesh
+    new = nm.Mesh(dim=3)
+    new.AddPoints(np.ascontiguousarray(surface.points))
+    for k in range(old.GetNFaceDescriptors()):
+        fd = old.FaceDescriptor(k + 1)
+        new.Add(nm.FaceDescriptor(surfnr=k + 1, domin=fd.domin, domout=fd.domout, bc=k + 1))
+        new.SetBCName(k, fd.bcname)
+        tris = surface.tris[surface.labels == k]
+        if len(tris):
+            new.AddElements(dim=2, index=k + 1, data=np.ascontiguousarray(tris, np.int32), base=0)
+    for d in range(old.GetNDomains()):
+        new.SetMaterial(d + 1, old.GetMaterial(d + 1))
+    new.GenerateVolumeMesh(maxh=maxh)
+    if new.ne == 0:
+        raise RuntimeError("Netgen produced no tetrahedra")
+    return ngs.Mesh(new)
+
+
+def rebuild(mesh, sizes: np.ndarray, maxh: float, *, event: RemeshEvent):
+    """A new NGSolve mesh of the current shape of ``mesh``.
+
+    Tries the boundary sizes ``sizes`` (per face descriptor) first, then smaller sizes
+    near the worst elements of the old mesh (``RETRY_FACTORS``); each retry is recorded
+    in ``event.retries``. Returns the mesh and its worst element quality.
+
+    Raises
+    ------
+    MeshQualityError
+        When no attempt gives a valid mesh.
+    """
+    old, _ = boundary(mesh)
+    attempts = (1.0, *RETRY_FACTORS)
+    for k, factor in enumerate(attempts):
+        start = _clock.perf_counter()
+        remesher = Remesher(old, sizes)
+        if factor != 1.0:
+            remesher.index.sizes = _refined_near_worst(mesh, old, remesher.index.sizes, factor)
+        surface = remesher.run()
+        event.surface_seconds += _clock.perf_counter() - start
+        start = _clock.perf_counter()
+        try:
+            new = volume_mesh(mesh, surface, maxh)
+        except Exception as exc:  # Netgen raises plain exceptions
+            lines = str(exc).strip().splitlines()
+            why = f"volume meshing failed ({lines[-1] if lines else type(exc).__name__})"
+            if k + 1 < len(attempts):
+                why += f"; retrying with {attempts[k + 1]:g} x the size near the worst elements"
+            event.retries.append(why)
+            event.volume_seconds += _clock.perf_counter() - start
+            continue
+        quality = element_quality(vertices(new), tetrahedra(new)[0])
+        event.volume_seconds += _clock.perf_counter() - start
+        return new, float(quality.min())
+    raise MeshQualityError(
+        f"t = {event.t:.6g}: remeshing failed after {len(attempts)} attempts: " + "; ".join(event.retries),
+        t=event.t,
+        species=None,
+    )
+
+
+def _refined_near_worst(mesh, surface: Triangulation, sizes: np.ndarray, factor: float) -> np.ndarray:
+    """Boundary target sizes times ``factor`` within two sizes of the worst 1% of elements."""
+    x = vertices(mesh)
+    tets = tetrahedra(mesh)[0]
+    q = element_quality(x, tets)
+    worst = tets[q <= np.quantile(q, 0.01)]
+    centres = x[worst].mean(axis=1)
+    out = sizes.copy()
+    for c in centres:
+        near = np.linalg.norm(surface.points - c, axis=1) < 2 * sizes
+        out[near] = sizes[near] * factor
+    return out
+
+
+# ----------------------------------------------------------------------------- the fields
+
+
+@dataclass
+class Weights:
+    """Barycentric weights of new vertices in old tetrahedra: value = Σ w · old[vertex]."""
+
+    vertex: np.ndarray  # (n, 4) old vertex numbers
+    weight: np.ndarray  # (n, 4)
+
+    def apply(self, values: np.ndarray) -> np.ndarray:
+        """Interpolate old vertex values (..., n_old) to the new vertices (..., n)."""
+        return np.einsum("nk,...nk->...n", self.weight, values[..., self.vertex])
+
+    def restricted(self, active: np.ndarray) -> Weights:
+        """Weights that use only the old vertices where ``active`` holds, renormalised."""
+        w = np.where(active[self.vertex], self.weight, 0.0)
+        s = w.sum(axis=1)
+        ok = np.abs(s) > 1e-12
+        w[ok] /= s[ok, None]
+        return Weights(self.vertex, w)
+
+
+def locate(old_mesh, points: np.ndarray) -> Weights:
+    """Barycentric weights of ``points`` in the elements of ``old_mesh`` that contain them.
+
+    Points outside the old mesh (the curved boundary bulges past its flat facets) are
+    searched again with a tolerance of the element size and get the weights of the element
+    found, which extrapolate linearly; any still not found take the nearest old vertex.
+    """
+    tets = tetrahedra(old_mesh)[0]
+    x_old = vertices(old_mesh)
+
+    def search(p, tol=None):
+        args = (p[:, 0], p[:, 1], p[:, 2])
+        return old_mesh(*args) if tol is None else old_mesh(*args, tol=tol)
+
+    mps = search(points)
+    miss = np.flatnonzero(mps["nr"] < 0)
+    if len(miss):
+        edges = x_old[tets[:, 1]] - x_old[tets[:, 0]]
+        tol = float(np.linalg.norm(edges, axis=1).max())
+        mps[miss] = search(points[miss], tol)
+    nr = mps["nr"].astype(np.int64)
+    lam = np.stack([mps["x"], mps["y"], mps["z"], 1 - mps["x"] - mps["y"] - mps["z"]], axis=1)
+    vertex = tets[np.maximum(nr, 0)]
+    lost = np.flatnonzero(nr < 0)
+    for j in lost:  # pragma: no cover - farther than an element from the old mesh
+        k = int(np.argmin(np.linalg.norm(x_old - points[j], axis=1)))
+        vertex[j] = k
+        lam[j] = (1.0, 0.0, 0.0, 0.0)
+    return Weights(vertex, lam)
+
+
+def conserve(
+    u: np.ndarray, masses_old: dict[str, float], domain_mass: dict[str, np.ndarray], fixed: np.ndarray
+) -> np.ndarray:
+    """Rescale one species inside each tissue to its old mass there (see the module text).
+
+    ``masses_old`` maps tissue names to :math:`M_d^{old}`, ``domain_mass`` gives the new
+    lumped mass of each tissue per vertex, ``fixed`` flags vertices never rescaled.
+    """
+    u = u.copy()
+    shared = np.sum([m > 0 for m in domain_mass.values()], axis=0) > 1
+    keep = shared | fixed
+    for name, m_old in masses_old.items():
+        m = domain_mass[name]
+        inside = (m > 0) & ~keep
+        rest = float(m[~inside] @ u[~inside])
+        own = float(m[inside] @ u[inside])
+        if own != 0 and (m_old - rest) / own > 0:
+            u[inside] *= (m_old - rest) / own
+    total_old = sum(masses_old.values())
+    total = sum(float(domain_mass[n] @ u) for n in masses_old)
+    if abs(total - total_old) > 1e-12 * max(abs(total_old), 1e-300):  # a tissue could not be fixed
+        free = ~fixed & (np.sum([domain_mass[n] for n in masses_old], axis=0) > 0)
+        m = np.sum([domain_mass[n] for n in masses_old], axis=0)
+        own = float(m[free] @ u[free])
+        if own != 0 and (total_old - (total - own)) / own > 0:
+            u[free] *= (total_old - (total - own)) / own
+    return u

@@ -1,0 +1,258 @@
+"""Remeshing a growing domain: shape, trigger, field transfer and failure handling (SPEC §6)."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+
+import numpy as np
+import pytest
+
+import ngorgano
+from ngorgano import Simulation
+from ngorgano.case import Case
+from ngorgano.errors import MeshQualityError
+from ngorgano.geometry import element_quality, surface_triangles
+
+GROWING_SPHERE = {
+    "name": "growing_sphere",
+    "geometry": {"kind": "sphere", "radius": 1.0, "maxh": 0.2},
+    "species": {"A": {"D": 0.01, "initial": "1 + x"}},
+    "growth": {"kind": "normal", "boundary": "surface", "speed": "1"},
+    "remesh": {"min_quality": 0.25},
+    "time": {"t_end": 1.5, "dt": 0.01, "rtol": 1e-4},
+    "output": {"every": 0.25},
+}
+
+
+def boundary_radii(sim: Simulation) -> np.ndarray:
+    tris, _ = surface_triangles(sim.mesh)
+    return np.linalg.norm(sim.disc.points[np.unique(tris)], axis=1)
+
+
+class QualityLog(ngorgano.Observer):
+    """The worst element quality after every accepted step, with the remesh count."""
+
+    def __init__(self):
+        self.rows: list[tuple[float, float, int]] = []
+
+    def step(self, sim):
+        self.rows.append((sim.t, sim.min_quality, sim.stats.remeshes))
+
+
+def test_sphere_grows_to_radius_2_5_through_remeshes():
+    """Acceptance 1: r = 1 → 2.5 at unit normal speed (volume ×15.6) with min_quality 0.25."""
+    log = QualityLog()
+    sim = Simulation(Case.from_dict(GROWING_SPHERE), observers=[log])
+    sim.run()
+    assert sim.stats.remeshes >= 2
+    exact = 4 * math.pi * 2.5**3 / 3
+    assert abs(sim.volume - exact) < 0.01 * exact
+    r = boundary_radii(sim)
+    assert r.std() < 0.01 * r.mean()
+    assert abs(r.mean() - 2.5) < 0.01
+    for event in sim.remesh_events:
+        assert event.quality_after >= 0.25
+        assert event.elements_after > event.elements_before  # the resolution is kept
+        assert abs(event.mass_after["A"] - event.mass_before["A"]) <= 1e-10 * event.mass_before["A"]
+    # after the first remesh the mesh is never below the threshold
+    first = next(i for i, row in enumerate(log.rows) if row[2] == 1)
+    assert min(q for _, q, _ in log.rows[first:]) >= 0.25
+
+
+def test_boundary_size_is_kept_while_growing():
+    """max_stretch: the surface triangles never grow beyond 1.5 × their size at t = 0."""
+    sim = Simulation(Case.from_dict(GROWING_SPHERE))
+    tris, _ = surface_triangles(sim.mesh)
+    x = sim.disc.points
+
+    def median_edge():
+        tris, _ = surface_triangles(sim.mesh)
+        x = sim.disc.points
+        return float(np.median(np.linalg.norm(x[tris] - x[np.roll(tris, 1, axis=1)], axis=2)))
+
+    start = float(np.median(np.linalg.norm(x[tris] - x[np.roll(tris, 1, axis=1)], axis=2)))
+    sizes = []
+
+    class Sizes(ngorgano.Observer):
+        def step(self, s):
+            sizes.append(median_edge())
+
+    sim.observers.append(Sizes())
+    sim.run()
+    assert max(sizes) <= 1.5 * start * 1.05  # at most one step past the trigger
+    assert sizes[-1] > 0.6 * start  # and never refined far below it
+
+
+@pytest.fixture(scope="module")
+def two_tissues():
+    """The lung bud (epithelium | mesenchyme) with a linear, a bumpy and a restricted field."""
+    case = Case.from_dict(
+        {
+            "name": "transfer",
+            "geometry": {"preset": "lung_bud", "maxh": 25.0},
+            "species": {
+                "lin": {"D": 1.0, "initial": "10 + 0.01*x + 0.02*y + 0.03*z"},
+                "bump": {"D": 1.0, "initial": "exp(-((x-20)^2 + y^2 + (z-150)^2)/5000)"},
+                "R": {"D": 1.0, "initial": "1 + 0.5*sin(0.1*x)*cos(0.07*z)", "region": "epithelium"},
+            },
+            "growth": {
+                "kind": "normal",
+                "boundary": "epithelium_surface",
+                "speed": "0.5",
+                "fixed": ["stalk_cut", "mesenchyme_cut", "outer"],
+            },
+            "time": {"t_end": 1.0},
+        }
+    )
+    return case
+
+
+def remeshed(case: Case, conservative: bool) -> tuple[Simulation, dict, dict, np.ndarray]:
+    sim = Simulation(
+        dataclasses.replace(case, remesh=dataclasses.replace(case.remesh, conservative=conservative))
+    )
+    before = sim.masses()
+    per_region = {d: float(sim.disc.domain_mass[d] @ sim.field("lin")) for d in sim.disc.domains}
+    sim.remesh()
+    return sim, before, per_region, sim.disc.points
+
+
+@pytest.mark.parametrize("conservative", [True, False], ids=["corrected", "plain"])
+def test_transfer_masses_positivity_and_linear_fields(two_tissues, conservative):
+    """Acceptance 3: mass change < 1e-10 with the correction (< 1e-3 without), no negative
+    value, and a linear field carried exactly without the correction."""
+    sim, before, per_region, x = remeshed(two_tissues, conservative)
+    after = sim.masses()
+    event = sim.remesh_events[-1]
+    assert event.mass_before == before and event.mass_after == after
+    for name in before:
+        rel = abs(after[name] - before[name]) / before[name]
+        assert rel < (1e-10 if conservative else 1e-3), (name, rel)
+        assert sim.field(name).min() >= 0
+    if conservative:  # tissue by tissue as well
+        for d, m in per_region.items():
+            assert abs(float(sim.disc.domain_mass[d] @ sim.field("lin")) - m) < 1e-10 * m
+    else:
+        exact = 10 + 0.01 * x[:, 0] + 0.02 * x[:, 1] + 0.03 * x[:, 2]
+        assert np.abs(sim.field("lin") - exact).max() < 1e-10
+    # the restricted species lives where it did: zero outside the epithelium
+    inactive = sim.disc.inactive[sim.names.index("R")]
+    assert len(inactive) and np.all(sim.field("R")[inactive] == 0)
+    active = np.setdiff1d(np.arange(sim.disc.nv), inactive)
+    assert sim.field("R")[active].min() > 0.4
+
+
+def test_material_coordinates_follow_the_tissue(two_tissues):
+    """X0, Y0, Z0 are carried over: at t = 0 they equal the positions, so exactly."""
+    sim, *_ = remeshed(two_tissues, True)
+    assert np.abs(sim.disc.material - sim.disc.points).max() < 1e-9
+
+
+def test_a_fresh_sliver_does_not_trigger_again():
+    """The trigger rule: after a remesh the threshold is min(min_quality, 0.8 × fresh quality).
+
+    With min_quality = 0.9 no tetrahedral mesh qualifies; the run remeshes once and then
+    goes on, instead of remeshing at every step.
+    """
+    case = Case.from_dict(
+        {
+            **GROWING_SPHERE,
+            "remesh": {"min_quality": 0.9, "max_stretch": 0},
+            "time": {"t_end": 0.1, "dt": 0.01},
+        }
+    )
+    sim = Simulation(case)
+    sim.run()
+    assert sim.stats.remeshes == 1
+    event = sim.remesh_events[0]
+    assert event.reason == "quality"
+    assert event.threshold_after == pytest.approx(0.8 * event.quality_after)
+    assert sim.threshold == event.threshold_after
+    assert sim.stats.accepted >= 5
+
+
+def test_meshing_failure_retries_then_stops_with_exit_3(tmp_path, monkeypatch):
+    """Netgen failures: retried with smaller sizes near the worst elements, then exit 3 with
+    the frames so far readable and ``run.json`` saying why."""
+    import ngorgano.remesh as rm
+    from ngorgano.cli import main
+
+    calls = []
+
+    def failing(mesh, surface, maxh):
+        calls.append(len(surface.tris))
+        raise RuntimeError("Netgen: Meshing failed")
+
+    monkeypatch.setattr(rm, "volume_mesh", failing)
+    case = tmp_path / "case.toml"
+    case.write_text(_toml(GROWING_SPHERE), encoding="utf-8")
+    code = main(["run", str(case), "--out", str(tmp_path / "run"), "--quiet"])
+    assert code == 3
+    assert len(calls) == 1 + len(rm.RETRY_FACTORS)
+    record = json.loads((tmp_path / "run" / "run.json").read_text())
+    assert record["status"] == "failed"
+    assert "remeshing failed after 3 attempts" in record["message"]
+    assert "retrying with 0.7 x the size near the worst elements" in record["message"]
+    assert record["frames"] >= 1
+    assert (tmp_path / "run" / "frames" / "frame_00000.vtu").exists()
+
+
+def test_meshing_retry_succeeds_and_is_recorded(monkeypatch):
+    import ngorgano.remesh as rm
+
+    real = rm.volume_mesh
+    calls = []
+
+    def flaky(mesh, surface, maxh):
+        calls.append(1)
+        if len(calls) == 1:
+            raise RuntimeError("Netgen: Meshing failed")
+        return real(mesh, surface, maxh)
+
+    monkeypatch.setattr(rm, "volume_mesh", flaky)
+    case = Case.from_dict({**GROWING_SPHERE, "time": {"t_end": 0.6, "dt": 0.01, "rtol": 1e-4}})
+    sim = Simulation(case)
+    sim.run()
+    assert sim.stats.remeshes == 1
+    assert sim.remesh_events[0].retries == [
+        "volume meshing failed (Netgen: Meshing failed); retrying with 0.7 x the size near the worst elements"
+    ]
+
+
+def test_remeshing_off_stops_at_the_threshold():
+    """v = (2x², 0, 0) stretches the +x side until the quality falls below 0.3."""
+    shear = {"kind": "velocity", "velocity": ["2*x*x", "0", "0"]}
+    case = Case.from_dict({**GROWING_SPHERE, "growth": shear, "remesh": {"min_quality": 0.3, "enabled": False}})
+    sim = Simulation(case)
+    with pytest.raises(MeshQualityError, match=r"below remesh\.min_quality = 0\.3 .*remesh\.enabled = false"):
+        sim.run()
+    assert sim.t > 0.01
+    assert element_quality(sim.disc.points, sim.disc.tets).min() >= 0.3  # the last accepted mesh
+
+
+def _toml(d: dict) -> str:
+    """A small TOML writer for the flat case dictionaries above."""
+
+    def value(v):
+        if isinstance(v, bool):
+            return "true" if v else "false"
+        if isinstance(v, str):
+            return json.dumps(v)
+        if isinstance(v, list):
+            return "[" + ", ".join(value(x) for x in v) + "]"
+        return repr(v)
+
+    lines = [f"name = {value(d['name'])}"]
+    for section, body in d.items():
+        if section == "name":
+            continue
+        if section == "species":
+            for sp, keys in body.items():
+                lines.append(f"[species.{sp}]")
+                lines += [f"{k} = {value(v)}" for k, v in keys.items()]
+            continue
+        lines.append(f"[{section}]")
+        lines += [f"{k} = {value(v)}" for k, v in body.items()]
+    return "\n".join(lines) + "\n"
