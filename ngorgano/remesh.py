@@ -181,14 +181,29 @@ def _refined_near_worst(mesh, surface: Triangulation, sizes: np.ndarray, factor:
 
 @dataclass
 class Weights:
-    """Barycentric weights of new vertices in old tetrahedra: value = Σ w · old[vertex]."""
+    r"""Where new vertices lie in old tetrahedra, for interpolating old vertex values.
+
+    With barycentric coordinates :math:`\lambda_i` of a new vertex :math:`p` in the old
+    element with vertices :math:`x_i`, a field with old values :math:`u_i` and recovered
+    vertex gradients :math:`g_i` is carried over as
+
+    .. math:: u(p) = \sum_i \lambda_i \big(u_i + \tfrac12\, g_i\cdot(p - x_i)\big),
+
+    which is exact for quadratic fields when the gradients are (plain linear
+    interpolation, the first term, is exact for linear ones only and loses mass where a
+    field bends: about 1% for a peak a few elements wide).
+    """
 
     vertex: np.ndarray  # (n, 4) old vertex numbers
     weight: np.ndarray  # (n, 4)
+    offset: np.ndarray  # (n, 4, 3): p - x_i
 
-    def apply(self, values: np.ndarray) -> np.ndarray:
-        """Interpolate old vertex values (..., n_old) to the new vertices (..., n)."""
-        return np.einsum("nk,...nk->...n", self.weight, values[..., self.vertex])
+    def apply(self, values: np.ndarray, gradients: np.ndarray | None = None) -> np.ndarray:
+        """Old vertex values (..., n_old) [with gradients (..., n_old, 3)] at the new vertices."""
+        local = values[..., self.vertex]
+        if gradients is not None:
+            local = local + 0.5 * np.einsum("...nkc,nkc->...nk", gradients[..., self.vertex, :], self.offset)
+        return np.einsum("nk,...nk->...n", self.weight, local)
 
     def restricted(self, active: np.ndarray) -> Weights:
         """Weights that use only the old vertices where ``active`` holds, renormalised."""
@@ -196,7 +211,34 @@ class Weights:
         s = w.sum(axis=1)
         ok = np.abs(s) > 1e-12
         w[ok] /= s[ok, None]
-        return Weights(self.vertex, w)
+        return Weights(self.vertex, w, self.offset)
+
+
+def recovered_gradients(
+    points: np.ndarray, tets: np.ndarray, values: np.ndarray, elements=None
+) -> np.ndarray:
+    r"""Vertex gradients of P1 fields: the volume-weighted mean of the element gradients
+    around each vertex (over ``elements`` only, if given). ``values`` is (k, nv); returns
+    (k, nv, 3)."""
+    if elements is not None:
+        tets = tets[elements]
+    p = points[tets]
+    jac = np.stack([p[:, 1] - p[:, 0], p[:, 2] - p[:, 0], p[:, 3] - p[:, 0]], axis=2)  # columns
+    inv = np.linalg.inv(jac)  # rows: gradients of lambda_1..3
+    grad_l = np.concatenate([-inv.sum(axis=1, keepdims=True), inv], axis=1)  # (ne, 4, 3)
+    vol = np.abs(np.linalg.det(jac)) / 6
+    grad_u = np.einsum("kne,nec->knc", values[:, tets], grad_l)  # (k, ne, 3)
+    nv = len(points)
+    out = np.zeros((len(values), nv, 3))
+    wsum = np.bincount(tets.ravel(), np.repeat(vol, 4), nv)
+    for c in range(3):
+        weighted = grad_u[:, :, c] * vol
+        for j in range(4):
+            for k in range(len(values)):
+                out[k, :, c] += np.bincount(tets[:, j], weighted[k], nv)
+    on = wsum > 0
+    out[:, on] /= wsum[on, None]
+    return out
 
 
 def locate(old_mesh, points: np.ndarray) -> Weights:
@@ -227,7 +269,7 @@ def locate(old_mesh, points: np.ndarray) -> Weights:
         k = int(np.argmin(np.linalg.norm(x_old - points[j], axis=1)))
         vertex[j] = k
         lam[j] = (1.0, 0.0, 0.0, 0.0)
-    return Weights(vertex, lam)
+    return Weights(vertex, lam, points[:, None, :] - x_old[vertex])
 
 
 def conserve(

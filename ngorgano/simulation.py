@@ -433,7 +433,10 @@ class Simulation:
             {d: float(old_disc.domain_mass[d] @ old_u[i]) for d in self._domains_of(old_disc, i)}
             for i in range(len(self.names))
         ]
-        material = weights.apply(old_disc.material.T).T
+        x_old, tets = old_disc.points, old_disc.tets
+        material = weights.apply(
+            old_disc.material.T, _remesh.recovered_gradients(x_old, tets, old_disc.material.T)
+        ).T
         self.mesh = new_mesh
         self._setup(self.case)
         self.disc.material = material
@@ -441,16 +444,19 @@ class Simulation:
         u = np.zeros((len(self.names), disc.nv))
         slope = None if old_slope is None else np.zeros_like(u)
         for i in range(len(self.names)):
-            w = weights
+            w, elements = weights, None
             if len(old_disc.inactive[i]):
                 active = np.ones(old_disc.nv, bool)
                 active[old_disc.inactive[i]] = False
                 w = weights.restricted(active)
-            u[i] = w.apply(old_u[i])
+                elements = old_disc._domain_elements[old_disc.regions[i]][0]
+            fields = old_u[i][None] if old_slope is None else np.stack([old_u[i], old_slope[i]])
+            carried = w.apply(fields, _remesh.recovered_gradients(x_old, tets, fields, elements))
+            u[i] = carried[0]
             nonneg = (old_u[i][w.vertex] >= 0).all(axis=1)
             u[i][nonneg] = np.maximum(u[i][nonneg], 0.0)
             if slope is not None:
-                slope[i] = w.apply(old_slope[i])
+                slope[i] = carried[1]
             u[i][disc.inactive[i]] = 0.0
             if len(disc.dirichlet[i][0]):
                 u[i, disc.dirichlet[i][0]] = disc.dirichlet_values(i, self.t)

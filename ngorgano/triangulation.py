@@ -255,17 +255,21 @@ class SurfaceIndex:
     # --- curved shape
 
     def _corner_normals(self) -> np.ndarray:
-        """Unit normal at every facet corner: the area-weighted mean over the facets of the
-        same label around the vertex, (m, 3, 3)."""
+        """Unit normal at every facet corner: the mean over the facets of the same label
+        around the vertex, each weighted by :math:`1/(|e_1|^2|e_2|^2)` of its two edges at
+        the vertex (Max 1999: exact for vertices on a sphere), (m, 3, 3)."""
         tri = self.tri
-        fn = _facet_normals(tri.points, tri.tris)
+        x, t = tri.points, tri.tris
         nl = int(tri.labels.max()) + 1
-        key = tri.tris * nl + tri.labels[:, None]
+        key = t * nl + tri.labels[:, None]
         uniq, inv = np.unique(key, return_inverse=True)
         inv = inv.reshape(-1, 3)
         acc = np.zeros((len(uniq), 3))
         for k in range(3):
-            np.add.at(acc, inv[:, k], fn)
+            e1 = x[t[:, (k + 1) % 3]] - x[t[:, k]]
+            e2 = x[t[:, (k + 2) % 3]] - x[t[:, k]]
+            w = np.einsum("ij,ij->i", e1, e1) * np.einsum("ij,ij->i", e2, e2)
+            np.add.at(acc, inv[:, k], np.cross(e1, e2) / w[:, None])
         return _unit(acc)[inv]
 
     def _curves(self):

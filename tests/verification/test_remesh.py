@@ -94,8 +94,8 @@ def two_tissues():
             "geometry": {"preset": "lung_bud", "maxh": 25.0},
             "species": {
                 "lin": {"D": 1.0, "initial": "10 + 0.01*x + 0.02*y + 0.03*z"},
-                "bump": {"D": 1.0, "initial": "exp(-((x-20)^2 + y^2 + (z-150)^2)/5000)"},
-                "R": {"D": 1.0, "initial": "1 + 0.5*sin(0.1*x)*cos(0.07*z)", "region": "epithelium"},
+                "bump": {"D": 1.0, "initial": "exp(-((x-20)^2 + y^2 + (z-150)^2)/20000)"},
+                "R": {"D": 1.0, "initial": "1 + 0.5*sin(0.03*x)*cos(0.02*z)", "region": "epithelium"},
             },
             "growth": {
                 "kind": "normal",
@@ -160,17 +160,17 @@ def test_a_fresh_sliver_does_not_trigger_again():
         {
             **GROWING_SPHERE,
             "remesh": {"min_quality": 0.9, "max_stretch": 0},
-            "time": {"t_end": 0.1, "dt": 0.01},
+            "time": {"t_end": 0.1, "dt": 0.01, "adaptive": False},
         }
     )
     sim = Simulation(case)
     sim.run()
+    assert sim.stats.accepted == 10
     assert sim.stats.remeshes == 1
     event = sim.remesh_events[0]
     assert event.reason == "quality"
     assert event.threshold_after == pytest.approx(0.8 * event.quality_after)
     assert sim.threshold == event.threshold_after
-    assert sim.stats.accepted >= 5
 
 
 def test_meshing_failure_retries_then_stops_with_exit_3(tmp_path, monkeypatch):

@@ -11,7 +11,6 @@ surface (the surface point on the same ray is at that distance), so it is the me
 
 from __future__ import annotations
 
-import inspect
 import math
 
 import numpy as np
@@ -56,10 +55,9 @@ def bumpy_ball(maxh: float):
 
 
 def remesh(mesh, sizes, maxh):
-    """``rebuild`` with a quality threshold of 0.2 where it takes one."""
+    """One ``rebuild`` with its event record."""
     event = RemeshEvent(t=0.0, reason="quality", quality_before=0.0)
-    kwargs = {"threshold": 0.2} if "threshold" in inspect.signature(rebuild).parameters else {}
-    new, quality = rebuild(mesh, sizes, maxh, event=event, **kwargs)
+    new, quality = rebuild(mesh, sizes, maxh, event=event)
     return new, quality, event
 
 
