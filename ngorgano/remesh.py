@@ -33,8 +33,10 @@ import numpy as np
 
 from .errors import MeshQualityError
 from .geometry import element_quality, surface_triangles, tetrahedra, vertices
-from .triangulation import Remesher, Triangulation
+from .triangulation import Remesher, Triangulation, _facet_normals, _unit, features
 
+#: fresh elements below this quality have their free vertices moved to improve them
+SLIVER_TARGET = 0.3
 #: size factor of each retry of a failed volume meshing, near the worst old elements
 RETRY_FACTORS = (0.7, 0.5)
 
@@ -120,23 +122,100 @@ def volume_mesh(mesh, surface: Triangulation, maxh: float):
     return ngs.Mesh(new)
 
 
-def rebuild(mesh, sizes: np.ndarray, maxh: float, *, event: RemeshEvent):
+def _signed_quality(points: np.ndarray, tets: np.ndarray, orientation: np.ndarray) -> np.ndarray:
+    """Element quality, negative for an element turned inside out."""
+    p = points[tets]
+    det = np.einsum("ij,ij->i", p[:, 1] - p[:, 0], np.cross(p[:, 2] - p[:, 0], p[:, 3] - p[:, 0]))
+    return element_quality(points, tets) * np.sign(det) * orientation
+
+
+def improve_slivers(
+    points: np.ndarray,
+    tets: np.ndarray,
+    fixed: np.ndarray,
+    target: float,
+    surface: tuple | None = None,
+    rounds: int = 4,
+) -> int:
+    """Move vertices of elements below quality ``target`` to raise the worst quality of
+    their elements: a compass search with steps of a third, a tenth and a thirtieth of the
+    elements' extent, along the axes and towards their centre for interior vertices, and
+    along the tangent plane for boundary vertices given in ``surface`` = (vertex numbers,
+    labels, :class:`~ngorgano.triangulation.SurfaceIndex` of the shape, unit normals),
+    which are put back onto the curved shape after every move. Vertices flagged ``fixed``
+    and not in ``surface`` never move. Works in place on ``points``; returns the number
+    of moves."""
+    orientation = np.sign(_signed_quality(points, tets, np.ones(len(tets))))
+    order = np.argsort(tets.ravel(), kind="stable") // 4
+    starts = np.concatenate([[0], np.cumsum(np.bincount(tets.ravel(), minlength=len(points)))])
+    slot = np.full(len(points), -1)
+    if surface is not None:
+        slot[surface[0]] = np.arange(len(surface[0]))
+    moves = 0
+    for _ in range(rounds):
+        quality = element_quality(points, tets)
+        verts = np.unique(tets[quality < target])
+        verts = verts[~fixed[verts] | (slot[verts] >= 0)]
+        if not len(verts):
+            break
+        for v in verts:
+            star = order[starts[v] : starts[v + 1]]
+            around, sign = tets[star], orientation[star]
+            best = float(_signed_quality(points, around, sign).min())
+            p0 = points[v].copy()
+            corners = points[around].reshape(-1, 3)
+            span = float(np.linalg.norm(corners - p0, axis=1).max())
+            if slot[v] >= 0:  # a boundary vertex slides on the shape
+                n = surface[3][slot[v]]
+                t1 = np.cross(n, np.eye(3)[np.argmin(np.abs(n))])
+                t1 /= np.linalg.norm(t1)
+                t2 = np.cross(n, t1)
+                directions = np.array([t1, -t1, t2, -t2, (t1 + t2) / 2**0.5, -(t1 + t2) / 2**0.5])
+            else:
+                centre = corners.mean(axis=0) - p0
+                directions = np.vstack(
+                    [np.eye(3), -np.eye(3), centre / max(float(np.linalg.norm(centre)), 1e-300)]
+                )
+            for step in (span / 3, span / 10, span / 30):
+                improved = True
+                while improved:
+                    improved = False
+                    for d in directions:
+                        points[v] = p0 + step * d
+                        if slot[v] >= 0:
+                            label = surface[1][slot[v] : slot[v] + 1]
+                            points[v] = surface[2].project(points[v][None], label)[0][0]
+                        q = float(_signed_quality(points, around, sign).min())
+                        if q > best + 1e-6:
+                            best, p0, improved = q, points[v].copy(), True
+                            moves += 1
+                    points[v] = p0
+    return moves
+
+
+def rebuild(
+    mesh, sizes: np.ndarray, maxh: float, *, event: RemeshEvent, vertex_sizes: np.ndarray | None = None
+):
     """A new NGSolve mesh of the current shape of ``mesh``.
 
-    Tries the boundary sizes ``sizes`` (per face descriptor) first, then smaller sizes
+    The boundary's target size is the smaller of ``sizes`` (per face descriptor) and
+    ``vertex_sizes`` (per mesh vertex, optional). Tries these first, then smaller sizes
     near the worst elements of the old mesh (``RETRY_FACTORS``); each retry is recorded
-    in ``event.retries``. Returns the mesh and its worst element quality.
+    in ``event.retries``. Returns the mesh, its worst element quality and, if
+    ``vertex_sizes`` was given, those sizes carried to the new mesh's vertices (inf in
+    the interior).
 
     Raises
     ------
     MeshQualityError
         When no attempt gives a valid mesh.
     """
-    old, _ = boundary(mesh)
+    old, used = boundary(mesh)
+    local = None if vertex_sizes is None else np.asarray(vertex_sizes, float)[used]
     attempts = (1.0, *RETRY_FACTORS)
     for k, factor in enumerate(attempts):
         start = _clock.perf_counter()
-        remesher = Remesher(old, sizes)
+        remesher = Remesher(old, sizes, local)
         if factor != 1.0:
             remesher.index.sizes = _refined_near_worst(mesh, old, remesher.index.sizes, factor)
         surface = remesher.run()
@@ -152,14 +231,40 @@ def rebuild(mesh, sizes: np.ndarray, maxh: float, *, event: RemeshEvent):
             event.retries.append(why)
             event.volume_seconds += _clock.perf_counter() - start
             continue
-        quality = element_quality(vertices(new), tetrahedra(new)[0])
+        x, tets = vertices(new).copy(), tetrahedra(new)[0]
+        n = len(surface.points)
+        if not np.array_equal(x[:n], surface.points):  # pragma: no cover - Netgen keeps them first
+            raise RuntimeError("Netgen renumbered the surface points")
+        carried = None
+        if local is not None:
+            carried = np.full(new.nv, np.inf)
+            carried[:n] = remesher.carry(surface, local)
+        on_boundary = np.zeros(len(x), bool)
+        on_boundary[:n] = True
+        smooth = np.flatnonzero(features(surface).kind == 0)
+        labels = np.empty(n, np.int64)
+        labels[surface.tris.ravel()] = np.repeat(surface.labels, 3)
+        slide = (smooth, labels[smooth], remesher.index, _point_normals(surface)[smooth])
+        if improve_slivers(x, tets, on_boundary, SLIVER_TARGET, slide):
+            new.ngmesh.Coordinates()[:] = x
+            new.ngmesh.Update()
+        quality = element_quality(x, tets)
         event.volume_seconds += _clock.perf_counter() - start
-        return new, float(quality.min())
+        return new, float(quality.min()), carried
     raise MeshQualityError(
         f"t = {event.t:.6g}: remeshing failed after {len(attempts)} attempts: " + "; ".join(event.retries),
         t=event.t,
         species=None,
     )
+
+
+def _point_normals(tri: Triangulation) -> np.ndarray:
+    """Area-weighted unit normals at the points of a triangulation."""
+    fn = _facet_normals(tri.points, tri.tris)
+    out = np.zeros_like(tri.points)
+    for k in range(3):
+        np.add.at(out, tri.tris[:, k], fn)
+    return _unit(out)
 
 
 def _refined_near_worst(mesh, surface: Triangulation, sizes: np.ndarray, factor: float) -> np.ndarray:

@@ -136,15 +136,17 @@ class Simulation:
         self._segment = (0.0, 0.0, 0)  # (start, h, steps) of the current run of equal steps
         self._measure()
         r = case.remesh
-        # remeshing: the boundary sizes of the first mesh, the quality that triggers it
-        self._remesh_on = self.growth is not None and r.enabled and r.min_quality > 0
+        # remeshing: the size cap, the boundary resolution to restore (each mesh's own
+        # edges as made), the quality that triggers it
+        self._remesh_on = self.growth is not None and r.enabled
         self.threshold = r.min_quality
         if self._remesh_on:
             if case.geometry.maxh is not None or supplied is None:
                 self._maxh = mesh_size(case.geometry)
             else:  # a mesh from the caller: its own boundary sizes
                 self._maxh = float(_remesh.boundary_sizes(self.mesh, np.inf).max())
-            self._sizes = _remesh.boundary_sizes(self.mesh, self._maxh)
+            self._sizes = np.full(self.mesh.ngmesh.GetNFaceDescriptors(), self._maxh)
+            self._base_sizes = self._made_sizes()
         self._due = False
 
     def _setup(self, case: Case) -> None:
@@ -402,6 +404,17 @@ class Simulation:
         self.mesh.ngmesh.Update()
         self._measure(quality)
 
+    def _made_sizes(self) -> np.ndarray:
+        """Per vertex, the mean length its boundary edges had when the mesh was made (inf
+        off the boundary). Taken from the first mesh and carried with the tissue's surface
+        through every remesh, it is the resolution each remesh restores."""
+        nv = self.disc.nv
+        ends = self._edges.ravel()
+        total = np.bincount(ends, np.repeat(self._edge_lengths, 2), nv)
+        count = np.bincount(ends, minlength=nv)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            return np.where(count > 0, total / count, np.inf)
+
     def _stretched(self, x: np.ndarray) -> bool:
         """Has some boundary edge grown beyond ``remesh.max_stretch`` times its length
         when the mesh was made?"""
@@ -424,7 +437,9 @@ class Simulation:
             volume_before=self.volume,
             mass_before=self.masses(),
         )
-        new_mesh, fresh = _remesh.rebuild(old_mesh, self._sizes, self._maxh, event=event)
+        new_mesh, fresh, self._base_sizes = _remesh.rebuild(
+            old_mesh, self._sizes, self._maxh, event=event, vertex_sizes=self._base_sizes
+        )
         t0 = _clock.perf_counter()
         x_new = np.array(new_mesh.ngmesh.Coordinates())
         weights = _remesh.locate(old_mesh, x_new)

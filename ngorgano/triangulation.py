@@ -405,13 +405,19 @@ class SurfaceIndex:
 # ----------------------------------------------------------------------------- sizes
 
 
-def target_sizes(tri: Triangulation, label_size: np.ndarray, index: SurfaceIndex | None = None) -> np.ndarray:
-    """Target edge length at every vertex: the size of its labels, refined where the
-    surface or a feature curve bends (``R / CURVATURE_SAFETY``), graded by ``GRADING``."""
+def target_sizes(
+    tri: Triangulation,
+    label_size: np.ndarray,
+    index: SurfaceIndex | None = None,
+    vertex_size: np.ndarray | None = None,
+) -> np.ndarray:
+    """Target edge length at every vertex: the size of its labels (and ``vertex_size``,
+    if given), refined where the surface or a feature curve bends (``R /
+    CURVATURE_SAFETY``), graded by ``GRADING``."""
     index = SurfaceIndex(tri) if index is None else index
     x, t = tri.points, tri.tris
     n = len(x)
-    h = np.full(n, np.inf)
+    h = np.full(n, np.inf) if vertex_size is None else np.asarray(vertex_size, float).copy()
     np.minimum.at(h, t.ravel(), np.repeat(label_size[tri.labels], 3))
     e = index.feats.edges
     a, b = e.ends[:, 0], e.ends[:, 1]
@@ -459,9 +465,10 @@ def facet_quality(x: np.ndarray, tris: np.ndarray) -> np.ndarray:
 class Remesher:
     """Isotropic remeshing of a labelled triangulation onto the curved shape of ``old``."""
 
-    def __init__(self, old: Triangulation, label_size: np.ndarray):
+    def __init__(self, old: Triangulation, label_size: np.ndarray, vertex_size: np.ndarray | None = None):
         self.index = SurfaceIndex(old)
-        self.index.sizes = target_sizes(old, np.asarray(label_size, float), self.index)
+        self.index.sizes = target_sizes(old, np.asarray(label_size, float), self.index, vertex_size)
+        self.vertex_size = vertex_size
         self.old = old
 
     def run(self, rounds: int = ROUNDS) -> Triangulation:
@@ -483,6 +490,14 @@ class Remesher:
             if not self._flip():
                 break
         return Triangulation(self.x, self.t, self.lab, self.corner).compact()
+
+    def carry(self, new: Triangulation, values: np.ndarray) -> np.ndarray:
+        """Old per-vertex surface values (e.g. ``vertex_size``) at the points of ``new``:
+        linear on the closest old facet of the same label."""
+        labels = np.empty(len(new.points), np.int64)
+        labels[new.tris.ravel()] = np.repeat(new.labels, 3)
+        _, f, lam = self.index.closest_facets(new.points, labels)
+        return np.einsum("nk,nk->n", lam, np.asarray(values, float)[self.old.tris[f]])
 
     # --- helpers
 

@@ -57,7 +57,7 @@ def bumpy_ball(maxh: float):
 def remesh(mesh, sizes, maxh):
     """One ``rebuild`` with its event record."""
     event = RemeshEvent(t=0.0, reason="quality", quality_before=0.0)
-    new, quality = rebuild(mesh, sizes, maxh, event=event)
+    new, quality, _ = rebuild(mesh, sizes, maxh, event=event)
     return new, quality, event
 
 
