@@ -195,9 +195,9 @@ class RemeshSettings:
     """When elements degrade: ``min_quality`` is the worst element quality tolerated
     (SPEC quality: 1 for a regular tetrahedron; 0 turns the check off); below it the
     mesh is rebuilt from the current shape if ``enabled``, else the run stops.
-    ``max_stretch``: the mesh is also rebuilt when a boundary edge has grown to this many
-    times its length when the mesh was made, so that a growing domain keeps its
-    resolution (0 turns this off). ``conservative`` rescales
+    ``max_stretch``: the mesh is also rebuilt when a boundary's area has grown by this
+    factor squared since the mesh was made (its edges by this factor on average), so that
+    a growing domain keeps its resolution (0 turns this off). ``conservative`` rescales
     every species after the transfer so that no mass is created or destroyed."""
 
     min_quality: float = 0.2

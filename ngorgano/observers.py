@@ -121,6 +121,10 @@ class RunDirectory(Observer):
         write_pvd(self.directory / "result.pvd", self.entries)
         atomic_write_text(self.directory / "history.csv", self.history.csv())
 
+    def step(self, sim: Simulation) -> None:
+        if len(sim.remesh_events) != len(self.record.get("remesh_events", ())):  # a remesh: record it now
+            self._write_record(sim)
+
     def finish(self, sim: Simulation, status: str, message: str | None) -> None:
         self.record["status"] = status
         self.record["message"] = message

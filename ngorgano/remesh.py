@@ -26,6 +26,7 @@ non-negative.
 
 from __future__ import annotations
 
+import os
 import time as _clock
 from dataclasses import dataclass, field
 
@@ -36,7 +37,7 @@ from .geometry import element_quality, surface_triangles, tetrahedra, vertices
 from .triangulation import Remesher, Triangulation, _facet_normals, _unit, features
 
 #: fresh elements below this quality have their free vertices moved to improve them
-SLIVER_TARGET = 0.3
+SLIVER_TARGET = 0.4
 #: size factor of each retry of a failed volume meshing, near the worst old elements
 RETRY_FACTORS = (0.7, 0.5)
 
@@ -71,14 +72,25 @@ class RemeshEvent:
 # ----------------------------------------------------------------------------- the shape
 
 
-def boundary(mesh) -> tuple[Triangulation, np.ndarray]:
+def boundary(mesh, folds: bool = True) -> tuple[Triangulation, np.ndarray]:
     """The labelled boundary triangulation of a mesh (labels: face descriptor - 1) and
-    the mesh vertex number of each of its points."""
+    the mesh vertex number of each of its points; ``folds``: sharp folds inside one
+    boundary are features (see :func:`has_folds`)."""
     tris, index = surface_triangles(mesh)
     used = np.unique(tris)
     local = -np.ones(mesh.nv, np.int64)
     local[used] = np.arange(len(used))
-    return Triangulation(vertices(mesh)[used], local[tris], np.asarray(index)), used
+    return Triangulation(vertices(mesh)[used], local[tris], np.asarray(index), folds=folds), used
+
+
+def has_folds(mesh) -> bool:
+    """Does a boundary of the mesh fold sharply inside one face descriptor (an STL box,
+    say)? Shapes built from CAD faces have their sharp edges between face descriptors;
+    for them, folds that growth makes later (a crease at a bud's neck) are not features."""
+    tri, _ = boundary(mesh, folds=False)
+    plain = features(tri).sharp.sum()
+    tri.folds = True
+    return bool(features(tri).sharp.sum() > plain)
 
 
 def edge_medians(points: np.ndarray, tris: np.ndarray, labels: np.ndarray, n: int) -> np.ndarray:
@@ -116,9 +128,11 @@ def volume_mesh(mesh, surface: Triangulation, maxh: float):
             new.AddElements(dim=2, index=k + 1, data=np.ascontiguousarray(tris, np.int32), base=0)
     for d in range(old.GetNDomains()):
         new.SetMaterial(d + 1, old.GetMaterial(d + 1))
-    new.GenerateVolumeMesh(maxh=maxh)
+    with _captured() as log:  # Netgen writes its messages to the terminal
+        new.GenerateVolumeMesh(maxh=maxh)
     if new.ne == 0:
-        raise RuntimeError("Netgen produced no tetrahedra")
+        said = [line.strip() for line in log.text.splitlines() if "failed" in line or "Stop" in line]
+        raise RuntimeError(said[-1] if said else "Netgen produced no tetrahedra")
     return ngs.Mesh(new)
 
 
@@ -154,8 +168,10 @@ def improve_slivers(
     moves = 0
     for _ in range(rounds):
         quality = element_quality(points, tets)
-        verts = np.unique(tets[quality < target])
-        verts = verts[~fixed[verts] | (slot[verts] >= 0)]
+        bad = tets[quality < target]
+        # free vertices move; boundary ones only where an element has no free vertex
+        stuck = bad[fixed[bad].all(axis=1)]
+        verts = np.union1d(bad[~fixed[bad]], stuck[slot[stuck] >= 0])
         if not len(verts):
             break
         for v in verts:
@@ -182,10 +198,11 @@ def improve_slivers(
                     improved = False
                     for d in directions:
                         points[v] = p0 + step * d
-                        if slot[v] >= 0:
+                        q = float(_signed_quality(points, around, sign).min())
+                        if q > best + 1e-6 and slot[v] >= 0:  # back onto the shape, then judge again
                             label = surface[1][slot[v] : slot[v] + 1]
                             points[v] = surface[2].project(points[v][None], label)[0][0]
-                        q = float(_signed_quality(points, around, sign).min())
+                            q = float(_signed_quality(points, around, sign).min())
                         if q > best + 1e-6:
                             best, p0, improved = q, points[v].copy(), True
                             moves += 1
@@ -193,8 +210,41 @@ def improve_slivers(
     return moves
 
 
+class _captured:
+    """Redirect the process's stdout and stderr (file descriptors 1 and 2, where Netgen's
+    C++ code writes) into a temporary file; ``text`` holds what was written."""
+
+    def __enter__(self):
+        import sys
+        import tempfile
+
+        for stream in (sys.stdout, sys.stderr):
+            stream.flush()
+        self._file = tempfile.TemporaryFile(mode="w+b")
+        self._saved = [os.dup(1), os.dup(2)]
+        os.dup2(self._file.fileno(), 1)
+        os.dup2(self._file.fileno(), 2)
+        self.text = ""
+        return self
+
+    def __exit__(self, *exc):
+        for fd, saved in zip((1, 2), self._saved, strict=True):
+            os.dup2(saved, fd)
+            os.close(saved)
+        self._file.seek(0)
+        self.text = self._file.read().decode(errors="replace")
+        self._file.close()
+        return False
+
+
 def rebuild(
-    mesh, sizes: np.ndarray, maxh: float, *, event: RemeshEvent, vertex_sizes: np.ndarray | None = None
+    mesh,
+    sizes: np.ndarray,
+    maxh: float,
+    *,
+    event: RemeshEvent,
+    vertex_sizes: np.ndarray | None = None,
+    folds: bool = True,
 ):
     """A new NGSolve mesh of the current shape of ``mesh``.
 
@@ -203,14 +253,14 @@ def rebuild(
     near the worst elements of the old mesh (``RETRY_FACTORS``); each retry is recorded
     in ``event.retries``. Returns the mesh, its worst element quality and, if
     ``vertex_sizes`` was given, those sizes carried to the new mesh's vertices (inf in
-    the interior).
+    the interior). ``folds``: treat sharp folds inside one boundary as features.
 
     Raises
     ------
     MeshQualityError
         When no attempt gives a valid mesh.
     """
-    old, used = boundary(mesh)
+    old, used = boundary(mesh, folds)
     local = None if vertex_sizes is None else np.asarray(vertex_sizes, float)[used]
     attempts = (1.0, *RETRY_FACTORS)
     for k, factor in enumerate(attempts):

@@ -31,7 +31,7 @@ from . import remesh as _remesh
 from .case import Case
 from .discretization import Discretization
 from .errors import CaseError, GeometryError, MeshQualityError, NgorganoError, NumericalError
-from .geometry import build_mesh, element_quality, mesh_size, summarize
+from .geometry import build_mesh, element_quality, mesh_size, summarize, triangle_areas
 from .growth import Growth, make_growth
 from .model import Model, build_model
 from .steppers import Scheme, StepResult, get_scheme
@@ -147,6 +147,7 @@ class Simulation:
                 self._maxh = float(_remesh.boundary_sizes(self.mesh, np.inf).max())
             self._sizes = np.full(self.mesh.ngmesh.GetNFaceDescriptors(), self._maxh)
             self._base_sizes = self._made_sizes()
+            self._folds = _remesh.has_folds(self.mesh)
         self._due = False
 
     def _setup(self, case: Case) -> None:
@@ -162,7 +163,8 @@ class Simulation:
             )
         self._slope: np.ndarray | None = None  # du/dt of the last step, to extrapolate the species
         self._orientation = np.sign(self.disc.signed_volumes)
-        # the boundary edges and their lengths as made, for remesh.max_stretch
+        # the boundary edges and their lengths as made (the resolution a remesh restores)
+        # and each boundary's area as made (for remesh.max_stretch)
         tris = self.disc.tris
         self._edges = np.unique(
             np.sort(np.concatenate([tris[:, :2], tris[:, 1:], tris[:, ::2]]), axis=1), axis=0
@@ -170,6 +172,7 @@ class Simulation:
         self._edge_lengths = np.linalg.norm(
             self.disc.points[self._edges[:, 0]] - self.disc.points[self._edges[:, 1]], axis=1
         )
+        self._areas_made = self._boundary_areas(self.disc.points)
         self._active_count = np.array([self.disc.nv - len(x) for x in self.disc.inactive], float)
 
     def _measure(self, quality: np.ndarray | None = None) -> None:
@@ -416,13 +419,18 @@ class Simulation:
             return np.where(count > 0, total / count, np.inf)
 
     def _stretched(self, x: np.ndarray) -> bool:
-        """Has some boundary edge grown beyond ``remesh.max_stretch`` times its length
-        when the mesh was made?"""
+        """Has some boundary's area grown beyond ``remesh.max_stretch``² times its area
+        when the mesh was made (its edges, on average, beyond ``max_stretch`` times)?"""
         limit = self.case.remesh.max_stretch
         if not limit:
             return False
-        a, b = self._edges.T
-        return bool((np.linalg.norm(x[a] - x[b], axis=1) > limit * self._edge_lengths).any())
+        areas = self._boundary_areas(x)
+        return bool((areas > limit**2 * self._areas_made).any())
+
+    def _boundary_areas(self, x: np.ndarray) -> np.ndarray:
+        d = self.disc
+        n = self.mesh.ngmesh.GetNFaceDescriptors()
+        return np.bincount(d._tri_boundary, triangle_areas(x, d.tris), n)
 
     def remesh(self) -> None:
         """Rebuild the mesh from the current shape and carry every field over to it."""
@@ -438,7 +446,7 @@ class Simulation:
             mass_before=self.masses(),
         )
         new_mesh, fresh, self._base_sizes = _remesh.rebuild(
-            old_mesh, self._sizes, self._maxh, event=event, vertex_sizes=self._base_sizes
+            old_mesh, self._sizes, self._maxh, event=event, vertex_sizes=self._base_sizes, folds=self._folds
         )
         t0 = _clock.perf_counter()
         x_new = np.array(new_mesh.ngmesh.Coordinates())

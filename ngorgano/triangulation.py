@@ -40,7 +40,9 @@ CURVATURE_SAFETY = 2.0  # elements per radius of curvature
 GRADING = 0.3  # largest growth of the target size per unit length
 SHARP_COS = 0.5  # an edge whose two facets' normals differ by more than 60 degrees is a feature
 FLIP_COS = 0.97  # flip only between facets within 14 degrees of each other
+MIN_SIZE_FACTOR = 0.25  # curvature refines to at most a quarter of the asked size
 ROUNDS = 5
+MAX_SPLIT_PASSES = 30  # each pass at least halves the longest edges it splits
 SPLIT, COLLAPSE = 4.0 / 3.0, 4.0 / 5.0
 
 
@@ -52,6 +54,7 @@ class Triangulation:
     tris: np.ndarray
     labels: np.ndarray
     corners: np.ndarray = field(default=None)  # (n,) bool: vertices that never move
+    folds: bool = True  # sharp folds inside one label are features too
 
     def __post_init__(self):
         self.points = np.asarray(self.points, float)
@@ -65,7 +68,7 @@ class Triangulation:
         used = np.unique(self.tris)
         new = -np.ones(len(self.points), np.int64)
         new[used] = np.arange(len(used))
-        return Triangulation(self.points[used], new[self.tris], self.labels, self.corners[used])
+        return Triangulation(self.points[used], new[self.tris], self.labels, self.corners[used], self.folds)
 
     def area(self) -> float:
         return float(triangle_areas(self.points, self.tris).sum())
@@ -140,10 +143,11 @@ def features(tri: Triangulation, e: Edges | None = None) -> Features:
     lo = np.minimum.reduceat(lab, e.start[:-1])
     hi = np.maximum.reduceat(lab, e.start[:-1])
     sharp = (e.count != 2) | (lo != hi)
-    two = np.flatnonzero(~sharp)
-    fn = _unit(_facet_normals(tri.points, tri.tris))
-    f0, f1 = e.facets[e.start[two]], e.facets[e.start[two] + 1]
-    sharp[two] = np.einsum("ij,ij->i", fn[f0], fn[f1]) < SHARP_COS
+    if tri.folds:
+        two = np.flatnonzero(~sharp)
+        fn = _unit(_facet_normals(tri.points, tri.tris))
+        f0, f1 = e.facets[e.start[two]], e.facets[e.start[two] + 1]
+        sharp[two] = np.einsum("ij,ij->i", fn[f0], fn[f1]) < SHARP_COS
     # curve key: one number per set of labels around the edge
     key = np.full(len(e.count), -1, np.int64)
     sel = np.flatnonzero(sharp)
@@ -440,7 +444,7 @@ def target_sizes(
     np.maximum.at(kappa, a, per_edge)
     np.maximum.at(kappa, b, per_edge)
     with np.errstate(divide="ignore"):
-        h = np.minimum(h, 1.0 / (CURVATURE_SAFETY * kappa))
+        h = np.maximum(np.minimum(h, 1.0 / (CURVATURE_SAFETY * kappa)), MIN_SIZE_FACTOR * h)
     for _ in range(200):
         before = h.copy()
         np.minimum.at(h, a, h[b] + GRADING * dist)
@@ -479,8 +483,9 @@ class Remesher:
         self.corner = self.index.feats.corners.copy()
         self.h = self.index.sizes.copy()
         for _ in range(rounds):
-            while self._split():
-                pass
+            for _ in range(MAX_SPLIT_PASSES):
+                if not self._split():
+                    break
             self._collapse()
             for _ in range(3):
                 if not self._flip():
@@ -489,7 +494,7 @@ class Remesher:
         for _ in range(3):
             if not self._flip():
                 break
-        return Triangulation(self.x, self.t, self.lab, self.corner).compact()
+        return Triangulation(self.x, self.t, self.lab, self.corner, self.old.folds).compact()
 
     def carry(self, new: Triangulation, values: np.ndarray) -> np.ndarray:
         """Old per-vertex surface values (e.g. ``vertex_size``) at the points of ``new``:
@@ -502,7 +507,7 @@ class Remesher:
     # --- helpers
 
     def _features(self) -> Features:
-        return features(Triangulation(self.x, self.t, self.lab, self.corner))
+        return features(Triangulation(self.x, self.t, self.lab, self.corner, self.old.folds))
 
     def _project(self, verts: np.ndarray, f: Features) -> None:
         """Put ``verts`` back onto the old curved shape (corners never move)."""
@@ -532,12 +537,18 @@ class Remesher:
         if not cand.any():
             return False
         m = len(self.t)
-        el = np.where(cand[e.of_corner], length[e.of_corner], -1.0)
+        # independent splits: each facet votes for its longest candidate (ties broken by
+        # edge number, so the longest candidate overall always wins all its facets)
+        rank = np.empty(len(length), np.int64)
+        rank[np.lexsort((np.arange(len(length)), length))] = np.arange(len(length))
+        el = np.where(cand[e.of_corner], rank[e.of_corner], -1)
         k_pick = np.argmax(el, axis=1)
-        has = el[np.arange(m), k_pick] > 0
+        has = el[np.arange(m), k_pick] >= 0
         pick = e.of_corner[np.arange(m), k_pick]
         votes = np.bincount(pick[has], minlength=len(length))
         chosen = np.flatnonzero(cand & (votes == e.count))
+        if not len(chosen):  # pragma: no cover - the longest candidate is always chosen
+            return False
         new_id = np.full(len(length), -1, np.int64)
         new_id[chosen] = len(self.x) + np.arange(len(chosen))
         self.x = np.concatenate([self.x, 0.5 * (self.x[a[chosen]] + self.x[b[chosen]])])

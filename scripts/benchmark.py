@@ -22,7 +22,7 @@ more meshes, each in a fresh process for its peak memory), and peak RSS.
 Run::
 
     python scripts/benchmark.py                 # everything, ~20-30 min on 2 cores
-    python scripts/benchmark.py --only scaling  # one part (turing, newton, stiff, scaling, growth)
+    python scripts/benchmark.py --only scaling  # one part (turing, newton, stiff, scaling, growth, remesh)
     python scripts/benchmark.py --json bench.json
 """
 
@@ -332,7 +332,13 @@ def growth(maxh: float = 20.0, t_end: float = 80.0, runs: int = 3):
         for _ in range(runs):
             case = ngorgano.load_case(
                 "lung_growth",
-                [f"geometry.maxh={maxh}", f"time.t_end={t_end}", f"growth.mesh_motion='{motion}'"],
+                [
+                    f"geometry.maxh={maxh}",
+                    f"time.t_end={t_end}",
+                    f"growth.mesh_motion='{motion}'",
+                    "remesh.enabled=false",  # the moving mesh alone (the remesh part times remeshing)
+                    "remesh.min_quality=0",
+                ],
             )
             mesh = ngorgano.build_mesh(case.geometry)
             sim = ngorgano.Simulation(case, mesh=mesh)
@@ -371,9 +377,57 @@ def growth(maxh: float = 20.0, t_end: float = 80.0, runs: int = 3):
     return rows
 
 
+def remesh(maxh: float = 10.0, runs: int = 3, t_end: float = 300.0):
+    """One remesh (surface, volume meshing, transfer and the rebuilt discretization) at
+    ~100k tetrahedra, median of ``runs``; then the share of all remeshes in a whole
+    ``lung_growth`` run to ``t_end``."""
+    print(f"\n== remesh: lung_growth at maxh {maxh}, median of {runs} remeshes", flush=True)
+    case = ngorgano.load_case("lung_growth", [f"geometry.maxh={maxh}"])
+    sim = ngorgano.Simulation(case)
+    walls = []
+    for _ in range(runs):
+        t0 = time.perf_counter()
+        sim.remesh()
+        walls.append(time.perf_counter() - t0)
+    ev = sim.remesh_events
+    row = {
+        "tets": statistics.median(e.elements_before for e in ev),
+        "vertices": statistics.median(e.vertices_before for e in ev),
+        "surface_s": statistics.median(e.surface_seconds for e in ev),
+        "volume_s": statistics.median(e.volume_seconds for e in ev),
+        "transfer_s": statistics.median(e.transfer_seconds for e in ev),
+        "remesh_s": statistics.median(e.wall_seconds for e in ev),
+        "with_setup_s": statistics.median(walls),
+        "quality_after": min(e.quality_after for e in ev),
+    }
+    print(
+        f"  {row['tets']:.0f} tets: surface {row['surface_s']:.2f} s, volume meshing {row['volume_s']:.2f} s, "
+        f"transfer {row['transfer_s']:.2f} s; remesh {row['remesh_s']:.2f} s "
+        f"({row['with_setup_s']:.2f} s with the new discretization); fresh quality >= {row['quality_after']:.3f}",
+        flush=True,
+    )
+    print(f"== remesh share of a whole lung_growth run (t_end {t_end})", flush=True)
+    t0 = time.perf_counter()
+    result = ngorgano.run("lung_growth", overrides=[f"time.t_end={t_end}"])
+    wall = time.perf_counter() - t0
+    spent = sum(e.wall_seconds for e in result.remesh_events)
+    share = {
+        "tets_end": int(result.history["n_elements"][-1]),
+        "remeshes": len(result.remesh_events),
+        "wall_s": wall,
+        "remesh_s": spent,
+        "share": spent / wall,
+    }
+    print(
+        f"  {share['remeshes']} remeshes, {spent:.1f} s of {wall:.1f} s: {100 * share['share']:.1f}% of the run",
+        flush=True,
+    )
+    return {"one": row, "run": share}
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--only", choices=["turing", "newton", "stiff", "scaling", "growth"])
+    p.add_argument("--only", choices=["turing", "newton", "stiff", "scaling", "growth", "remesh"])
     p.add_argument("--json", help="write the results here")
     p.add_argument("--worker", nargs=3, help=argparse.SUPPRESS)
     args = p.parse_args()
@@ -409,6 +463,8 @@ def main() -> None:
         results["scaling"] = scaling()
     if args.only in (None, "growth"):
         results["growth"] = growth()
+    if args.only in (None, "remesh"):
+        results["remesh"] = remesh()
     results["peak_rss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     print(f"\npeak RSS of this process: {results['peak_rss_mb']:.0f} MB")
     if args.json:

@@ -1,14 +1,18 @@
-"""Grow the lung bud (built-in case ``lung_growth``) and measure where it bulged.
+"""Grow the lung bud (built-in case ``lung_growth``) through several remeshes.
 
 The epithelium moves along its normal at a speed proportional to the signalling complex
-R²L. After the run, this script compares the normal displacement of the epithelial
-surface where R²L is high (its top decile, the pattern's peaks) with where it is low
-(the bottom decile, the troughs), prints both, and renders the grown bud.
+R²L (receptor R in the epithelium, ligand L made in the mesenchyme, Turing kinetics);
+when elements degrade or the surface has stretched, the mesh is rebuilt from the current
+shape and the run goes on. After the run this script reads the frames back and prints,
+per output time: the remeshes so far, the epithelium's volume, how many separate R²L
+spots (connected patches of the surface in the signal's top decile) the epithelium has,
+and the normal speed at the spots against the rest. It renders the epithelium before and
+after the first remesh (with the mesh edges) and at the end.
 
 Usage::
 
-    python scripts/lung_growth.py                       # writes runs/lung_growth/
-    python scripts/lung_growth.py --set geometry.maxh=30 --png bud.png
+    python scripts/lung_growth.py                        # writes runs/lung_growth/
+    python scripts/lung_growth.py --set time.t_end=150 --figures out/
 """
 
 from __future__ import annotations
@@ -19,65 +23,82 @@ from pathlib import Path
 import numpy as np
 
 import ngorgano
+from ngorgano.io import read_frame, region_cells
 
 
-class Keep(ngorgano.Observer):
-    """Keep the simulation object to inspect the final state."""
+def epithelium(run: Path, index: int):
+    """The epithelium's outer surface in one frame, with R²L and the normal speed."""
+    grid = read_frame(run, index)
+    surf = region_cells(grid, "epithelium").extract_surface(algorithm="dataset_surface")
+    surf = surf.compute_normals(point_normals=True, cell_normals=False, auto_orient_normals=True)
+    surf["R2L"] = surf["R"] ** 2 * surf["L"]
+    surf["speed"] = np.einsum("ij,ij->i", surf["velocity"], surf["Normals"])
+    return grid, surf
 
-    def start(self, sim):
-        self.sim = sim
+
+def spots(surf) -> int:
+    """Connected patches of the surface where R²L is in its top decile."""
+    high = surf.threshold(float(np.quantile(surf["R2L"], 0.9)), scalars="R2L")
+    return 0 if high.n_cells == 0 else len(np.unique(high.connectivity()["RegionId"]))
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
     ap.add_argument("--out", type=Path, default=Path("runs/lung_growth"))
-    ap.add_argument("--png", type=Path, default=Path(__file__).parent / "figures" / "lung_growth.png")
+    ap.add_argument("--figures", type=Path, default=Path(__file__).parent / "figures")
     args = ap.parse_args()
 
-    keep = Keep()
     case = ngorgano.load_case("lung_growth", args.overrides)
-    result = ngorgano.run(case, args.out, observers=[keep])
-    sim = keep.sim
-    g = sim.growth
-    moving = g.moving
-    R, L = sim.field("R"), sim.field("L")
-    signal = (R**2 * L)[moving]
-    # outward normal displacement of each epithelial-surface vertex since t = 0
-    from ngorgano.growth import _vertex_normals
-
-    n0 = _vertex_normals(g.reference, g.tris, sim.disc.nv, g.tri_sign)[moving]
-    disp = np.einsum("ij,ij->i", sim.disc.points[moving] - g.reference[moving], n0)
-    hi = signal >= np.quantile(signal, 0.9)
-    lo = signal <= np.quantile(signal, 0.1)
+    result = ngorgano.run(case, args.out)
+    h = result.history
     print(
-        f"t = {result.t:g}: {result.steps_accepted} steps, wall {result.wall_time:.1f} s, "
-        f"worst quality {sim.min_quality:.3f}"
+        f"t = {result.t:g}: {result.steps_accepted} steps, {len(result.remesh_events)} remeshes, wall {result.wall_time:.0f} s"
     )
-    print(f"epithelium volume {sim.disc.domain_mass['epithelium'].sum():.4g} µm³")
-    print(
-        f"normal displacement: peaks of R²L (top 10%) {disp[hi].mean():.2f} µm, "
-        f"troughs (bottom 10%) {disp[lo].mean():.2f} µm, ratio {disp[hi].mean() / disp[lo].mean():.1f}"
-    )
-    render(args.out, args.png)
-    print(f"wrote {args.png}")
+    for e in result.remesh_events:
+        print(
+            f"  remesh at t = {e.t:7.2f} ({e.reason}): quality {e.quality_before:.3f} -> {e.quality_after:.3f}, "
+            f"{e.elements_before} -> {e.elements_after} tets, {e.wall_seconds:.1f} s"
+        )
+    print("   t  remeshes  epithelium µm³  spots  speed at spots / elsewhere (µm per unit time)")
+    for k, t in enumerate(h["t"]):
+        grid, surf = epithelium(args.out, k)
+        volume = region_cells(grid, "epithelium").volume
+        top = surf["R2L"] >= np.quantile(surf["R2L"], 0.9)
+        print(
+            f"{t:5.0f}  {int(h['remeshes'][k]):8d}  {volume:14.4g}  {spots(surf):5d}  "
+            f"{surf['speed'][top].mean():.3f} / {surf['speed'][~top].mean():.3f}"
+        )
+    first = next((k for k, n in enumerate(h["remeshes"]) if n > 0), None)
+    args.figures.mkdir(parents=True, exist_ok=True)
+    if first is not None:
+        pair = [first - 1, first]
+        render(pair, h["t"][pair], args.out, args.figures / "lung_growth_remesh.png", edges=True)
+    render([-1], h["t"][-1:], args.out, args.figures / "lung_growth.png", edges=False)
+    print(f"wrote figures to {args.figures}")
 
 
-def render(run: Path, png: Path) -> None:
+def render(indices: list[int], times, run: Path, png: Path, edges: bool) -> None:
     import pyvista as pv
 
     pv.OFF_SCREEN = True
-    from ngorgano.io import read_frame, region_cells
-
-    mesh = read_frame(run)
-    epi = region_cells(mesh, "epithelium").extract_surface(algorithm="dataset_surface")
-    epi["R²L"] = epi["R"] ** 2 * epi["L"]
-    p = pv.Plotter(off_screen=True, window_size=(900, 700))
-    p.add_mesh(epi, scalars="R²L", cmap="magma", scalar_bar_args={"title": "signal R²L"})
-    p.add_mesh(mesh.extract_surface(algorithm="dataset_surface"), color="white", opacity=0.12)
-    p.view_vector((1.0, 0.7, 0.35))
-    p.camera.zoom(1.3)
-    png.parent.mkdir(parents=True, exist_ok=True)
+    p = pv.Plotter(off_screen=True, shape=(1, len(indices)), window_size=(700 * len(indices), 700))
+    for j, k in enumerate(indices):
+        grid, surf = epithelium(run, k)
+        p.subplot(0, j)
+        p.add_mesh(
+            surf,
+            scalars="R2L",
+            cmap="magma",
+            show_edges=edges,
+            edge_color="grey",
+            scalar_bar_args={"title": "signal R²L"},
+        )
+        if not edges:
+            p.add_mesh(grid.extract_surface(algorithm="dataset_surface"), color="white", opacity=0.12)
+        p.add_text(f"t = {times[j]:g}", font_size=12)
+        p.view_vector((1.0, 0.7, 0.35))
+        p.camera.zoom(1.3)
     p.screenshot(str(png))
 
 

@@ -124,9 +124,11 @@ def test_one_remesh_keeps_volume_area_and_surface(bumpy, once):
     # measured: dV +6.2e-5 / +4.8e-4, dA +4.2e-5 / +3.2e-4 (maxh 0.15 / 0.25)
     assert abs(v1 - v0) < 0.005 * v0
     assert abs(a1 - a0) < 0.01 * a0
-    # the curved placement does not shrink the shape: the new volume lies between the old
-    # (inscribed) polyhedron's and the exact one
-    assert v0 <= v1 <= exact_volume()
+    # the curved placement loses no accuracy: the new volume is at least as close to the
+    # exact one as the old (inscribed) polyhedron's, and not above it
+    exact = exact_volume()
+    assert abs(exact - v1) <= abs(exact - v0)
+    assert v1 <= exact
     tri, _ = boundary(new)
     offset = radial_offset(tri.points) / local_size(tri)
     assert offset.max() < 0.02  # measured 0.0039 / 0.0129
@@ -144,7 +146,8 @@ def test_repeated_remeshing_does_not_drift(bumpy):
         assert event.retries == []
     # measured after 3 cycles: +1.4e-4 / +5.6e-4
     assert abs(volumes[-1] - v0) < 0.005 * v0
-    assert min(volumes) >= v0  # no cycle shrinks the shape
+    exact = exact_volume()  # no cycle makes the shape less accurate than the first mesh
+    assert all(abs(exact - v) <= abs(exact - v0) for v in volumes)
     tri, _ = boundary(current)
     assert (radial_offset(tri.points) / local_size(tri)).max() < 0.02
 
