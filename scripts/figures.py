@@ -5,7 +5,11 @@ renders the last frame:
 
 * ``lung_turing``: the receptor R on the epithelium (it is not defined in the mesenchyme);
 * ``limb_patterning``: AER-FGF, SHH and GREM1 on the dorsal-ventral mid-plane y = 0
-  (grey: where a species is not defined, the ectoderm for SHH and GREM1).
+  (grey: where a species is not defined, the ectoderm for SHH and GREM1);
+* ``limb_growth``: the mid-plane y = 0 with its mesh at t = 0 and at the end (after the
+  remeshes), coloured by AER-FGF.
+
+(``scripts/lung_growth.py`` renders the growing lung bud.)
 
 Usage::
 
@@ -60,12 +64,34 @@ def limb(run: Path, png: Path) -> None:
     p.screenshot(str(png))
 
 
+def limb_growth(run: Path, png: Path) -> None:
+    first, last = read_frame(run, 0), read_frame(run, -1)
+    p = pv.Plotter(off_screen=True, shape=(1, 2), window_size=(1400, 620))
+    clim = (0.0, float(last["F"].max()))
+    for k, (mesh, title) in enumerate(((first, "t = 0"), (last, "end, after the remeshes"))):
+        p.subplot(0, k)
+        cut = mesh.slice(normal="y", origin=(0.0, 0.0, 0.0))
+        p.add_mesh(
+            cut,
+            scalars="F",
+            cmap="viridis",
+            clim=clim,
+            show_edges=True,
+            edge_color="grey",
+            scalar_bar_args={"title": "AER-FGF"},
+        )
+        p.view_xz()
+        p.add_text(title, font_size=10)
+    p.link_views()
+    p.screenshot(str(png))
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--runs", type=Path, default=Path("runs"), help="run directories (default: runs)")
     args = ap.parse_args()
     pv.OFF_SCREEN = True
-    for case, render in (("lung_turing", lung), ("limb_patterning", limb)):
+    for case, render in (("lung_turing", lung), ("limb_patterning", limb), ("limb_growth", limb_growth)):
         png = HERE / "figures" / f"{case}.png"
         render(ensure_run(case, args.runs), png)
         print(f"wrote {png.relative_to(HERE.parent)}")

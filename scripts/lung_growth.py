@@ -63,7 +63,7 @@ def main() -> None:
     print("   t  remeshes  epithelium µm³  spots  speed at spots / elsewhere (µm per unit time)")
     for k, t in enumerate(h["t"]):
         grid, surf = epithelium(args.out, k)
-        volume = region_cells(grid, "epithelium").volume
+        volume = abs(region_cells(grid, "epithelium").volume)
         top = surf["R2L"] >= np.quantile(surf["R2L"], 0.9)
         print(
             f"{t:5.0f}  {int(h['remeshes'][k]):8d}  {volume:14.4g}  {spots(surf):5d}  "
@@ -82,14 +82,16 @@ def render(indices: list[int], times, run: Path, png: Path, edges: bool) -> None
     import pyvista as pv
 
     pv.OFF_SCREEN = True
-    p = pv.Plotter(off_screen=True, shape=(1, len(indices)), window_size=(700 * len(indices), 700))
-    for j, k in enumerate(indices):
-        grid, surf = epithelium(run, k)
+    p = pv.Plotter(off_screen=True, shape=(1, len(indices)), window_size=(700 * len(indices), 800))
+    shown = [epithelium(run, k) for k in indices]
+    clim = (0.0, max(float(np.quantile(surf["R2L"], 0.99)) for _, surf in shown))
+    for j, (grid, surf) in enumerate(shown):
         p.subplot(0, j)
         p.add_mesh(
             surf,
             scalars="R2L",
             cmap="magma",
+            clim=clim,
             show_edges=edges,
             edge_color="grey",
             scalar_bar_args={"title": "signal R²L"},
@@ -98,7 +100,8 @@ def render(indices: list[int], times, run: Path, png: Path, edges: bool) -> None
             p.add_mesh(grid.extract_surface(algorithm="dataset_surface"), color="white", opacity=0.12)
         p.add_text(f"t = {times[j]:g}", font_size=12)
         p.view_vector((1.0, 0.7, 0.35))
-        p.camera.zoom(1.3)
+        p.reset_camera()
+        p.camera.zoom(1.1 if edges else 2.0)
     p.screenshot(str(png))
 
 
