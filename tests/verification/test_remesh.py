@@ -224,7 +224,9 @@ def test_meshing_retry_succeeds_and_is_recorded(monkeypatch):
 def test_remeshing_off_stops_at_the_threshold():
     """v = (2x², 0, 0) stretches the +x side until the quality falls below 0.3."""
     shear = {"kind": "velocity", "velocity": ["2*x*x", "0", "0"]}
-    case = Case.from_dict({**GROWING_SPHERE, "growth": shear, "remesh": {"min_quality": 0.3, "enabled": False}})
+    case = Case.from_dict(
+        {**GROWING_SPHERE, "growth": shear, "remesh": {"min_quality": 0.3, "enabled": False}}
+    )
     sim = Simulation(case)
     with pytest.raises(MeshQualityError, match=r"below remesh\.min_quality = 0\.3 .*remesh\.enabled = false"):
         sim.run()
