@@ -61,6 +61,7 @@ class RemeshEvent:
     surface_seconds: float = 0.0
     volume_seconds: float = 0.0
     transfer_seconds: float = 0.0
+    setup_seconds: float = 0.0  # the new discretization, scheme and growth law
     wall_seconds: float = 0.0
     retries: list[str] = field(default_factory=list)
     threshold_after: float = float("nan")
@@ -412,10 +413,13 @@ def locate(old_mesh, points: np.ndarray) -> Weights:
 
     mps = search(points)
     miss = np.flatnonzero(mps["nr"] < 0)
-    if len(miss):
-        edges = x_old[tets[:, 1]] - x_old[tets[:, 0]]
-        tol = float(np.linalg.norm(edges, axis=1).max())
-        mps[miss] = search(points[miss], tol)
+    if len(miss):  # growing tolerances: a large one makes every search slow
+        size = float(np.median(np.linalg.norm(x_old[tets[:, 1]] - x_old[tets[:, 0]], axis=1)))
+        for tol in (1e-3 * size, 1e-2 * size, 0.1 * size, size, 4 * size):
+            mps[miss] = search(points[miss], tol)
+            miss = miss[mps["nr"][miss] < 0]
+            if not len(miss):
+                break
     nr = mps["nr"].astype(np.int64)
     lam = np.stack([mps["x"], mps["y"], mps["z"], 1 - mps["x"] - mps["y"] - mps["z"]], axis=1)
     vertex = tets[np.maximum(nr, 0)]

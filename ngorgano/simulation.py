@@ -461,7 +461,9 @@ class Simulation:
             old_disc.material.T, _remesh.recovered_gradients(x_old, tets, old_disc.material.T)
         ).T
         self.mesh = new_mesh
+        t1 = _clock.perf_counter()
         self._setup(self.case)
+        event.setup_seconds = _clock.perf_counter() - t1
         self.disc.material = material
         disc = self.disc
         u = np.zeros((len(self.names), disc.nv))
@@ -490,7 +492,7 @@ class Simulation:
         self.u = u
         self._slope = slope
         self.velocity = self.growth.velocity(self.t, self.u)
-        event.transfer_seconds = _clock.perf_counter() - t0
+        event.transfer_seconds = _clock.perf_counter() - t0 - event.setup_seconds
         self._measure()
         # the trigger judges a fresh mesh against the quality it was made with, so that a
         # sliver Netgen could not remove never triggers another remesh straight away

@@ -377,18 +377,15 @@ def growth(maxh: float = 20.0, t_end: float = 80.0, runs: int = 3):
     return rows
 
 
-def remesh(maxh: float = 10.0, runs: int = 3, t_end: float = 300.0):
+def remesh(maxh: float = 10.0, runs: int = 3):
     """One remesh (surface, volume meshing, transfer and the rebuilt discretization) at
     ~100k tetrahedra, median of ``runs``; then the share of all remeshes in a whole
-    ``lung_growth`` run to ``t_end``."""
+    ``lung_growth`` run (the built-in case as it is)."""
     print(f"\n== remesh: lung_growth at maxh {maxh}, median of {runs} remeshes", flush=True)
     case = ngorgano.load_case("lung_growth", [f"geometry.maxh={maxh}"])
     sim = ngorgano.Simulation(case)
-    walls = []
     for _ in range(runs):
-        t0 = time.perf_counter()
         sim.remesh()
-        walls.append(time.perf_counter() - t0)
     ev = sim.remesh_events
     row = {
         "tets": statistics.median(e.elements_before for e in ev),
@@ -396,19 +393,20 @@ def remesh(maxh: float = 10.0, runs: int = 3, t_end: float = 300.0):
         "surface_s": statistics.median(e.surface_seconds for e in ev),
         "volume_s": statistics.median(e.volume_seconds for e in ev),
         "transfer_s": statistics.median(e.transfer_seconds for e in ev),
+        "setup_s": statistics.median(e.setup_seconds for e in ev),
         "remesh_s": statistics.median(e.wall_seconds for e in ev),
-        "with_setup_s": statistics.median(walls),
         "quality_after": min(e.quality_after for e in ev),
     }
     print(
         f"  {row['tets']:.0f} tets: surface {row['surface_s']:.2f} s, volume meshing {row['volume_s']:.2f} s, "
-        f"transfer {row['transfer_s']:.2f} s; remesh {row['remesh_s']:.2f} s "
-        f"({row['with_setup_s']:.2f} s with the new discretization); fresh quality >= {row['quality_after']:.3f}",
+        f"transfer {row['transfer_s']:.2f} s, new discretization {row['setup_s']:.2f} s: "
+        f"remesh {row['remesh_s']:.2f} s; "
+        f"fresh quality >= {row['quality_after']:.3f}",
         flush=True,
     )
-    print(f"== remesh share of a whole lung_growth run (t_end {t_end})", flush=True)
+    print("== remesh share of a whole lung_growth run", flush=True)
     t0 = time.perf_counter()
-    result = ngorgano.run("lung_growth", overrides=[f"time.t_end={t_end}"])
+    result = ngorgano.run("lung_growth")
     wall = time.perf_counter() - t0
     spent = sum(e.wall_seconds for e in result.remesh_events)
     share = {

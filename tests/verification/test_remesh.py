@@ -258,3 +258,38 @@ def _toml(d: dict) -> str:
         lines.append(f"[{section}]")
         lines += [f"{k} = {value(v)}" for k, v in body.items()]
     return "\n".join(lines) + "\n"
+
+
+def test_frames_after_a_remesh_are_on_the_new_mesh(tmp_path):
+    """Every frame carries its own mesh; the series lists them all, with the history."""
+    import pyvista as pv
+
+    from ngorgano.io import read_frame
+
+    result = ngorgano.run(Case.from_dict(GROWING_SPHERE), tmp_path / "run")
+    h = result.history
+    assert h["remeshes"][-1] == len(result.remesh_events) >= 2
+    reader = pv.get_reader(str(tmp_path / "run" / "result.pvd"))
+    assert list(reader.time_values) == list(h["t"])
+    for k in range(len(h["t"])):
+        grid = read_frame(tmp_path / "run", k)
+        assert grid.n_cells == h["n_elements"][k] and grid.n_points == h["n_vertices"][k]
+        assert np.all(np.isfinite(grid["A"])) and np.all(np.isfinite(grid["velocity"]))
+    assert len(set(h["n_elements"])) == 3  # the first mesh and two remeshed ones
+    record = json.loads((tmp_path / "run" / "run.json").read_text())
+    assert record["remeshes"] == 2
+    assert [e["t"] for e in record["remesh_events"]] == [e.t for e in result.remesh_events]
+    for e in record["remesh_events"]:
+        assert set(e) >= {
+            "t",
+            "reason",
+            "quality_before",
+            "quality_after",
+            "elements_before",
+            "elements_after",
+            "volume_before",
+            "volume_after",
+            "mass_before",
+            "mass_after",
+            "wall_seconds",
+        }
