@@ -751,3 +751,30 @@ def test_to_dict_resolves_defaults() -> None:
         "solver": {"scheme": "ros2", "linear": "direct", "positive": True},
         "remesh": {"min_quality": 0.2, "enabled": True, "conservative": True, "max_stretch": 1.5},
     }
+
+
+@pytest.mark.parametrize(
+    ("remesh", "message"),
+    [
+        ({"max_stretch": 1.0}, "remesh.max_stretch: must be above 1 (or 0 to turn it off), got 1"),
+        ({"max_stretch": -2}, "remesh.max_stretch: must be >= 0, got -2"),
+        ({"conservative": "yes"}, "remesh.conservative: expected true or false, got 'yes'"),
+        ({"min_quality": 1.0}, "remesh.min_quality: must be below 1 (a regular tetrahedron), got 1"),
+        ({"max_strech": 2}, "remesh.max_strech: unknown key; did you mean 'max_stretch'?"),
+    ],
+)
+def test_remesh_settings_errors(remesh: dict[str, Any], message: str) -> None:
+    data = base()
+    data["remesh"] = remesh
+    with pytest.raises(CaseError) as err:
+        Case.from_dict(data)
+    assert message in str(err.value)
+
+
+def test_remesh_settings_defaults_and_off() -> None:
+    r = Case.from_dict(base()).remesh
+    assert (r.min_quality, r.max_stretch, r.enabled, r.conservative) == (0.2, 1.5, True, True)
+    data = base()
+    data["remesh"] = {"max_stretch": 0, "conservative": False}
+    r = Case.from_dict(data).remesh
+    assert (r.max_stretch, r.conservative) == (0.0, False)
