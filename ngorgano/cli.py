@@ -122,6 +122,15 @@ def _cmd_check(args) -> int:
         )
     elif g is not None:
         print("growth: every vertex follows growth.velocity")
+    if g is not None:
+        r = case.remesh
+        if not r.enabled:
+            print(f"remesh: off (stop when an element falls below quality {r.min_quality:g})")
+        else:
+            print(
+                f"remesh: below quality {r.min_quality:g} or at boundary stretch {r.max_stretch:g} "
+                f"(0 = never); mass correction {'on' if r.conservative else 'off'}"
+            )
     return EXIT_OK
 
 

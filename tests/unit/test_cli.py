@@ -616,3 +616,20 @@ def test_run_builtin_turing_sphere(tmp_path: Path) -> None:
     columns, history = read_history(tmp_path / "ts" / "history.csv")
     assert columns == [*HISTORY_COLUMNS, "mass_R", "mass_L"]
     assert history["t"] == [0.0, 0.01]
+
+
+@pytest.mark.parametrize(
+    ("settings", "line"),
+    [
+        ((), "remesh: below quality 0.2 or at boundary stretch 1.5 (0 = never); mass correction on"),
+        (
+            ("--set", "remesh.enabled=false", "--set", "remesh.min_quality=0.1"),
+            "remesh: off (stop when an element falls below quality 0.1)",
+        ),
+    ],
+    ids=["default", "off"],
+)
+def test_check_growing_case_shows_the_remesh_rule(tmp_path: Path, settings, line) -> None:
+    proc = ngorgano("check", "lung_growth", "--set", "geometry.maxh=40", *settings, cwd=tmp_path)
+    assert_ok(proc)
+    assert line in proc.stdout.splitlines()
