@@ -140,7 +140,7 @@ class Simulation:
         # edges as made), the quality that triggers it
         self._remesh_on = self.growth is not None and r.enabled
         self.threshold = r.min_quality
-        if self._remesh_on:
+        if self.growth is not None:
             if case.geometry.maxh is not None or supplied is None:
                 self._maxh = mesh_size(case.geometry)
             else:  # a mesh from the caller: its own boundary sizes
@@ -433,7 +433,14 @@ class Simulation:
         return np.bincount(d._tri_boundary, triangle_areas(x, d.tris), n)
 
     def remesh(self) -> None:
-        """Rebuild the mesh from the current shape and carry every field over to it."""
+        """Rebuild the mesh from the current shape and carry every field over to it.
+
+        The run calls this itself (see ``[remesh]``); calling it directly forces a remesh.
+        """
+        if self.growth is None:
+            raise CaseError(
+                f"{self.case.source or 'case'}: remeshing needs a growing domain (growth.kind = 'none')"
+            )
         start = _clock.perf_counter()
         old_mesh, old_disc = self.mesh, self.disc
         event = _remesh.RemeshEvent(

@@ -293,3 +293,19 @@ def test_frames_after_a_remesh_are_on_the_new_mesh(tmp_path):
             "mass_after",
             "wall_seconds",
         }
+
+
+def test_remesh_needs_a_growing_domain():
+    case = Case.from_dict({**GROWING_SPHERE, "growth": {"kind": "none"}})
+    sim = Simulation(case)
+    with pytest.raises(
+        ngorgano.CaseError, match=r"remeshing needs a growing domain \(growth.kind = 'none'\)"
+    ):
+        sim.remesh()
+
+
+def test_forced_remesh_with_remeshing_off():
+    """``remesh.enabled = false`` only stops the automatic trigger."""
+    sim = Simulation(Case.from_dict({**GROWING_SPHERE, "remesh": {"enabled": False}}))
+    sim.remesh()
+    assert sim.stats.remeshes == 1 and sim.remesh_events[0].quality_after > 0.2
