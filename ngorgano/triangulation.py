@@ -204,6 +204,21 @@ def closest_on_triangles(p: np.ndarray, a: np.ndarray, b: np.ndarray, c: np.ndar
     v = np.select(regions, [zero, one, v_ab, zero, zero, 1 - w_bc], v_in)
     w = np.select(regions, [zero, zero, zero, one, w_ac, w_bc], w_in)
     v, w = np.nan_to_num(v), np.nan_to_num(w)
+    # a degenerate (flat) triangle: the closest of its three edges
+    cross = np.linalg.norm(np.cross(ab, ac), axis=1)
+    flat = np.flatnonzero(cross <= 1e-12 * (dot(ab, ab) + dot(ac, ac)))
+    if len(flat):
+        pf = p[flat]
+        best = np.full(len(flat), np.inf)
+        for (i, j), (x0, x1) in zip(((0, 1), (0, 2), (1, 2)), ((a, b), (a, c), (b, c)), strict=True):
+            q, s = closest_on_segments(pf, x0[flat], x1[flat])
+            d = np.einsum("ij,ij->i", q - pf, q - pf)
+            better = d < best
+            best[better] = d[better]
+            lam = np.zeros((len(flat), 3))
+            lam[:, i], lam[:, j] = 1 - s, s
+            sel = flat[better]
+            v[sel], w[sel] = lam[better, 1], lam[better, 2]
     bary = np.stack([1 - v - w, v, w], axis=1)
     return a + v[:, None] * ab + w[:, None] * ac, bary
 

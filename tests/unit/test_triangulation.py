@@ -342,3 +342,16 @@ def test_remeshed_interface_keeps_both_labels_on_their_spheres():
     shared = np.intersect1d(new.tris[new.labels == 0], new.tris[new.labels == 1])
     assert len(shared) == 0
     assert facet_quality(new.points, new.tris).min() > 0.85  # measured 0.891
+
+
+def test_closest_point_on_a_degenerate_triangle():
+    """Two equal corners (a == b): the closest point of the remaining segment."""
+    a = np.array([[0.0, 0.0, 0.0]])
+    c = np.array([[1.0, 0.0, 0.0]])
+    p = np.array([[0.691, 1.643, 0.661]])
+    q, bary = closest_on_triangles(p, a, a.copy(), c)
+    assert np.allclose(q, [[0.691, 0.0, 0.0]], atol=1e-15)
+    assert np.allclose(bary.sum(axis=1), 1.0) and np.allclose(bary @ np.vstack([a, a, c]), q)
+    # collinear corners, point beyond the end
+    q, _ = closest_on_triangles(np.array([[3.0, 1.0, 0.0]]), a, np.array([[2.0, 0.0, 0.0]]), c)
+    assert np.allclose(q, [[2.0, 0.0, 0.0]], atol=1e-15)
