@@ -47,7 +47,7 @@ class RemeshEvent:
     """What one remesh did (written to ``run.json``)."""
 
     t: float
-    reason: str  # "quality" or "stretch"
+    reason: str  # "quality", "stretch" or "requested" (Simulation.remesh called directly)
     quality_before: float
     quality_after: float = float("nan")
     elements_before: int = 0

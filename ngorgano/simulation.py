@@ -445,7 +445,13 @@ class Simulation:
         old_mesh, old_disc = self.mesh, self.disc
         event = _remesh.RemeshEvent(
             t=self.t,
-            reason="quality" if self.min_quality < self.threshold else "stretch",
+            reason=(
+                "quality"
+                if self.min_quality < self.threshold
+                else "stretch"
+                if self._stretched(self.disc.points)
+                else "requested"
+            ),
             quality_before=self.min_quality,
             elements_before=old_mesh.ne,
             vertices_before=old_disc.nv,

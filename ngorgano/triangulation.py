@@ -487,7 +487,6 @@ class Remesher:
     def __init__(self, old: Triangulation, label_size: np.ndarray, vertex_size: np.ndarray | None = None):
         self.index = SurfaceIndex(old)
         self.index.sizes = target_sizes(old, np.asarray(label_size, float), self.index, vertex_size)
-        self.vertex_size = vertex_size
         self.old = old
 
     def run(self, rounds: int = ROUNDS) -> Triangulation:

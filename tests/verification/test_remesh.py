@@ -309,3 +309,4 @@ def test_forced_remesh_with_remeshing_off():
     sim = Simulation(Case.from_dict({**GROWING_SPHERE, "remesh": {"enabled": False}}))
     sim.remesh()
     assert sim.stats.remeshes == 1 and sim.remesh_events[0].quality_after > 0.2
+    assert sim.remesh_events[0].reason == "requested"
