@@ -163,15 +163,7 @@ class Simulation:
             )
         self._slope: np.ndarray | None = None  # du/dt of the last step, to extrapolate the species
         self._orientation = np.sign(self.disc.signed_volumes)
-        # the boundary edges and their lengths as made (the resolution a remesh restores)
-        # and each boundary's area as made (for remesh.max_stretch)
-        tris = self.disc.tris
-        self._edges = np.unique(
-            np.sort(np.concatenate([tris[:, :2], tris[:, 1:], tris[:, ::2]]), axis=1), axis=0
-        )
-        self._edge_lengths = np.linalg.norm(
-            self.disc.points[self._edges[:, 0]] - self.disc.points[self._edges[:, 1]], axis=1
-        )
+        # each boundary's area as made (for remesh.max_stretch)
         self._areas_made = self._boundary_areas(self.disc.points)
         self._active_count = np.array([self.disc.nv - len(x) for x in self.disc.inactive], float)
 
@@ -408,12 +400,14 @@ class Simulation:
         self._measure(quality)
 
     def _made_sizes(self) -> np.ndarray:
-        """Per vertex, the mean length its boundary edges had when the mesh was made (inf
-        off the boundary). Taken from the first mesh and carried with the tissue's surface
-        through every remesh, it is the resolution each remesh restores."""
-        nv = self.disc.nv
-        ends = self._edges.ravel()
-        total = np.bincount(ends, np.repeat(self._edge_lengths, 2), nv)
+        """Per vertex, the mean length of its boundary edges (inf off the boundary). Taken
+        from the first mesh and carried with the tissue's surface through every remesh, it
+        is the resolution each remesh restores."""
+        nv, tris, x = self.disc.nv, self.disc.tris, self.disc.points
+        edges = np.unique(np.sort(np.concatenate([tris[:, :2], tris[:, 1:], tris[:, ::2]]), axis=1), axis=0)
+        lengths = np.linalg.norm(x[edges[:, 0]] - x[edges[:, 1]], axis=1)
+        ends = edges.ravel()
+        total = np.bincount(ends, np.repeat(lengths, 2), nv)
         count = np.bincount(ends, minlength=nv)
         with np.errstate(invalid="ignore", divide="ignore"):
             return np.where(count > 0, total / count, np.inf)
