@@ -288,6 +288,21 @@ def tet_volumes(points: np.ndarray, tets: np.ndarray) -> np.ndarray:
     )
 
 
+def vertex_normals(x: np.ndarray, tris: np.ndarray, nv: int, sign: np.ndarray | None = None) -> np.ndarray:
+    """Area-weighted unit vertex normals of a triangle set (zero off the set), (nv, 3)."""
+    fn = np.cross(x[tris[:, 1]] - x[tris[:, 0]], x[tris[:, 2]] - x[tris[:, 0]])
+    if sign is not None:
+        fn *= sign[:, None]
+    out = np.zeros((nv, 3))
+    for k in range(3):
+        for c in range(3):
+            out[:, c] += np.bincount(tris[:, k], fn[:, c], nv)
+    norm = np.linalg.norm(out, axis=1)
+    on = norm > 0
+    out[on] /= norm[on, None]
+    return out
+
+
 def triangle_areas(points: np.ndarray, tris: np.ndarray) -> np.ndarray:
     """Area of each triangle."""
     q = points[tris]

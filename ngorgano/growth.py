@@ -38,6 +38,7 @@ import numpy as np
 from .case import Case, _suggest
 from .discretization import Discretization, bit_array
 from .errors import CaseError
+from .geometry import vertex_normals
 
 #: up to this many unknowns the elastic mesh-motion matrix (constant: it lives on the
 #: reference mesh) is factorized once; beyond, CG from the previous solution is cheaper
@@ -143,14 +144,14 @@ class NormalGrowth(Growth):
         self.sliding = np.setdiff1d(sliding, np.union1d(self.moving, fixed))
         # constraints of every vertex on a sliding face (including moving ones on the rim):
         # the unit normals of its sliding faces, computed on the reference mesh
-        self._slide_normals = [_vertex_normals(self.reference, t, disc.nv) for t in self.sliding_tris]
+        self._slide_normals = [vertex_normals(self.reference, t, disc.nv) for t in self.sliding_tris]
         self.motion = _make_motion(
             case.growth.mesh_motion, disc, self.reference, self.moving, fixed, self.sliding
         )
 
     def boundary_velocity(self, x: np.ndarray, t: float, u: np.ndarray) -> np.ndarray:
         """Velocity of the moving vertices, (len(moving), 3), with the rim constraints applied."""
-        n = _vertex_normals(x, self.tris, self.disc.nv, self.tri_sign)[self.moving]
+        n = vertex_normals(x, self.tris, self.disc.nv, self.tri_sign)[self.moving]
         env = self.env(x[self.moving], t, u, self.moving)
         with np.errstate(all="ignore"):
             s = np.broadcast_to(self.speed.numpy(env), (len(self.moving),))
@@ -192,21 +193,6 @@ def make_growth(case: Case, disc: Discretization) -> Growth | None:
 
 
 # ----------------------------------------------------------------------------- geometry
-
-
-def _vertex_normals(x: np.ndarray, tris: np.ndarray, nv: int, sign: np.ndarray | None = None) -> np.ndarray:
-    """Area-weighted unit vertex normals of a triangle set (zero off the set), (nv, 3)."""
-    fn = np.cross(x[tris[:, 1]] - x[tris[:, 0]], x[tris[:, 2]] - x[tris[:, 0]])
-    if sign is not None:
-        fn *= sign[:, None]
-    out = np.zeros((nv, 3))
-    for k in range(3):
-        for c in range(3):
-            out[:, c] += np.bincount(tris[:, k], fn[:, c], nv)
-    norm = np.linalg.norm(out, axis=1)
-    on = norm > 0
-    out[on] /= norm[on, None]
-    return out
 
 
 def _outward_signs(disc: Discretization, tris: np.ndarray, region: str) -> np.ndarray:

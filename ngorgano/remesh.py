@@ -33,8 +33,8 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .errors import MeshQualityError
-from .geometry import element_quality, surface_triangles, tetrahedra, vertices
-from .triangulation import Remesher, Triangulation, _facet_normals, _unit, features
+from .geometry import element_quality, surface_triangles, tetrahedra, vertex_normals, vertices
+from .triangulation import Remesher, Triangulation, features
 
 #: fresh elements below this quality have their free vertices moved to improve them
 SLIVER_TARGET = 0.4
@@ -295,7 +295,12 @@ def rebuild(
         smooth = np.flatnonzero(features(surface).kind == 0)
         labels = np.empty(n, np.int64)
         labels[surface.tris.ravel()] = np.repeat(surface.labels, 3)
-        slide = (smooth, labels[smooth], remesher.index, _point_normals(surface)[smooth])
+        slide = (
+            smooth,
+            labels[smooth],
+            remesher.index,
+            vertex_normals(surface.points, surface.tris, n)[smooth],
+        )
         if improve_slivers(x, tets, on_boundary, SLIVER_TARGET, slide):
             new.ngmesh.Coordinates()[:] = x
             new.ngmesh.Update()
@@ -307,15 +312,6 @@ def rebuild(
         t=event.t,
         species=None,
     )
-
-
-def _point_normals(tri: Triangulation) -> np.ndarray:
-    """Area-weighted unit normals at the points of a triangulation."""
-    fn = _facet_normals(tri.points, tri.tris)
-    out = np.zeros_like(tri.points)
-    for k in range(3):
-        np.add.at(out, tri.tris[:, k], fn)
-    return _unit(out)
 
 
 def _refined_near_worst(mesh, surface: Triangulation, sizes: np.ndarray, factor: float) -> np.ndarray:

@@ -36,6 +36,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from .geometry import triangle_areas
+
 CURVATURE_SAFETY = 2.0  # elements per radius of curvature
 GRADING = 0.3  # largest growth of the target size per unit length
 SHARP_COS = 0.5  # an edge whose two facets' normals differ by more than 60 degrees is a feature
@@ -78,10 +80,6 @@ class Triangulation:
         sel = slice(None) if labels is None else np.isin(self.labels, labels)
         x = self.points[self.tris[sel]]
         return float(np.einsum("ij,ij->i", x[:, 0], np.cross(x[:, 1], x[:, 2])).sum() / 6)
-
-
-def triangle_areas(x: np.ndarray, tris: np.ndarray) -> np.ndarray:
-    return 0.5 * np.linalg.norm(_facet_normals(x, tris), axis=1)
 
 
 def _facet_normals(x: np.ndarray, tris: np.ndarray) -> np.ndarray:
