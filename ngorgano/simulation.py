@@ -473,17 +473,26 @@ class Simulation:
         event.setup_seconds = _clock.perf_counter() - t1
         self.disc.material = material
         disc = self.disc
-        u = np.zeros((len(self.names), disc.nv))
+        ns = len(self.names)
+        u = np.zeros((ns, disc.nv))
         slope = None if old_slope is None else np.zeros_like(u)
-        for i in range(len(self.names)):
-            w, elements = weights, None
-            if len(old_disc.inactive[i]):
+        # every field of a species, and its rate of change, with recovered gradients:
+        # one gradient recovery per tissue a group of species lives in
+        stacked = old_u if old_slope is None else np.concatenate([old_u, old_slope])
+        rows = [[i] if old_slope is None else [i, i + ns] for i in range(ns)]
+        region = [old_disc.regions[i] if len(old_disc.inactive[i]) else None for i in range(ns)]
+        gradients = np.empty((*stacked.shape, 3))
+        for key in set(region):
+            sel = [r for i in range(ns) if region[i] == key for r in rows[i]]
+            elements = None if key is None else old_disc._domain_elements[key][0]
+            gradients[sel] = _remesh.recovered_gradients(x_old, tets, stacked[sel], elements)
+        for i in range(ns):
+            w = weights
+            if region[i] is not None:
                 active = np.ones(old_disc.nv, bool)
                 active[old_disc.inactive[i]] = False
                 w = weights.restricted(active)
-                elements = old_disc._domain_elements[old_disc.regions[i]][0]
-            fields = old_u[i][None] if old_slope is None else np.stack([old_u[i], old_slope[i]])
-            carried = w.apply(fields, _remesh.recovered_gradients(x_old, tets, fields, elements))
+            carried = w.apply(stacked[rows[i]], gradients[rows[i]])
             u[i] = carried[0]
             nonneg = (old_u[i][w.vertex] >= 0).all(axis=1)
             u[i][nonneg] = np.maximum(u[i][nonneg], 0.0)
