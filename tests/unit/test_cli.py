@@ -6,19 +6,16 @@ failure; an error is ONE line on stderr that names the culprit, never a tracebac
 
 from __future__ import annotations
 
-import csv
 import json
 import math
 import re
 import subprocess
-import sys
 import xml.etree.ElementTree as ET
 from pathlib import Path
 
 import numpy as np
 import pytest
-
-TIMEOUT = 120
+from clitools import error_line, ngorgano, read_history
 
 TINY = """\
 name = "tiny"
@@ -89,16 +86,6 @@ HISTORY_COLUMNS = ["t", "dt", "n_vertices", "n_elements", "volume", "area", "min
 # ---------------------------------------------------------------------------
 
 
-def ngorgano(*args: str, cwd: Path) -> subprocess.CompletedProcess[str]:
-    return subprocess.run(
-        [sys.executable, "-m", "ngorgano", *args],
-        cwd=cwd,
-        capture_output=True,
-        text=True,
-        timeout=TIMEOUT,
-    )
-
-
 def edit(text: str, old: str, new: str) -> str:
     assert old in text, f"test bug: {old!r} not in the case text"
     return text.replace(old, new, 1)
@@ -113,28 +100,10 @@ def write(directory: Path, text: str | bytes, name: str = "case.toml") -> Path:
     return path
 
 
-def error_line(proc: subprocess.CompletedProcess[str], code: int) -> str:
-    """Assert the exit code and a one-line stderr without traceback; return that line."""
-    report = f"exit {proc.returncode}\n--- stdout\n{proc.stdout}\n--- stderr\n{proc.stderr}"
-    assert proc.returncode == code, report
-    assert "Traceback" not in proc.stderr, report
-    lines = proc.stderr.splitlines()
-    assert len(lines) == 1, f"stderr must be exactly one line\n{report}"
-    return lines[0]
-
-
 def assert_ok(proc: subprocess.CompletedProcess[str]) -> None:
     report = f"exit {proc.returncode}\n--- stdout\n{proc.stdout}\n--- stderr\n{proc.stderr}"
     assert proc.returncode == 0, report
     assert proc.stderr == "", report
-
-
-def read_history(path: Path) -> tuple[list[str], dict[str, list[float]]]:
-    with path.open(newline="") as f:
-        reader = csv.DictReader(f)
-        rows = list(reader)
-        columns = list(reader.fieldnames or [])
-    return columns, {c: [float(r[c]) for r in rows] for c in columns}
 
 
 def pvd_entries(path: Path) -> list[tuple[float, str]]:

@@ -11,16 +11,13 @@ Meshes are coarse (maxh 0.3 on the unit ball, 40 µm on the lung bud) to keep th
 
 from __future__ import annotations
 
-import csv
 import json
 import math
 import re
-import subprocess
-import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
+from clitools import error_line, ngorgano, read_history
 
 from ngorgano import Simulation
 from ngorgano.case import (
@@ -501,30 +498,6 @@ def test_unknown_growth_boundary_on_the_lung_bud(lung_mesh):
 
 # --------------------------------------------------------------------------- CLI
 
-TIMEOUT = 120
-
-
-def ngorgano(*args: str, cwd: Path) -> subprocess.CompletedProcess[str]:
-    return subprocess.run(
-        [sys.executable, "-m", "ngorgano", *args], cwd=cwd, capture_output=True, text=True, timeout=TIMEOUT
-    )
-
-
-def error_line(proc: subprocess.CompletedProcess[str], code: int) -> str:
-    report = f"exit {proc.returncode}\n--- stdout\n{proc.stdout}\n--- stderr\n{proc.stderr}"
-    assert proc.returncode == code, report
-    assert "Traceback" not in proc.stderr, report
-    lines = proc.stderr.splitlines()
-    assert len(lines) == 1, f"stderr must be exactly one line\n{report}"
-    return lines[0]
-
-
-def read_history(path: Path) -> dict[str, list[float]]:
-    with path.open(newline="") as f:
-        rows = list(csv.DictReader(f))
-    return {c: [float(r[c]) for r in rows] for c in rows[0]}
-
-
 NORMAL_CASE = """\
 name = "grow"
 
@@ -616,7 +589,7 @@ def test_cli_quality_failure_exits_3_and_keeps_the_frames(tmp_path):
     assert record["status"] == "failed"
     assert record["message"] in line
     assert 0.1 < record["t"] <= t_fail < 2.0
-    history = read_history(run / "history.csv")
+    _, history = read_history(run / "history.csv")
     assert all(q >= 0.1 for q in history["min_quality"])
     assert all(b > a for a, b in zip(history["volume"], history["volume"][1:], strict=False))
     reader = pv.get_reader(run / "result.pvd")
@@ -661,7 +634,7 @@ def test_cli_frames_carry_the_growth_velocity(tmp_path):
         assert speed == pytest.approx(v, rel=0.02), t
         cosine = np.einsum("ij,ij->i", velocity[surface], points) / (speed * radius)
         assert cosine.min() > 0.999, t  # along the outward normal (measured 1 - 2e-4)
-    history = read_history(run / "history.csv")
+    _, history = read_history(run / "history.csv")
     volume = np.array(history["volume"])
     assert np.all(np.diff(volume) > 0)
     assert volume / volume[0] == pytest.approx((1 + v * np.array(history["t"])) ** 3, rel=5e-3)

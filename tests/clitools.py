@@ -1,0 +1,39 @@
+"""Helpers for tests that run the ``ngorgano`` command in a subprocess."""
+
+from __future__ import annotations
+
+import csv
+import subprocess
+import sys
+from pathlib import Path
+
+TIMEOUT = 120
+
+
+def ngorgano(*args: str, cwd: Path) -> subprocess.CompletedProcess[str]:
+    return subprocess.run(
+        [sys.executable, "-m", "ngorgano", *args],
+        cwd=cwd,
+        capture_output=True,
+        text=True,
+        timeout=TIMEOUT,
+    )
+
+
+def error_line(proc: subprocess.CompletedProcess[str], code: int) -> str:
+    """Assert the exit code and a one-line stderr without traceback; return that line."""
+    report = f"exit {proc.returncode}\n--- stdout\n{proc.stdout}\n--- stderr\n{proc.stderr}"
+    assert proc.returncode == code, report
+    assert "Traceback" not in proc.stderr, report
+    lines = proc.stderr.splitlines()
+    assert len(lines) == 1, f"stderr must be exactly one line\n{report}"
+    return lines[0]
+
+
+def read_history(path: Path) -> tuple[list[str], dict[str, list[float]]]:
+    """The columns of a ``history.csv`` and its values by column."""
+    with path.open(newline="") as f:
+        reader = csv.DictReader(f)
+        rows = list(reader)
+        columns = list(reader.fieldnames or [])
+    return columns, {c: [float(r[c]) for r in rows] for c in columns}
