@@ -6,8 +6,9 @@ import time as _clock
 from collections.abc import Callable, Iterable
 from pathlib import Path
 
+from . import checkpoint
 from .case import Case, load_case
-from .errors import NgorganoError
+from .errors import CaseError, NgorganoError
 from .observers import History, Progress, ProgressInfo, RunDirectory
 from .simulation import Observer, Result, Simulation, located
 from .threads import set_threads
@@ -22,6 +23,7 @@ def run(
     observers: Iterable[Observer] = (),
     threads: int | None = None,
     mesh=None,
+    resume: bool = False,
 ) -> Result:
     """Run a case to its ``t_end``.
 
@@ -38,6 +40,13 @@ def run(
         Called with a :class:`ProgressInfo` about twice a second.
     threads
         NGSolve threads (default 1).
+    mesh
+        Optional prebuilt NGSolve mesh instead of ``case.geometry``'s.
+    resume
+        Continue the run in ``out`` from its checkpoint (the state at its last frame)
+        instead of starting afresh; the result is that of an uninterrupted run. ``case``
+        must be the checkpointed case, except for the keys in
+        :data:`ngorgano.checkpoint.RESUMABLE` (a later ``time.t_end`` extends the run).
 
     Returns
     -------
@@ -48,16 +57,22 @@ def run(
     if not isinstance(case, Case):
         case = load_case(case, overrides)
     set_threads(threads)
+    ck = None
+    if resume:
+        if out is None:
+            raise CaseError("--resume: expected the run directory to continue (out), got none")
+        ck = checkpoint.load(Path(out) / "checkpoint")
+        case = ck.adopt(case)
     history = History()
     obs: list[Observer] = [history]
     if out is not None:
-        obs.append(RunDirectory(out, history))
+        obs.append(RunDirectory(out, history, resumed=ck.run if ck is not None else None))
     if progress is not None:
         obs.append(Progress(progress))
     obs.extend(observers)
     start = _clock.time()
     with located(case):
-        sim = Simulation(case, mesh=mesh, observers=obs)
+        sim = Simulation(case, mesh=mesh, observers=obs) if ck is None else ck.simulation(case, obs)
     status, message = "completed", None
     try:
         sim.run()
@@ -79,5 +94,6 @@ def run(
             wall_time=_clock.time() - start,
             simulation=sim,
             remesh_events=tuple(sim.remesh_events),
+            resumed_from=ck.t if ck is not None else None,
         )
     return result

@@ -35,6 +35,11 @@ def _parser() -> argparse.ArgumentParser:
     r = sub.add_parser("run", help="run a case")
     case_args(r)
     r.add_argument("--out", type=Path, help="run directory (default: runs/<case name>)")
+    r.add_argument(
+        "--resume",
+        action="store_true",
+        help="continue the run in --out from its checkpoint (its last frame); a later time.t_end extends it",
+    )
     r.add_argument("--quiet", action="store_true", help="no progress line")
     r.add_argument("--threads", type=int, default=None, help="NGSolve threads (default 1)")
     c = sub.add_parser("check", help="validate a case, build its mesh and report regions and quality")
@@ -80,13 +85,14 @@ def _cmd_run(args) -> int:
     if not args.quiet and sys.stderr.isatty():
         show = _progress_printer(sys.stderr)
     try:
-        result = run(case, out, progress=show, threads=args.threads)
+        result = run(case, out, progress=show, threads=args.threads, resume=args.resume)
     finally:
         if show is not None:
             sys.stderr.write("\n")
     if not args.quiet:
+        resumed = f" (resumed at t = {result.resumed_from:g})" if result.resumed_from is not None else ""
         print(
-            f"completed: {case.name} to t = {result.t:g} in {result.steps_accepted} steps "
+            f"completed: {case.name}{resumed} to t = {result.t:g} in {result.steps_accepted} steps "
             f"({result.steps_rejected} rejected){_remeshes(result)}, wall {result.wall_time:.1f} s; "
             f"results in {out}/result.pvd"
         )

@@ -172,6 +172,7 @@ class Discretization:
         self._areas = None
         self.boundary_mass = {name: self.boundary_mass_of(name) for name in self.model.boundaries}
         self._cache.clear()
+        self._restored_uses = {}
 
     def _face_domains(self) -> list[tuple[str | None, str | None]]:
         """The two domain names (None: outside) on either side of each face descriptor."""
@@ -304,6 +305,27 @@ class Discretization:
         self._vec_out.data = self._stiffness_of[region] * self._vec_in
         return self._vec_out.FV().NumPy().copy()
 
+    def _system_key(self, c: float, species: int) -> tuple:
+        return (float(f"{c:.12g}"), self.regions[species], self.dirichlet[species][0].tobytes())
+
+    def state(self) -> dict[str, np.ndarray]:
+        """How often each cached system was used (its ``c`` and first species): a system is
+        factorized once it has proved long-lived, and a resumed run must do the same."""
+        keys = list(self._cache)
+        first = {self._system_key(1.0, i)[1:]: i for i in reversed(range(len(self.regions)))}
+        return {
+            "solver_c": np.array([k[0] for k in keys], float),
+            "solver_species": np.array([first[k[1:]] for k in keys], np.int64),
+            "solver_uses": np.array([self._cache[k].uses for k in keys], np.int64),
+        }
+
+    def restore(self, state: dict[str, np.ndarray]) -> None:
+        """Take back what :meth:`state` returned (systems are rebuilt when first used)."""
+        self._restored_uses = {
+            self._system_key(float(c), int(i)): int(n)
+            for c, i, n in zip(state["solver_c"], state["solver_species"], state["solver_uses"], strict=True)
+        }
+
     def solver(self, c: float, species: int) -> Callable[[np.ndarray, np.ndarray | None], np.ndarray]:
         r"""A solve with :math:`M_L + c K`, Dirichlet vertices of ``species`` prescribed.
 
@@ -315,9 +337,10 @@ class Discretization:
         """
         dofs = self.dirichlet[species][0]
         region = self.regions[species]
-        key = (float(f"{c:.12g}"), region, dofs.tobytes())
+        key = self._system_key(c, species)
         if key not in self._cache:
             self._cache[key] = _System(self, key[0], region, dofs)
+            self._cache[key].uses = self._restored_uses.pop(key, 0)
             if len(self._cache) > self._cache_size:
                 self._cache.popitem(last=False)
         self._cache.move_to_end(key)

@@ -70,6 +70,13 @@ class Growth(ABC):
     def velocity(self, t: float, u: np.ndarray) -> np.ndarray:
         """The vertex velocities (nv, 3) of the current state."""
 
+    def state(self) -> dict[str, np.ndarray]:
+        """What the next steps depend on besides the positions (for checkpoints)."""
+        return {}
+
+    def restore(self, state: dict[str, np.ndarray]) -> None:  # noqa: B027 - optional hook
+        """Take back what :meth:`state` returned."""
+
 
 class VelocityGrowth(Growth):
     """Every vertex follows the prescribed velocity field."""
@@ -167,6 +174,12 @@ class NormalGrowth(Growth):
             v[on] -= np.einsum("ij,ij->i", v[on], nv[on])[:, None] * nv[on]
         return v
 
+    def state(self) -> dict[str, np.ndarray]:
+        return self.motion.state()
+
+    def restore(self, state: dict[str, np.ndarray]) -> None:
+        self.motion.restore(state)
+
     def velocity(self, t, u):
         # the extension is linear: that of the boundary velocity is the interior velocity
         return self.motion.extend(self.boundary_velocity(self.disc.points, t, u), self._slide, keep=False)
@@ -246,6 +259,12 @@ class _LaplaceMotion:
         self.rhs = self.mat.CreateColVector()
         self.sol = self.mat.CreateColVector()
 
+    def state(self) -> dict[str, np.ndarray]:
+        return {}  # direct solves: nothing carried from step to step
+
+    def restore(self, state: dict[str, np.ndarray]) -> None:
+        pass
+
     def _inverse(self, prescribed: np.ndarray):
         free = self.disc.free_dofs(prescribed)
         self.disc.factorizations += 1
@@ -303,6 +322,19 @@ class _ElasticMotion(_LaplaceMotion):
         self.iterations = 0
         self.inv1 = self._cg(np.union1d(moving, fixed))
         self.inv2 = self._cg(np.union1d(np.union1d(moving, fixed), sliding)) if len(sliding) else None
+
+    def state(self) -> dict[str, np.ndarray]:
+        # the previous solution starts the next CG, the calibrated scale sets its tolerance
+        units = [self._unit.get(id(inv), np.nan) for inv in (self.inv1, self.inv2)]
+        return {"motion_last": self.last, "motion_units": np.array(units)}
+
+    def restore(self, state: dict[str, np.ndarray]) -> None:
+        self.last = np.array(state["motion_last"])
+        self._unit = {
+            id(inv): float(u)
+            for inv, u in zip((self.inv1, self.inv2), state["motion_units"], strict=True)
+            if inv is not None and np.isfinite(u)
+        }
 
     def _cg(self, prescribed: np.ndarray):
         prescribed = np.asarray(prescribed, np.int64)

@@ -20,6 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
+from . import checkpoint
 from .geometry import cell_arrays
 from .io import atomic_write_text, write_pvd, write_vtu
 from .simulation import Observer, Simulation
@@ -86,18 +87,24 @@ class Snapshots(Observer):
 
 
 class RunDirectory(Observer):
-    """Writes the run directory: frames, ``result.pvd``, ``history.csv`` and ``run.json``."""
+    """Writes the run directory: frames, ``result.pvd``, ``history.csv``, ``run.json`` and,
+    at every frame, ``checkpoint/`` (see :mod:`ngorgano.checkpoint`).
 
-    def __init__(self, directory: Path | str, history: History):
+    ``resumed`` is the record a checkpoint kept (:attr:`Checkpoint.run`): the run goes on
+    from that checkpoint's frame, keeping the frames and history rows before it.
+    """
+
+    def __init__(self, directory: Path | str, history: History, resumed: dict | None = None):
         self.directory = Path(directory)
         self.history = history
+        self.resumed = resumed
         self.entries: list[tuple[float, str]] = []
         self.record: dict = {}
+        self._mesh_saved: object | None = None
 
     def start(self, sim: Simulation) -> None:
-        (self.directory / "frames").mkdir(parents=True, exist_ok=True)
-        for old in (self.directory / "frames").glob("frame_*.vtu"):
-            old.unlink()
+        frames = self.directory / "frames"
+        frames.mkdir(parents=True, exist_ok=True)
         self.record = {
             "case": sim.case.to_dict(),
             "source": str(sim.case.source) if sim.case.source else None,
@@ -107,6 +114,21 @@ class RunDirectory(Observer):
             "start": datetime.now(UTC).isoformat(timespec="seconds"),
             "status": "running",
         }
+        if self.resumed is None:
+            checkpoint.clear(self.directory / "checkpoint")
+        else:  # keep what came before the checkpoint, drop what a killed run wrote after it
+            self.entries = [(float(t), str(f)) for t, f in self.resumed["entries"]]
+            self.history.rows = [dict(r) for r in self.resumed["history"]]
+            self.record["resumed"] = [*self.resumed["resumed"], {"t": sim.t, "at": self.record["start"]}]
+            self.record["start"] = self.resumed["start"]
+            self.record["mesh"] = self.resumed["mesh"]
+            self._mesh_saved = sim.mesh
+            write_pvd(self.directory / "result.pvd", self.entries)
+            atomic_write_text(self.directory / "history.csv", self.history.csv())
+        kept = {Path(f).name for _, f in self.entries}
+        for old in frames.glob("frame_*.vtu"):
+            if old.name not in kept:
+                old.unlink()
         self._write_record(sim)
 
     def frame(self, sim: Simulation) -> None:
@@ -120,6 +142,14 @@ class RunDirectory(Observer):
         self.entries.append((sim.t, f"frames/{name}"))
         write_pvd(self.directory / "result.pvd", self.entries)
         atomic_write_text(self.directory / "history.csv", self.history.csv())
+        run = {
+            "entries": self.entries,
+            "history": self.history.rows,
+            "start": self.record["start"],
+            "mesh": self.record["mesh"],
+            "resumed": self.record.get("resumed", []),
+        }
+        self._mesh_saved = checkpoint.save(self.directory / "checkpoint", sim, run, self._mesh_saved)
 
     def step(self, sim: Simulation) -> None:
         if len(sim.remesh_events) != len(self.record.get("remesh_events", ())):  # a remesh: record it now

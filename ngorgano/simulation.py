@@ -134,6 +134,8 @@ class Simulation:
             np.zeros((self.disc.nv, 3)) if self.growth is None else self.growth.velocity(0.0, self.u)
         )
         self._segment = (0.0, 0.0, 0)  # (start, h, steps) of the current run of equal steps
+        self._h_target: float | None = None  # the step-size controller's next step
+        self._resumed = False  # continues from a checkpoint: its frame is already written
         self._measure()
         r = case.remesh
         # remeshing: the size cap, the boundary resolution to restore (each mesh's own
@@ -272,13 +274,19 @@ class Simulation:
         times = output_times(tt.t_end, every)
         dt_max = tt.dt_max if tt.dt_max is not None else every
         dt_min = tt.dt_min if tt.dt_min is not None else 1e-10 * tt.t_end
-        h_target = tt.dt if tt.dt is not None else min(every, tt.t_end) / 100
-        if tt.adaptive:
-            h_target = min(_ladder_floor(h_target), dt_max)
-        for obs in self.observers:
-            obs.frame(self)
+        h_target = self._h_target
+        if h_target is None:
+            h_target = tt.dt if tt.dt is not None else min(every, tt.t_end) / 100
+            if tt.adaptive:
+                h_target = min(_ladder_floor(h_target), dt_max)
+        if not self._resumed:
+            for obs in self.observers:
+                obs.frame(self)
         for t_out in times[1:]:
+            if t_out <= self.t + 1e-12 * max(1.0, abs(t_out)):  # written before a resume
+                continue
             while True:
+                self._h_target = h_target
                 remaining = t_out - self.t
                 if remaining <= 1e-12 * max(1.0, abs(t_out)):
                     break
@@ -524,9 +532,106 @@ class Simulation:
         self.stats.remeshes += 1
         self._due = False
 
+    # ------------------------------------------------------------------ checkpoints
+
+    def state(self) -> tuple[dict, dict[str, np.ndarray]]:
+        """Everything the rest of the run depends on, as plain data and arrays.
+
+        With the mesh's topology and labels (:mod:`ngorgano.checkpoint` stores both) this
+        is what :meth:`restore` needs to continue as if the run had not stopped: the
+        species, the vertex positions now and as the mesh was made, the material
+        coordinates, the step-size controller, the scheme's and the mesh motion's memory,
+        the remesh trigger and the counters.
+        """
+        st = self.stats
+        meta = {
+            "t": self.t,
+            "dt": self.dt,
+            "segment": list(self._segment),
+            "h_target": self._h_target,
+            "stats": {
+                "accepted": st.accepted,
+                "rejected": st.rejected,
+                "remeshes": st.remeshes,
+                "clips": st.clips,
+                "clipped": st.clipped,
+                "elapsed": _clock.time() - st.wall_start,
+            },
+            "remesh_events": [e.as_dict() for e in self.remesh_events],
+            "threshold": self.threshold,
+            "factorizations": self.disc.factorizations,
+        }
+        reference = self.disc.points if self.growth is None else self.growth.reference
+        arrays = {
+            "u": self.u,
+            "points": self.disc.points,
+            "reference": reference,
+            "material": self.disc.material,
+            "velocity": self.velocity,
+        }
+        if self._slope is not None:
+            arrays["slope"] = self._slope
+        if self.growth is not None:
+            meta.update(maxh=self._maxh, folds=self._folds)
+            arrays.update(sizes=self._sizes, base_sizes=self._base_sizes)
+            arrays.update({f"growth.{k}": v for k, v in self.growth.state().items()})
+        arrays.update({f"scheme.{k}": v for k, v in self.scheme.state().items()})
+        arrays.update({f"disc.{k}": v for k, v in self.disc.state().items()})
+        return meta, arrays
+
+    def restore(self, meta: dict, arrays: dict[str, np.ndarray]) -> None:
+        """Continue from what :meth:`state` returned. The simulation must have been built
+        on the same mesh, with its vertices where they were when that mesh was made."""
+        expected = (len(self.names), self.disc.nv)
+        if arrays["u"].shape != expected or not np.array_equal(arrays["reference"], self.disc.points):
+            raise CaseError(
+                f"checkpoint: expected the state of {expected[0]} species on the checkpoint's mesh "
+                f"of {expected[1]} vertices, found {arrays['u'].shape[0]} × {arrays['u'].shape[1]} values "
+                "or other vertex positions"
+            )
+        self.t, self.dt = float(meta["t"]), float(meta["dt"])
+        t0, h0, j = meta["segment"]
+        self._segment = (float(t0), float(h0), int(j))
+        self._h_target = meta["h_target"]
+        st = meta["stats"]
+        self.stats = Stats(
+            accepted=st["accepted"],
+            rejected=st["rejected"],
+            remeshes=st["remeshes"],
+            clips=st["clips"],
+            clipped=st["clipped"],
+            wall_start=_clock.time() - st["elapsed"],
+        )
+        self.remesh_events = [_remesh.RemeshEvent(**e) for e in meta["remesh_events"]]
+        self.threshold = float(meta["threshold"])
+        if self.growth is not None:
+            self._maxh, self._folds = float(meta["maxh"]), bool(meta["folds"])
+            self._sizes, self._base_sizes = np.array(arrays["sizes"]), np.array(arrays["base_sizes"])
+            x = np.array(arrays["points"])
+            self._move_to(x)
+            coords = self.mesh.ngmesh.Coordinates()
+            coords[:] = x
+            self.mesh.ngmesh.Update()
+            self.growth.restore(_part(arrays, "growth."))
+        self.scheme.restore(_part(arrays, "scheme."))
+        self.disc.restore(_part(arrays, "disc."))
+        self.disc.factorizations = int(meta["factorizations"])
+        self.disc.material = np.array(arrays["material"])
+        self.u = np.array(arrays["u"])
+        self._slope = np.array(arrays["slope"]) if "slope" in arrays else None
+        self.velocity = np.array(arrays["velocity"])
+        self._measure()
+        self._due = False
+        self._resumed = True
+
     def _domains_of(self, disc: Discretization, i: int) -> tuple[str, ...]:
         region = disc.regions[i]
         return disc.domains if region is None else (region,)
+
+
+def _part(arrays: dict[str, np.ndarray], prefix: str) -> dict[str, np.ndarray]:
+    """The arrays whose names start with ``prefix``, without it."""
+    return {k[len(prefix) :]: v for k, v in arrays.items() if k.startswith(prefix)}
 
 
 def _failure(bad: str | None) -> str:
@@ -558,6 +663,7 @@ class Result:
     wall_time: float
     simulation: Simulation | None = None
     remesh_events: tuple = ()  # one RemeshEvent per remesh, in order
+    resumed_from: float | None = None  # the checkpoint's model time, if the run was resumed
 
     def field(self, name: str) -> np.ndarray:
         """Final vertex values of a species."""

@@ -155,6 +155,13 @@ class Scheme(ABC):
     def accepted(self, t: float, h: float, u_old: np.ndarray, u_new: np.ndarray) -> None:  # noqa: B027 - optional hook
         """Called by the simulation after a step was accepted."""
 
+    def state(self) -> dict[str, np.ndarray]:
+        """What the next steps depend on besides ``u`` (for checkpoints)."""
+        return {}
+
+    def restore(self, state: dict[str, np.ndarray]) -> None:  # noqa: B027 - optional hook
+        """Take back what :meth:`state` returned."""
+
     # shared pieces ----------------------------------------------------------------
 
     def rhs(self, t: float, u: np.ndarray) -> np.ndarray:
@@ -195,6 +202,14 @@ class _MilneEstimate(Scheme):
 
     def accepted(self, t: float, h: float, u_old: np.ndarray, u_new: np.ndarray) -> None:  # noqa: B027 - optional hook
         self._prev = (h, u_old)
+
+    def state(self) -> dict[str, np.ndarray]:
+        if self._prev is None:
+            return {}
+        return {"prev_h": np.array(self._prev[0]), "prev_u": self._prev[1]}
+
+    def restore(self, state: dict[str, np.ndarray]) -> None:
+        self._prev = (float(state["prev_h"]), np.array(state["prev_u"])) if "prev_h" in state else None
 
 
 @register("ros2")

@@ -1,0 +1,171 @@
+"""Checkpoints: what ``--resume`` needs to continue a stopped run exactly.
+
+A run directory's ``checkpoint/`` holds the state at the last output time:
+
+- ``mesh_NNNN.vol``: the mesh after the N-th remesh (0: the first mesh), in Netgen's
+  format, for its elements, labels and names;
+- ``state.npz``: arrays (species, vertex positions now and as the mesh was made,
+  material coordinates, the scheme's and the mesh motion's memory, ...) and ``meta``, a
+  JSON text with the time, the step-size controller, the counters, every remesh event,
+  the run directory's records and the case.
+
+Both are written under temporary names and renamed, the mesh first, so a run killed at
+any moment leaves the previous complete checkpoint. Coordinates are restored from the
+arrays (bit for bit), not from the mesh file, so the resumed run repeats the
+uninterrupted one's arithmetic.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import io
+import json
+import os
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from .case import Case
+from .errors import CaseError
+from .simulation import Observer, Simulation
+
+FORMAT = 1
+STATE = "state.npz"
+
+#: case keys a resumed run may change: where to stop, the step-size limits and
+#: tolerances, and the remesh rule (to extend a run or to get past a failure)
+RESUMABLE = ("time.t_end", "time.dt_min", "time.dt_max", "time.rtol", "time.atol", "remesh.")
+
+
+def save(directory: Path, sim: Simulation, run: dict[str, Any], mesh_saved: object | None) -> object:
+    """Write ``sim``'s state and ``run`` (the run directory's records) to ``directory``.
+
+    The mesh file is written only when the mesh changed since the one ``mesh_saved``
+    (the value this function returned last time). Returns the mesh saved.
+    """
+    directory.mkdir(parents=True, exist_ok=True)
+    mesh_name = f"mesh_{sim.stats.remeshes:04d}.vol"
+    if sim.mesh is not mesh_saved or not (directory / mesh_name).exists():
+        tmp = directory / f".{mesh_name}.part.vol"
+        sim.mesh.ngmesh.Save(str(tmp))
+        os.replace(tmp, directory / mesh_name)
+    meta, arrays = sim.state()
+    meta.update(format=FORMAT, mesh=mesh_name, names=list(sim.names), case=sim.case.to_dict(), run=run)
+    buf = io.BytesIO()
+    np.savez(buf, meta=np.array(json.dumps(meta)), **arrays)
+    tmp = directory / f".{STATE}.part"
+    tmp.write_bytes(buf.getbuffer())
+    os.replace(tmp, directory / STATE)
+    for old in directory.glob("mesh_*.vol"):
+        if old.name != mesh_name:
+            old.unlink()
+    return sim.mesh
+
+
+def clear(directory: Path) -> None:
+    """Remove a checkpoint (a new run in an old run directory)."""
+    for name in (STATE, *(p.name for p in directory.glob("mesh_*.vol"))):
+        (directory / name).unlink(missing_ok=True)
+
+
+@dataclass
+class Checkpoint:
+    """A checkpoint read back: its ``meta`` data and its arrays."""
+
+    directory: Path
+    meta: dict[str, Any]
+    arrays: dict[str, np.ndarray]
+
+    @property
+    def t(self) -> float:
+        return float(self.meta["t"])
+
+    @property
+    def run(self) -> dict[str, Any]:
+        """The run directory's records (frames, history rows, start time)."""
+        return self.meta["run"]
+
+    def mesh(self):
+        """The checkpoint's mesh, with its vertices where they were when it was made."""
+        import ngsolve as ngs
+        from netgen.meshing import Mesh as NgMesh
+
+        ngmesh = NgMesh()
+        ngmesh.Load(str(self.directory / self.meta["mesh"]))
+        reference = self.arrays["reference"]
+        coords = ngmesh.Coordinates()
+        if coords.shape != reference.shape:
+            raise CaseError(
+                f"{self.directory / self.meta['mesh']}: expected {len(reference)} vertices "
+                f"(from {STATE}), found {len(coords)}"
+            )
+        coords[:] = reference
+        ngmesh.Update()
+        return ngs.Mesh(ngmesh)
+
+    def adopt(self, case: Case) -> Case:
+        """``case`` as the resumed run uses it; a :class:`CaseError` unless it is the
+        checkpointed case (up to :data:`RESUMABLE` keys) and ends no earlier.
+
+        A case without ``output.every`` keeps the checkpointed run's frame interval
+        (by default it follows ``time.t_end``)."""
+        every = self.meta["case"]["output"]["every"]
+        if case.output.every is None and case.output_every != every:
+            case = dataclasses.replace(case, output=dataclasses.replace(case.output, every=every))
+        old = _flatten(self.meta["case"])
+        new = _flatten(json.loads(json.dumps(case.to_dict())))
+        for key in sorted(old.keys() | new.keys()):
+            if key.startswith(RESUMABLE) or old.get(key) == new.get(key):
+                continue
+            allowed = ", ".join(k + ("*" if k.endswith(".") else "") for k in RESUMABLE)
+            raise CaseError(
+                f"{self.directory}: --resume: the case differs from the checkpointed run at '{key}': "
+                f"expected {_shown(old, key)}, found {_shown(new, key)} (only {allowed} may change; "
+                "start a new run directory otherwise)"
+            )
+        if case.time.t_end < self.t:
+            raise CaseError(
+                f"{self.directory}: --resume: time.t_end = {case.time.t_end:g} is before the "
+                f"checkpoint's t = {self.t:g}"
+            )
+        return case
+
+    def simulation(self, case: Case, observers: list[Observer]) -> Simulation:
+        """The run continued: a :class:`Simulation` of ``case`` (see :meth:`adopt`) in
+        this checkpoint's state."""
+        sim = Simulation(case, mesh=self.mesh(), observers=observers)
+        sim.restore(self.meta, self.arrays)
+        return sim
+
+
+def load(directory: Path | str) -> Checkpoint:
+    """Read the checkpoint in ``directory`` (a run directory's ``checkpoint/``)."""
+    directory = Path(directory)
+    path = directory / STATE
+    if not path.exists():
+        raise CaseError(f"{directory}: no checkpoint to resume from (expected {STATE}); run without --resume")
+    try:
+        with np.load(path, allow_pickle=False) as data:
+            arrays = {k: data[k] for k in data.files}
+        meta = json.loads(str(arrays.pop("meta")))
+    except (OSError, ValueError, KeyError) as exc:
+        raise CaseError(f"{path}: expected a checkpoint, found an unreadable file ({exc})") from None
+    if meta.get("format") != FORMAT:
+        raise CaseError(f"{path}: expected checkpoint format {FORMAT}, found {meta.get('format')!r}")
+    return Checkpoint(directory, meta, arrays)
+
+
+def _flatten(d: dict[str, Any], prefix: str = "") -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for k, v in d.items():
+        if isinstance(v, dict):
+            out.update(_flatten(v, f"{prefix}{k}."))
+        else:
+            out[f"{prefix}{k}"] = v
+    return out
+
+
+def _shown(values: dict[str, Any], key: str) -> str:
+    return repr(values[key]) if key in values else "no value"
