@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 import ngorgano
-from ngorgano import Simulation
+from ngorgano import Simulation, checkpoint
 from ngorgano.case import Case
 from ngorgano.errors import MeshQualityError
 from ngorgano.geometry import element_quality, surface_triangles
@@ -197,6 +197,11 @@ def test_meshing_failure_retries_then_stops_with_exit_3(tmp_path, monkeypatch):
     assert "retrying with 0.7 x the size near the worst elements" in record["message"]
     assert record["frames"] >= 1
     assert (tmp_path / "run" / "frames" / "frame_00000.vtu").exists()
+    # ... and the checkpoint of the last frame, from which --resume can go on
+    ck = checkpoint.load(tmp_path / "run" / "checkpoint")
+    assert len(ck.run["entries"]) == record["frames"]
+    assert 0 < ck.t == ck.run["entries"][-1][0] <= record["t"]
+    assert ck.meta["stats"]["remeshes"] == 0
 
 
 def test_meshing_retry_succeeds_and_is_recorded(monkeypatch):
