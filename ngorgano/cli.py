@@ -1,12 +1,14 @@
 """The ``ngorgano`` command: a thin renderer over the public API.
 
-Exit codes: 0 success, 2 invalid case (or geometry), 3 numerical failure.
+Exit codes: 0 success, 2 invalid case (or geometry), 3 numerical failure; 130 or 143 when
+Ctrl-C or SIGTERM stopped a run (``run.json`` says so; ``--resume`` continues it).
 """
 
 from __future__ import annotations
 
 import argparse
 import os
+import signal
 import sys
 import traceback
 from pathlib import Path
@@ -14,6 +16,7 @@ from pathlib import Path
 from .errors import CaseError, GeometryError, NgorganoError, NumericalError
 
 EXIT_OK, EXIT_CASE, EXIT_NUMERICAL = 0, 2, 3
+EXIT_INTERRUPTED, EXIT_TERMINATED = 130, 143  # 128 + SIGINT, 128 + SIGTERM
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -75,6 +78,22 @@ def _remeshes(result) -> str:
     return text + (f" (meshing retried at {', '.join(retried)})" if retried else "")
 
 
+def _terminated(signum, frame):
+    raise KeyboardInterrupt("SIGTERM")
+
+
+def _resume_hint(args, out: Path) -> str:
+    """Where a stopped run can go on from, for the message."""
+    from . import checkpoint
+    from .errors import CaseError
+
+    try:
+        t = checkpoint.load(out / "checkpoint").t
+    except CaseError:
+        return f"no checkpoint was written in {out}"
+    return f"the checkpoint at t = {t:g} in {out}/checkpoint continues with --resume"
+
+
 def _cmd_run(args) -> int:
     from .api import run
     from .case import load_case
@@ -84,9 +103,18 @@ def _cmd_run(args) -> int:
     show = None
     if not args.quiet and sys.stderr.isatty():
         show = _progress_printer(sys.stderr)
+    # a cluster's time limit sends SIGTERM: stop like Ctrl-C, with run.json saying so
+    previous = signal.signal(signal.SIGTERM, _terminated)
     try:
         result = run(case, out, progress=show, threads=args.threads, resume=args.resume)
+    except KeyboardInterrupt as exc:
+        if show is not None:
+            sys.stderr.write("\n")
+            show = None
+        print(f"interrupted{f' ({exc})' if str(exc) else ''}; {_resume_hint(args, out)}", file=sys.stderr)
+        return EXIT_TERMINATED if str(exc) == "SIGTERM" else EXIT_INTERRUPTED
     finally:
+        signal.signal(signal.SIGTERM, previous)
         if show is not None:
             sys.stderr.write("\n")
     if not args.quiet:
@@ -202,7 +230,7 @@ def main(argv: list[str] | None = None) -> int:
         return EXIT_CASE
     except KeyboardInterrupt:
         print("interrupted", file=sys.stderr)
-        return 130
+        return EXIT_INTERRUPTED
     except BrokenPipeError:  # output piped into e.g. `head`
         sys.stdout = open(os.devnull, "w")  # noqa: SIM115 - silence the flush at exit
         return EXIT_OK

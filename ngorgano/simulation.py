@@ -264,6 +264,11 @@ class Simulation:
             for obs in self.observers:
                 obs.finish(self, "failed", str(exc))
             raise
+        except KeyboardInterrupt as exc:  # Ctrl-C, or a signal the caller turned into one
+            why = f" ({exc})" if str(exc) else ""
+            for obs in self.observers:
+                obs.finish(self, "failed", f"interrupted{why} at t = {self.t:.6g}")
+            raise
         for obs in self.observers:
             obs.finish(self, "completed", None)
 

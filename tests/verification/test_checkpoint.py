@@ -126,15 +126,16 @@ def test_resume_after_a_remesh_repeats_the_uninterrupted_run(tmp_path, uninterru
     assert [r["t"] for r in record["resumed"]] == [0.75]
 
 
-def test_resume_after_a_kill_repeats_the_uninterrupted_run(tmp_path, uninterrupted):
-    """SIGKILL once a checkpoint after the first remesh exists, then ``--resume``: identical."""
-    (tmp_path / "growing.toml").write_text(GROWING, encoding="utf-8")
-    state = tmp_path / "run" / "checkpoint" / checkpoint.STATE
+def start_and_signal(where: Path, signum: int) -> subprocess.Popen:
+    """Start the growing case and send ``signum`` once a checkpoint after its first
+    remesh exists; return the finished process."""
+    state = where / "run" / "checkpoint" / checkpoint.STATE
     proc = subprocess.Popen(
         [sys.executable, "-m", "ngorgano", "run", "growing.toml", "--out", "run", "--quiet"],
-        cwd=tmp_path,
+        cwd=where,
         stdout=subprocess.DEVNULL,
         stderr=subprocess.PIPE,
+        text=True,
     )
     deadline = time.monotonic() + TIMEOUT
     try:
@@ -142,17 +143,44 @@ def test_resume_after_a_kill_repeats_the_uninterrupted_run(tmp_path, uninterrupt
             if state.exists() and checkpoint.load(state.parent).meta["stats"]["remeshes"] >= 1:
                 break
             time.sleep(0.05)
-        assert proc.poll() is None, "the run ended before it could be killed"
+        assert proc.poll() is None, "the run ended before it could be stopped"
     finally:
-        os.kill(proc.pid, signal.SIGKILL)
-        proc.wait()
+        os.kill(proc.pid, signum)
+        proc.wait(TIMEOUT)
+    return proc
+
+
+def test_resume_after_a_kill_repeats_the_uninterrupted_run(tmp_path, uninterrupted):
+    """SIGKILL once a checkpoint after the first remesh exists, then ``--resume``: identical."""
+    (tmp_path / "growing.toml").write_text(GROWING, encoding="utf-8")
+    start_and_signal(tmp_path, signal.SIGKILL)
     record = json.loads((tmp_path / "run" / "run.json").read_text())
     assert record["status"] == "running"  # killed: nothing recorded an end
-    t_kill = checkpoint.load(state.parent).t
+    t_kill = checkpoint.load(tmp_path / "run" / "checkpoint").t
     assert 0.5 <= t_kill < 1.5
     done = ngorgano("run", "growing.toml", "--out", "run", "--resume", cwd=tmp_path)
     assert done.returncode == 0, done.stderr
     assert f"completed: growing (resumed at t = {t_kill:g}) to t = 1.5" in done.stdout
+    assert_same_run(uninterrupted, tmp_path / "run")
+
+
+def test_sigterm_stops_with_a_record_and_the_run_resumes(tmp_path, uninterrupted):
+    """A cluster's time limit (SIGTERM): exit 143, one line naming the checkpoint,
+    ``run.json`` says why; ``--resume`` then completes the same run."""
+    (tmp_path / "growing.toml").write_text(GROWING, encoding="utf-8")
+    proc = start_and_signal(tmp_path, signal.SIGTERM)
+    t_ck = checkpoint.load(tmp_path / "run" / "checkpoint").t
+    line = error_line(subprocess.CompletedProcess(proc.args, proc.returncode, "", proc.stderr.read()), 143)
+    assert (
+        line
+        == f"interrupted (SIGTERM); the checkpoint at t = {t_ck:g} in run/checkpoint continues with --resume"
+    )
+    record = json.loads((tmp_path / "run" / "run.json").read_text())
+    assert record["status"] == "failed"
+    assert record["message"] == f"interrupted (SIGTERM) at t = {record['t']:.6g}"
+    assert record["t"] >= t_ck
+    done = ngorgano("run", "growing.toml", "--out", "run", "--quiet", "--resume", cwd=tmp_path)
+    assert done.returncode == 0, done.stderr
     assert_same_run(uninterrupted, tmp_path / "run")
 
 
