@@ -564,6 +564,7 @@ class Simulation:
             },
             "remesh_events": [e.as_dict() for e in self.remesh_events],
             "threshold": self.threshold,
+            "min_quality": self.case.remesh.min_quality,
             "factorizations": self.disc.factorizations,
         }
         reference = self.disc.points if self.growth is None else self.growth.reference
@@ -609,6 +610,12 @@ class Simulation:
         )
         self.remesh_events = [_remesh.RemeshEvent(**e) for e in meta["remesh_events"]]
         self.threshold = float(meta["threshold"])
+        min_quality = self.case.remesh.min_quality
+        if min_quality != meta["min_quality"]:  # resumed with another remesh.min_quality
+            last = self.remesh_events[-1] if self.remesh_events else None
+            self.threshold = (
+                min_quality if last is None else min(min_quality, FRESH_MARGIN * last.quality_after)
+            )
         if self.growth is not None:
             self._maxh, self._folds = float(meta["maxh"]), bool(meta["folds"])
             self._sizes, self._base_sizes = np.array(arrays["sizes"]), np.array(arrays["base_sizes"])

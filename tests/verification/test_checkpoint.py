@@ -23,6 +23,7 @@ from clitools import TIMEOUT, error_line, ngorgano, read_history
 import ngorgano as ng
 from ngorgano import checkpoint
 from ngorgano.io import read_frame
+from ngorgano.simulation import FRESH_MARGIN
 
 GROWING = """\
 name = "growing"
@@ -225,7 +226,8 @@ every = 0.1
 
 def test_a_failed_run_keeps_its_checkpoint_and_resumes_with_remeshing_on(tmp_path):
     """v = (2x², 0, 0) with remeshing off fails near t = 0.29 (exit 3); the checkpoint of
-    the last frame stays, and resuming it with remeshing on completes the run."""
+    the last frame stays, and resuming it with remeshing on (and a higher min_quality,
+    which then triggers the remesh) completes the run."""
     (tmp_path / "shear.toml").write_text(SHEAR, encoding="utf-8")
     line = error_line(ngorgano("run", "shear.toml", "--out", "run", cwd=tmp_path), 3)
     assert "remesh.enabled = false" in line, line
@@ -233,18 +235,20 @@ def test_a_failed_run_keeps_its_checkpoint_and_resumes_with_remeshing_on(tmp_pat
     assert history["t"] == [0.0, 0.1, 0.2]
     ck = checkpoint.load(tmp_path / "run" / "checkpoint")
     assert ck.t == 0.2 and ck.meta["stats"]["remeshes"] == 0
-    proc = ngorgano(
-        "run", "shear.toml", "--out", "run", "--resume", "--set", "remesh.enabled=true", cwd=tmp_path
-    )
+    resume = ("--resume", "--set", "remesh.enabled=true", "--set", "remesh.min_quality=0.15")
+    proc = ngorgano("run", "shear.toml", "--out", "run", *resume, cwd=tmp_path)
     assert proc.returncode == 0, proc.stderr
     assert "completed: shear (resumed at t = 0.2) to t = 0.35" in proc.stdout
     record = json.loads((tmp_path / "run" / "run.json").read_text())
     assert record["status"] == "completed" and record["message"] is None
     assert record["remeshes"] >= 1 and record["remesh_events"][0]["t"] > 0.2
+    assert 0.1 < record["remesh_events"][0]["quality_before"] < 0.15  # the new min_quality triggers
     columns, resumed = read_history(tmp_path / "run" / "history.csv")
     assert resumed["t"] == [0.0, 0.1, 0.2, 0.3, 0.35]
     assert all(resumed[c][:3] == history[c] for c in columns)
-    assert min(resumed["min_quality"]) >= 0.1
+    # never below the trigger: min_quality, or 0.8 of a fresh mesh's quality if that is lower
+    fresh = min(e["quality_after"] for e in record["remesh_events"])
+    assert min(resumed["min_quality"]) >= min(0.15, FRESH_MARGIN * fresh)
 
 
 @pytest.mark.parametrize(
