@@ -1,5 +1,5 @@
-"""Reading checkpoints: the file format and its error messages (test_checkpoint.py in
-tests/verification shows that a resumed run repeats the uninterrupted one)."""
+"""Reading checkpoints: the file format and its error messages (tests/verification/
+test_resume.py shows that a resumed run repeats the uninterrupted one)."""
 
 import json
 
