@@ -41,7 +41,8 @@ def run(
     threads
         NGSolve threads (default 1).
     mesh
-        Optional prebuilt NGSolve mesh instead of ``case.geometry``'s.
+        Optional prebuilt NGSolve mesh instead of ``case.geometry``'s (a resumed run
+        uses the checkpoint's).
     resume
         Continue the run in ``out`` from its checkpoint (the state at its last frame)
         instead of starting afresh; the result is that of an uninterrupted run. ``case``

@@ -82,10 +82,9 @@ def _terminated(signum, frame):
     raise KeyboardInterrupt("SIGTERM")
 
 
-def _resume_hint(args, out: Path) -> str:
+def _resume_hint(out: Path) -> str:
     """Where a stopped run can go on from, for the message."""
     from . import checkpoint
-    from .errors import CaseError
 
     try:
         t = checkpoint.load(out / "checkpoint").t
@@ -111,7 +110,7 @@ def _cmd_run(args) -> int:
         if show is not None:
             sys.stderr.write("\n")
             show = None
-        print(f"interrupted{f' ({exc})' if str(exc) else ''}; {_resume_hint(args, out)}", file=sys.stderr)
+        print(f"interrupted{f' ({exc})' if str(exc) else ''}; {_resume_hint(out)}", file=sys.stderr)
         return EXIT_TERMINATED if str(exc) == "SIGTERM" else EXIT_INTERRUPTED
     finally:
         signal.signal(signal.SIGTERM, previous)

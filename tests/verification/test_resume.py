@@ -19,6 +19,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from clitools import TIMEOUT, error_line, ngorgano, read_history
+from test_growth import SHEAR_CASE
 
 import ngorgano as ng
 from ngorgano import checkpoint
@@ -197,31 +198,8 @@ def test_resume_with_a_later_t_end_extends_the_run(tmp_path, uninterrupted):
     assert_same_run(uninterrupted, tmp_path / "run")
 
 
-SHEAR = """\
-name = "shear"
-
-[geometry]
-kind = "sphere"
-maxh = 0.3
-
-[species.u]
-D = 0.1
-initial = "1 + x"
-
-[growth]
-kind = "velocity"
-velocity = ["2*x*x", "0", "0"]
-
-[remesh]
-min_quality = 0.1
-enabled = false
-
-[time]
-t_end = 0.35
-
-[output]
-every = 0.1
-"""
+#: the shear case of test_growth.py (v = (2x², 0, 0), remeshing off), stopped at t = 0.35
+SHEAR = SHEAR_CASE.replace("t_end = 2.0", "t_end = 0.35")
 
 
 def test_a_failed_run_keeps_its_checkpoint_and_resumes_with_remeshing_on(tmp_path):
