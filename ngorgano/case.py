@@ -12,7 +12,7 @@ The file format is documented in the README; in short::
     [species.R]             D = 1, initial = "a + b", region = "...", [species.R.boundary.surface] flux = "..."
     [reactions]             R = "gamma*(a - R + R^2*L)"
     [time]                  t_end, dt, rtol, atol, dt_min, dt_max, adaptive
-    [output]                every, fields
+    [output]                every, fields, checkpoint_every
     [solver]                scheme, linear
 """
 
@@ -152,10 +152,13 @@ class TimeSettings:
 
 @dataclass(frozen=True)
 class OutputSettings:
-    """``every``: model time between frames (default ``t_end/20``); ``fields``: species written."""
+    """``every``: model time between frames (default ``t_end/20``); ``fields``: species
+    written; ``checkpoint_every``: wall-clock seconds after which a checkpoint is also
+    written between frames (0: at frames only)."""
 
     every: float | None = None
     fields: tuple[str, ...] | None = None
+    checkpoint_every: float = 600.0
 
 
 @dataclass(frozen=True)
@@ -227,7 +230,7 @@ SECTION_KEYS = {
     "species": ("D", "initial", "region", "boundary"),
     "boundary": ("flux", "value"),
     "time": ("t_end", "dt", "rtol", "atol", "dt_min", "dt_max", "adaptive"),
-    "output": ("every", "fields"),
+    "output": ("every", "fields", "checkpoint_every"),
     "solver": ("scheme", "linear", "positive"),
 }
 LINEAR_SOLVERS = ("direct", "cg")
@@ -333,7 +336,11 @@ class Case:
             "adaptive": t.adaptive,
         }
         out["time"] = {k: v for k, v in out["time"].items() if v is not None}
-        out["output"] = {"every": self.output_every, "fields": list(self.output_fields)}
+        out["output"] = {
+            "every": self.output_every,
+            "fields": list(self.output_fields),
+            "checkpoint_every": self.output.checkpoint_every,
+        }
         out["solver"] = {
             "scheme": self.solver.scheme,
             "linear": self.solver.linear,
@@ -441,6 +448,7 @@ def _validate(case: Case) -> None:
     o = case.output
     if o.every is not None:
         _number(o.every, "output.every", minimum=0.0, strict=True)
+    _number(o.checkpoint_every, "output.checkpoint_every", minimum=0.0)
     if o.fields is not None:
         fields = tuple(o.fields) if not isinstance(o.fields, str) else None
         if fields is None:

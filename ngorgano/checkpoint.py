@@ -1,6 +1,7 @@
 """Checkpoints: what ``--resume`` needs to continue a stopped run exactly.
 
-A run directory's ``checkpoint/`` holds the state at the last output time:
+A run directory's ``checkpoint/`` holds the state at the last output time, or after the
+last step once ``output.checkpoint_every`` wall-clock seconds have passed since:
 
 - ``mesh_NNNN.vol``: the mesh after the N-th remesh (0: the first mesh), in Netgen's
   format, for its elements, labels and names;
@@ -35,8 +36,17 @@ FORMAT = 1
 STATE = "state.npz"
 
 #: case keys a resumed run may change: where to stop, the step-size limits and
-#: tolerances, and the remesh rule (to extend a run or to get past a failure)
-RESUMABLE = ("time.t_end", "time.dt_min", "time.dt_max", "time.rtol", "time.atol", "remesh.")
+#: tolerances, the remesh rule (to extend a run or to get past a failure) and how often
+#: checkpoints are written
+RESUMABLE = (
+    "time.t_end",
+    "time.dt_min",
+    "time.dt_max",
+    "time.rtol",
+    "time.atol",
+    "remesh.",
+    "output.checkpoint_every",
+)
 
 
 def save(directory: Path, sim: Simulation, run: dict[str, Any], mesh_saved: object | None) -> object:

@@ -101,6 +101,7 @@ class RunDirectory(Observer):
         self.entries: list[tuple[float, str]] = []
         self.record: dict = {}
         self._mesh_saved: object | None = None
+        self._checkpointed = _clock.monotonic()
 
     def start(self, sim: Simulation) -> None:
         frames = self.directory / "frames"
@@ -142,6 +143,16 @@ class RunDirectory(Observer):
         self.entries.append((sim.t, f"frames/{name}"))
         write_pvd(self.directory / "result.pvd", self.entries)
         atomic_write_text(self.directory / "history.csv", self.history.csv())
+        self._checkpoint(sim)
+
+    def step(self, sim: Simulation) -> None:
+        if len(sim.remesh_events) != len(self.record.get("remesh_events", ())):  # a remesh: record it now
+            self._write_record(sim)
+        every = sim.case.output.checkpoint_every
+        if every and _clock.monotonic() - self._checkpointed >= every:  # a long output interval
+            self._checkpoint(sim)
+
+    def _checkpoint(self, sim: Simulation) -> None:
         run = {
             "entries": self.entries,
             "history": self.history.rows,
@@ -150,10 +161,7 @@ class RunDirectory(Observer):
             "resumed": self.record.get("resumed", []),
         }
         self._mesh_saved = checkpoint.save(self.directory / "checkpoint", sim, run, self._mesh_saved)
-
-    def step(self, sim: Simulation) -> None:
-        if len(sim.remesh_events) != len(self.record.get("remesh_events", ())):  # a remesh: record it now
-            self._write_record(sim)
+        self._checkpointed = _clock.monotonic()
 
     def finish(self, sim: Simulation, status: str, message: str | None) -> None:
         self.record["status"] = status

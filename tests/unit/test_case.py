@@ -121,7 +121,7 @@ def test_default_output_every_is_t_end_over_20_and_fields_all_species() -> None:
     case = Case.from_dict(with_(data, "time.t_end", 3.0))
     assert case.output_every == 3.0 / 20
     assert case.output_fields == ("u", "v")
-    assert case.to_dict()["output"] == {"every": 3.0 / 20, "fields": ["u", "v"]}
+    assert case.to_dict()["output"] == {"every": 3.0 / 20, "fields": ["u", "v"], "checkpoint_every": 600.0}
 
 
 def test_name_defaults_to_the_file_stem() -> None:
@@ -272,7 +272,7 @@ UNKNOWN_KEYS = [
     (
         "output",
         with_(base(), "output.evry", 1.0),
-        "output.evry: unknown key; did you mean 'every'? (valid keys: every, fields)",
+        "output.evry: unknown key; did you mean 'every'? (valid keys: every, fields, checkpoint_every)",
     ),
     (
         "solver",
@@ -747,10 +747,25 @@ def test_to_dict_resolves_defaults() -> None:
         "species": {"u": {"D": 1.0, "initial": 0.0}},
         "reactions": {},
         "time": {"t_end": 1.0, "rtol": 1e-3, "atol": 1e-6, "adaptive": True},
-        "output": {"every": 0.05, "fields": ["u"]},
+        "output": {"every": 0.05, "fields": ["u"], "checkpoint_every": 600.0},
         "solver": {"scheme": "ros2", "linear": "direct", "positive": True},
         "remesh": {"min_quality": 0.2, "enabled": True, "conservative": True, "max_stretch": 1.5},
     }
+
+
+@pytest.mark.parametrize(
+    ("value", "message"),
+    [
+        (-1, "output.checkpoint_every: must be >= 0, got -1"),
+        ("often", "output.checkpoint_every: expected a number, got str 'often'"),
+    ],
+)
+def test_checkpoint_every_errors(value: Any, message: str) -> None:
+    data = base()
+    data["output"] = {**data.get("output", {}), "checkpoint_every": value}
+    with pytest.raises(CaseError) as err:
+        Case.from_dict(data)
+    assert str(err.value) == message
 
 
 @pytest.mark.parametrize(

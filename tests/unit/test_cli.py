@@ -529,7 +529,7 @@ def test_run_json(tiny_run) -> None:
     case = record["case"]
     assert case["name"] == "tiny"
     assert case["time"]["t_end"] == 0.1
-    assert case["output"] == {"every": 0.025, "fields": ["u"]}
+    assert case["output"] == {"every": 0.025, "fields": ["u"], "checkpoint_every": 600.0}
     assert case["reactions"] == {"u": "-k*u"}
     assert record["wall_time"] >= 0
 

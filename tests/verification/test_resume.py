@@ -128,6 +128,33 @@ def test_resume_after_a_remesh_repeats_the_uninterrupted_run(tmp_path, uninterru
     assert [r["t"] for r in record["resumed"]] == [0.75]
 
 
+class StopAfterTime(ng.Observer):
+    """Stands in for a kill right after the first step past ``t``."""
+
+    def __init__(self, t: float):
+        self.t = t
+
+    def step(self, sim):
+        if sim.t > self.t:
+            raise Stop
+
+
+def test_resume_between_frames_repeats_the_uninterrupted_run(tmp_path, uninterrupted):
+    """output.checkpoint_every (wall-clock seconds) also checkpoints between frames: a run
+    stopped in the middle of an output interval resumes from that step, identically."""
+    case = ng.load_case(str(uninterrupted.parent / "growing.toml"), ["output.checkpoint_every=1e-9"])
+    out = tmp_path / "run"
+    with pytest.raises(Stop):
+        ng.run(case, out, observers=[StopAfterTime(0.6)])
+    ck = checkpoint.load(out / "checkpoint")
+    assert 0.6 < ck.t < 0.75  # between the frames at 0.5 and 0.75, after the first remesh
+    assert ck.meta["stats"]["remeshes"] == 1
+    assert [t for t, _ in ck.run["entries"]] == [0.0, 0.25, 0.5]
+    result = ng.run(case, out, resume=True)
+    assert result.resumed_from == ck.t
+    assert_same_run(uninterrupted, out)
+
+
 def start_and_signal(where: Path, signum: int) -> subprocess.Popen:
     """Start the growing case and send ``signum`` once a checkpoint after its first
     remesh exists; return the finished process."""
@@ -236,13 +263,15 @@ def test_a_failed_run_keeps_its_checkpoint_and_resumes_with_remeshing_on(tmp_pat
             "parameters.k=2",
             "run/checkpoint: --resume: the case differs from the checkpointed run at "
             "'parameters.k': expected no value, found 2.0 (only time.t_end, time.dt_min, time.dt_max, "
-            "time.rtol, time.atol, remesh.* may change; start a new run directory otherwise)",
+            "time.rtol, time.atol, remesh.*, output.checkpoint_every may change; start a new run directory "
+            "otherwise)",
         ),
         (
             "species.A.D=0.02",
             "run/checkpoint: --resume: the case differs from the checkpointed run at "
             "'species.A.D': expected 0.01, found 0.02 (only time.t_end, time.dt_min, time.dt_max, "
-            "time.rtol, time.atol, remesh.* may change; start a new run directory otherwise)",
+            "time.rtol, time.atol, remesh.*, output.checkpoint_every may change; start a new run directory "
+            "otherwise)",
         ),
         (
             "time.t_end=0.1",
