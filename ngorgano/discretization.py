@@ -309,14 +309,14 @@ class Discretization:
         return (float(f"{c:.12g}"), self.regions[species], self.dirichlet[species][0].tobytes())
 
     def state(self) -> dict[str, np.ndarray]:
-        """How often each cached system was used (its ``c`` and first species): a system is
-        factorized once it has proved long-lived, and a resumed run must do the same."""
-        keys = list(self._cache)
-        first = {self._system_key(1.0, i)[1:]: i for i in reversed(range(len(self.regions)))}
+        """How often each cached system was used (with its ``c`` and the species it was
+        made for, which rebuild its key): a system is factorized once it has proved
+        long-lived, and a resumed run must do the same."""
+        systems = list(self._cache.values())
         return {
-            "solver_c": np.array([k[0] for k in keys], float),
-            "solver_species": np.array([first[k[1:]] for k in keys], np.int64),
-            "solver_uses": np.array([self._cache[k].uses for k in keys], np.int64),
+            "solver_c": np.array([s.c for s in systems], float),
+            "solver_species": np.array([s.species for s in systems], np.int64),
+            "solver_uses": np.array([s.uses for s in systems], np.int64),
         }
 
     def restore(self, state: dict[str, np.ndarray]) -> None:
@@ -335,12 +335,9 @@ class Discretization:
         has proved long-lived: its first solves use Jacobi-preconditioned CG (to 1e-14, so
         mass stays exact), and systems that are nearly diagonal never factorize.
         """
-        dofs = self.dirichlet[species][0]
-        region = self.regions[species]
         key = self._system_key(c, species)
         if key not in self._cache:
-            self._cache[key] = _System(self, key[0], region, dofs)
-            self._cache[key].uses = self._restored_uses.pop(key, 0)
+            self._cache[key] = _System(self, key[0], species, uses=self._restored_uses.pop(key, 0))
             if len(self._cache) > self._cache_size:
                 self._cache.popitem(last=False)
         self._cache.move_to_end(key)
@@ -350,14 +347,15 @@ class Discretization:
 class _System:
     """M_L + cK with its Dirichlet vertices, solved by CG or a cached Cholesky factor."""
 
-    def __init__(self, disc: Discretization, c: float, region: str | None, dofs: np.ndarray):
-        self.disc, self.dofs = disc, dofs
-        kvals, mvals = disc._region_values(region)
+    def __init__(self, disc: Discretization, c: float, species: int, uses: int = 0):
+        dofs = disc.dirichlet[species][0]
+        self.disc, self.dofs, self.c, self.species = disc, dofs, c, species
+        kvals, mvals = disc._region_values(disc.regions[species])
         self.mat = disc.stiffness.CreateMatrix()
         self.mat.AsVector().FV().NumPy()[:] = mvals + c * kvals
         self.free = disc.free_dofs(dofs)
         self.cond = 1.0 + c * disc.stiffness_bound  # bound of the condition number
-        self.uses = 0
+        self.uses = uses  # solves so far (a resumed run carries them over)
         self.direct = disc.linear == "direct" and self.cond > CG_FIRST_UNTIL
         self.inv = self._factorize() if self.direct else self._cg()
         self.rhs = self.mat.CreateColVector()
