@@ -11,9 +11,10 @@ The file format is documented in the README; in short::
     [geometry]              kind = "sphere", radius = 1, maxh = 0.1
     [species.R]             D = 1, initial = "a + b", region = "...", [species.R.boundary.surface] flux = "..."
     [reactions]             R = "gamma*(a - R + R^2*L)"
-    [time]                  t_end, dt, rtol, atol, dt_min, dt_max, adaptive
+    [time]                  t_end, dt, rtol, atol, dt_min, dt_max, adaptive, resolve_instabilities
     [output]                every, fields, checkpoint_every
     [solver]                scheme, linear
+    [random]                seed
 """
 
 from __future__ import annotations
@@ -138,7 +139,9 @@ class TimeSettings:
     ``dt`` is the first step; with ``adaptive`` the step is then chosen so that the
     estimated local error satisfies ``|e_i| <= atol + rtol*|X_i|`` (RMS norm),
     within ``[dt_min, dt_max]``. Without it every step is ``dt`` (clipped to land on
-    output times).
+    output times). ``resolve_instabilities`` (with ``adaptive``) also keeps every step
+    short enough to follow the linearly growing modes of the current state at their true
+    rate (see :mod:`ngorgano.stability`); it is inactive when nothing grows.
     """
 
     t_end: float = 1.0
@@ -148,6 +151,7 @@ class TimeSettings:
     dt_min: float | None = None
     dt_max: float | None = None
     adaptive: bool = True
+    resolve_instabilities: bool = True
 
 
 @dataclass(frozen=True)
@@ -209,6 +213,14 @@ class RemeshSettings:
     max_stretch: float = 1.5
 
 
+@dataclass(frozen=True)
+class RandomSettings:
+    """``seed``: the seed of every ``noise(...)`` field of the case's expressions (a whole
+    number; the same seed gives the same fields on any mesh)."""
+
+    seed: int = 0
+
+
 GROWTH_KINDS = ("velocity", "normal")  # or "none" (the default): a fixed domain
 MESH_MOTIONS = ("laplace", "elastic")
 
@@ -224,12 +236,14 @@ SECTION_KEYS = {
         "solver",
         "growth",
         "remesh",
+        "random",
     ),
     "growth": ("kind", "velocity", "boundary", "speed", "fixed", "mesh_motion", "region"),
     "remesh": ("min_quality", "max_stretch", "enabled", "conservative"),
+    "random": ("seed",),
     "species": ("D", "initial", "region", "boundary"),
     "boundary": ("flux", "value"),
-    "time": ("t_end", "dt", "rtol", "atol", "dt_min", "dt_max", "adaptive"),
+    "time": ("t_end", "dt", "rtol", "atol", "dt_min", "dt_max", "adaptive", "resolve_instabilities"),
     "output": ("every", "fields", "checkpoint_every"),
     "solver": ("scheme", "linear", "positive"),
 }
@@ -269,6 +283,7 @@ class Case:
     solver: SolverSettings = field(default_factory=SolverSettings)
     growth: GrowthSettings = field(default_factory=GrowthSettings)
     remesh: RemeshSettings = field(default_factory=RemeshSettings)
+    random: RandomSettings = field(default_factory=RandomSettings)
     source: Path | None = None
 
     def __post_init__(self) -> None:
@@ -334,6 +349,7 @@ class Case:
             "dt_min": t.dt_min,
             "dt_max": t.dt_max,
             "adaptive": t.adaptive,
+            "resolve_instabilities": t.resolve_instabilities,
         }
         out["time"] = {k: v for k, v in out["time"].items() if v is not None}
         out["output"] = {
@@ -363,6 +379,7 @@ class Case:
             "conservative": self.remesh.conservative,
             "max_stretch": self.remesh.max_stretch,
         }
+        out["random"] = {"seed": self.random.seed}
         return out
 
 
@@ -438,8 +455,9 @@ def _validate(case: Case) -> None:
             _number(v, f"time.{key}", minimum=0.0, strict=True)
     _number(t.rtol, "time.rtol", minimum=0.0, strict=True)
     _number(t.atol, "time.atol", minimum=0.0, strict=True)
-    if not isinstance(t.adaptive, bool):
-        raise CaseError(f"time.adaptive: expected true or false, got {t.adaptive!r}")
+    for key in ("adaptive", "resolve_instabilities"):
+        if not isinstance(getattr(t, key), bool):
+            raise CaseError(f"time.{key}: expected true or false, got {getattr(t, key)!r}")
     if t.dt is not None and t.dt > t_end:
         raise CaseError(f"time.dt: must not exceed time.t_end = {t_end:g}, got {t.dt:g}")
     if t.dt_min is not None and t.dt_max is not None and t.dt_min > t.dt_max:
@@ -471,6 +489,9 @@ def _validate(case: Case) -> None:
         )
 
     _validate_growth(case, params, names, space)
+    seed = case.random.seed
+    if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
+        raise CaseError(f"random.seed: expected a whole number >= 0, got {seed!r}")
     r = case.remesh
     _number(r.min_quality, "remesh.min_quality", minimum=0.0)
     if not r.min_quality < 1:
@@ -616,6 +637,10 @@ def _from_dict(data: Mapping[str, Any], source: Path | None) -> Case:
     _check_keys(rt, SECTION_KEYS["remesh"], "remesh")
     remesh = RemeshSettings(**rt)
 
+    rnd = _table(data.get("random", {}), "random")
+    _check_keys(rnd, SECTION_KEYS["random"], "random")
+    random = RandomSettings(**rnd)
+
     return Case(
         name=name,
         parameters=params,
@@ -627,6 +652,7 @@ def _from_dict(data: Mapping[str, Any], source: Path | None) -> Case:
         solver=solver,
         growth=growth,
         remesh=remesh,
+        random=random,
         source=source,
     )
 

@@ -37,6 +37,11 @@ Functions
 ``smoothstep(s, edge0, edge1)``
     0 for ``s < edge0``, 1 for ``s > edge1`` and ``3u^2 - 2u^3`` with
     ``u = (s - edge0)/(edge1 - edge0)`` in between.
+``noise(length)``, ``noise(length, stream)``
+    a reproducible pseudo-random field of the material coordinates with values in
+    (-1, 1), uniformly distributed, mean 0 and correlation length ``length``: the same
+    field on any mesh of the domain, seeded by the case's ``[random] seed``; ``stream``
+    (a whole number, default 0) draws an independent field.
 ``region("name")``
     the indicator (0/1) of a named region; its values are supplied by the
     caller of :meth:`Expression.numpy` / :meth:`Expression.coefficient`.
@@ -82,6 +87,7 @@ FUNCTIONS: dict[str, int | None] = {
     "hill": 3,
     "hill_inh": 3,
     "smoothstep": 3,
+    "noise": 1,  # or 2: noise(length, stream)
 }
 
 _MAX_DEPTH = 200  # deepest tree accepted from the parser (keeps recursion safe)
@@ -189,6 +195,52 @@ def _np_smoothstep(s: Any, e0: Any, e1: Any) -> Any:
     return _where(s < e0, 0.0, _where(s > e1, 1.0, poly))
 
 
+#: number of random Fourier modes of a noise field
+NOISE_MODES = 64
+
+
+@functools.lru_cache(maxsize=64)
+def noise_modes(length: float, stream: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
+    r"""Wave vectors (NOISE_MODES, 3) and phases of the noise field ``(length, stream, seed)``.
+
+    The field is :math:`\operatorname{erf}(g/\sqrt2)` of the Gaussian random field
+    :math:`g(X) = \sqrt{2/N}\sum_j \cos(k_j\cdot X + \phi_j)`, with
+    :math:`k_j \sim \mathcal N(0, \ell^{-2} I)` and :math:`\phi_j` uniform: unit variance
+    and correlation :math:`e^{-r^2/2\ell^2}`, so values are uniform in (-1, 1).
+    """
+    rng = np.random.default_rng([int(seed) & 0xFFFFFFFF, int(stream) & 0xFFFFFFFF, 0x6E6F6973])
+    k = rng.normal(0.0, 1.0 / length, size=(NOISE_MODES, 3))
+    phase = rng.uniform(0.0, 2.0 * math.pi, NOISE_MODES)
+    return k, phase
+
+
+def _erf_like(g: Any, tanh: Callable[[Any], Any]) -> Any:
+    """erf(g/√2) to 2e-4 (a tanh form that NGSolve evaluates too)."""
+    z = g * (1.0 / math.sqrt(2.0))
+    return tanh(1.129324 * z + 0.100303 * z * z * z)
+
+
+def _noise_args(length: Any, stream: Any, seed: Any) -> tuple[float, int, int]:
+    for what, v in (("length", length), ("stream", stream)):
+        if np.ndim(v) != 0:
+            raise ExpressionError(f"noise(length, stream): {what} must be a number or a parameter")
+    length, stream = float(length), float(stream)
+    if not (math.isfinite(length) and length > 0):
+        raise ExpressionError(f"noise(length): expected a length > 0, got {length:g}")
+    if stream != int(stream) or stream < 0:
+        raise ExpressionError(
+            f"noise(length, stream): expected a whole number >= 0 as stream, got {stream:g}"
+        )
+    return length, int(stream), int(seed)
+
+
+def _np_noise(length: Any, stream: Any, x: Any, y: Any, z: Any, seed: Any) -> Any:
+    k, phase = noise_modes(*_noise_args(length, stream, seed))
+    pts = np.stack(np.broadcast_arrays(x, y, z), axis=-1)
+    g = math.sqrt(2.0 / NOISE_MODES) * np.cos(pts @ k.T + phase).sum(axis=-1)
+    return _erf_like(g, np.tanh)
+
+
 _NP_FUNCS: dict[str, Callable[..., Any]] = {
     "neg": operator.neg,
     "add": operator.add,
@@ -210,6 +262,7 @@ _NP_FUNCS: dict[str, Callable[..., Any]] = {
     "hill_inh": _np_hill_inh,
     "smoothstep": _np_smoothstep,
     "ifpos": lambda c, a, b: _where(c > 0.0, a, b),
+    "noise": _np_noise,
 }
 
 
@@ -428,6 +481,8 @@ def _derivative(root: _Node, name: str) -> _Node:
             if k == "hill_inh":
                 num = _neg(num)
             return _div(num, _pow(_add(p, q), _num(2.0)))
+        if k == "noise":  # a fixed field of the material coordinates
+            return _ZERO
         if k == "smoothstep":
             s, e0, e1 = args
             u = _div(_sub(s, e0), _sub(e1, e0))
@@ -611,6 +666,11 @@ def _compile_cf(root: _Node, env: dict[str, Any], regions: dict[str, Any]) -> An
     def maximum(*a: Any) -> Any:
         return functools.reduce(lambda x, y: if_pos(x - y, x, y), a)
 
+    def noise(length: Any, stream: Any, x: Any, y: Any, z: Any, seed: Any) -> Any:
+        k, phase = noise_modes(*_noise_args(length, stream, seed))
+        g = sum(ngs.cos(kk[0] * x + kk[1] * y + kk[2] * z + p) for kk, p in zip(k, phase, strict=True))
+        return _erf_like(math.sqrt(2.0 / NOISE_MODES) * g, tanh)
+
     def minimum(*a: Any) -> Any:
         return functools.reduce(lambda x, y: if_pos(x - y, y, x), a)
 
@@ -635,6 +695,7 @@ def _compile_cf(root: _Node, env: dict[str, Any], regions: dict[str, Any]) -> An
         "hill_inh": hill_inh,
         "smoothstep": smoothstep,
         "ifpos": if_pos,
+        "noise": noise,
     }
     memo: dict[int, Any] = {}
 
@@ -757,6 +818,22 @@ class Expression:
     def is_constant(self) -> bool:
         """Return True if the expression uses no names and no ``region()``."""
         return not self._node.names and not self._node.regions
+
+    def seeded(self, seed: int) -> Expression:
+        """The expression with every ``noise(...)`` field drawn from ``seed``."""
+        memo: dict[int, _Node] = {}
+
+        def walk(n: _Node) -> _Node:
+            hit = memo.get(id(n))
+            if hit is None:
+                args = tuple(walk(a) for a in n.args)
+                if n.kind == "noise":
+                    args = (*args[:-1], _num(float(seed)))
+                hit = memo[id(n)] = n if args == n.args else _Node(n.kind, args, n.data)
+            return hit
+
+        node = walk(self._node)
+        return self if node is self._node else Expression(node, self._text, self._where)
 
     def substitute(self, values: dict[str, float]) -> Expression:
         """Replace names by numbers and constant-fold.
@@ -1130,6 +1207,14 @@ class _Parser:
             self.take()
             args.append(self.expression())
         self.expect_op(")", "',' or ')'")
+        if name == "noise":
+            if len(args) not in (1, 2):
+                raise self.fail(
+                    f"noise() takes 1 or 2 arguments (length, stream), got {len(args)}", name_tok.pos
+                )
+            stream = args[1] if len(args) == 2 else _num(0.0)
+            coords = tuple(_Node("name", data=c) for c in ("X0", "Y0", "Z0"))
+            return _Node(name, (args[0], stream, *coords, _num(0.0)))
         arity = FUNCTIONS[name]
         if arity is None and len(args) < 2:
             raise self.fail(f"{name}() takes 2 or more arguments, got {len(args)}", name_tok.pos)

@@ -83,7 +83,9 @@ class VelocityGrowth(Growth):
 
     def __init__(self, case: Case, disc: Discretization):
         super().__init__(case, disc)
-        self.components = [e.substitute(self.parameters) for e in case.growth_velocity]
+        self.components = [
+            e.substitute(self.parameters).seeded(case.random.seed) for e in case.growth_velocity
+        ]
 
     def field(self, x: np.ndarray, t: float, u: np.ndarray) -> np.ndarray:
         env = self.env(x, t, u)
@@ -113,7 +115,7 @@ class NormalGrowth(Growth):
                 raise CaseError(
                     f"{key}: unknown boundary '{b}'{_suggest(b, names)} (boundaries of this geometry: {', '.join(names)})"
                 )
-        self.speed = case.growth_speed.substitute(self.parameters)
+        self.speed = case.growth_speed.substitute(self.parameters).seeded(case.random.seed)
         faces = disc._faces  # (side 1, side 2) domain names per face descriptor
         ids = [i for i, n in enumerate(disc.mesh.GetBoundaries()) if n == g.boundary]
         sides = {s for i in ids for s in faces[i]} - {None}

@@ -61,6 +61,10 @@ def build_model(case: Case, boundaries: tuple[str, ...], domains: tuple[str, ...
         If a species names a boundary or region the geometry does not have.
     """
     p = case.parameters
+
+    def bind(e: Expression) -> Expression:
+        return e.substitute(p).seeded(case.random.seed)
+
     unique_bnd = tuple(dict.fromkeys(boundaries))
     unique_dom = tuple(dict.fromkeys(domains))
     species = []
@@ -94,10 +98,10 @@ def build_model(case: Case, boundaries: tuple[str, ...], domains: tuple[str, ...
                 name=name,
                 D=case.diffusivity[name],
                 region=sp.region,
-                initial=case.initial[name].substitute(p),
-                reaction=None if reaction is None else reaction.substitute(p),
-                flux={b: e.substitute(p) for (s, b), e in case.flux.items() if s == name},
-                value={b: e.substitute(p) for (s, b), e in case.value.items() if s == name},
+                initial=bind(case.initial[name]),
+                reaction=None if reaction is None else bind(reaction),
+                flux={b: bind(e) for (s, b), e in case.flux.items() if s == name},
+                value={b: bind(e) for (s, b), e in case.value.items() if s == name},
             )
         )
     return Model(species=tuple(species), parameters=dict(p), boundaries=unique_bnd, domains=unique_dom)

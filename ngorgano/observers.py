@@ -11,6 +11,7 @@ from __future__ import annotations
 import csv
 import io
 import json
+import math
 import platform
 import time as _clock
 from collections.abc import Callable
@@ -180,6 +181,12 @@ class RunDirectory(Observer):
                 "factorizations": sim.disc.factorizations,
                 "positivity_clips": sim.stats.clips,
                 "largest_negative_clipped": sim.stats.clipped,
+                "steps_limited_by_growing_modes": sim.stats.mode_limited,
+                "fastest_local_growth_rate": (
+                    None
+                    if sim.limiter is None or not math.isfinite(sim.limiter.sigma_max)
+                    else sim.limiter.sigma_max
+                ),
                 "frames": len(self.entries),
                 "remeshes": sim.stats.remeshes,
                 "remesh_events": [e.as_dict() for e in sim.remesh_events],

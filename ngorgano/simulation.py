@@ -34,6 +34,7 @@ from .errors import CaseError, GeometryError, MeshQualityError, NgorganoError, N
 from .geometry import build_mesh, element_quality, mesh_size, summarize, triangle_areas
 from .growth import Growth, make_growth
 from .model import Model, build_model
+from .stability import ModeLimiter
 from .steppers import Scheme, StepResult, get_scheme
 from .threads import parallel
 
@@ -70,6 +71,7 @@ class Stats:
     remeshes: int = 0
     clips: int = 0  # accepted steps in which a species had negative values clipped
     clipped: float = 0.0  # largest negative value clipped
+    mode_limited: int = 0  # accepted steps shortened to resolve growing modes
     wall_start: float = field(default_factory=_clock.time)
 
 
@@ -158,6 +160,9 @@ class Simulation:
         self.disc = Discretization(self.mesh, self.model, linear=case.solver.linear)
         self.scheme: Scheme = scheme_cls(self.disc)
         self.growth: Growth | None = make_growth(case, self.disc)
+        tt = case.time
+        resolve = tt.adaptive and tt.resolve_instabilities
+        self.limiter = ModeLimiter(self.scheme, tt) if resolve else None
         if self.growth is not None and not self.scheme.moving:
             raise CaseError(
                 f"solver.scheme: '{case.solver.scheme}' cannot run on a growing domain "
@@ -295,7 +300,10 @@ class Simulation:
                 remaining = t_out - self.t
                 if remaining <= 1e-12 * max(1.0, abs(t_out)):
                     break
-                n = max(1, math.ceil(remaining / h_target * (1 - 1e-9)))
+                h_try, self.scheme.variant = h_target, 0
+                if self.limiter is not None:  # resolve the growing modes of the state
+                    h_try, self.scheme.variant = self.limiter.limit(self.t, self.u, h_target, LADDER)
+                n = max(1, math.ceil(remaining / h_try * (1 - 1e-9)))
                 h = remaining / n
                 x_old = self.disc.points
                 try:
@@ -323,6 +331,7 @@ class Simulation:
                     norm, worst = self._error_norm(result.error, self.u, result.u)
                     norm = max(norm, geo_norm)
                 if norm <= 1.0:
+                    self.stats.mode_limited += h_try < h_target
                     self._accept(h, result.u, t_out if n == 1 else None, x_old)
                     fac = 5.0 if norm == 0 else min(5.0, 0.9 * norm**-0.5)
                     proposal = min(h * fac, dt_max)
@@ -560,6 +569,7 @@ class Simulation:
                 "remeshes": st.remeshes,
                 "clips": st.clips,
                 "clipped": st.clipped,
+                "mode_limited": st.mode_limited,
                 "elapsed": _clock.time() - st.wall_start,
             },
             "remesh_events": [e.as_dict() for e in self.remesh_events],
@@ -582,6 +592,8 @@ class Simulation:
             arrays.update(sizes=self._sizes, base_sizes=self._base_sizes)
             arrays.update({f"growth.{k}": v for k, v in self.growth.state().items()})
         arrays.update({f"scheme.{k}": v for k, v in self.scheme.state().items()})
+        if self.limiter is not None:
+            arrays.update({f"limiter.{k}": v for k, v in self.limiter.state().items()})
         arrays.update({f"disc.{k}": v for k, v in self.disc.state().items()})
         return meta, arrays
 
@@ -606,6 +618,7 @@ class Simulation:
             remeshes=st["remeshes"],
             clips=st["clips"],
             clipped=st["clipped"],
+            mode_limited=st.get("mode_limited", 0),
             wall_start=_clock.time() - st["elapsed"],
         )
         self.remesh_events = [_remesh.RemeshEvent(**e) for e in meta["remesh_events"]]
@@ -626,6 +639,8 @@ class Simulation:
             self.mesh.ngmesh.Update()
             self.growth.restore(_part(arrays, "growth."))
         self.scheme.restore(_part(arrays, "scheme."))
+        if self.limiter is not None:
+            self.limiter.restore(_part(arrays, "limiter."))
         self.disc.restore(_part(arrays, "disc."))
         self.disc.factorizations = int(meta["factorizations"])
         self.disc.material = np.array(arrays["material"])

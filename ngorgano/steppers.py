@@ -80,6 +80,15 @@ def get_scheme(name: str) -> type[Scheme]:
     return SCHEMES[name]
 
 
+def _ladder_ceil(gh: float) -> float:
+    """γh rounded up to the ladder of ratio √2 on which diffusion systems are factorized.
+
+    W is free in a W-method, so a handful of factorizations serve the whole run
+    (R(-inf) stays in [0, 0.26]).
+    """
+    return W_LADDER ** math.ceil(math.log(gh, W_LADDER) - 1e-9)
+
+
 @dataclass
 class StepResult:
     """A tentative step: the new state and its local error estimate (or ``None``)."""
@@ -175,6 +184,23 @@ class Scheme(ABC):
                 )
         return out
 
+    #: parameter sets of the scheme the step control may choose from, step by step
+    #: (:attr:`variant` indexes them; 0 is the default)
+    variants: tuple = (None,)
+    variant = 0
+
+    def amplification(self, h: float, jac: np.ndarray, qd: np.ndarray, variant: int = 0) -> np.ndarray | None:
+        r"""One-step amplification matrices of frozen-coefficient modes, or ``None``.
+
+        A mode :math:`\hat u\,\phi` with :math:`K\phi = q M_L \phi` evolves by
+        :math:`\dot{\hat u} = (J - q\,\mathrm{diag}(D))\hat u`; one step of the scheme
+        maps :math:`\hat u` to :math:`\mathcal M(h)\hat u`. ``jac`` is (k, ns, ns), ``qd``
+        is (k, ns) with rows :math:`q D`; the result is (k, ns, ns) for the parameter set
+        ``variants[variant]``. Used by the step
+        control to keep growing modes accurate (:mod:`ngorgano.stability`).
+        """
+        return None
+
     def dirichlet_targets(self, t: float) -> list[np.ndarray | None]:
         return [
             self.disc.dirichlet_values(i, t) if len(self.disc.dirichlet[i][0]) else None
@@ -217,7 +243,14 @@ class ROS2(Scheme):
     """Second-order L-stable Rosenbrock–W scheme with approximate matrix factorization."""
 
     order = 2
-    gamma = 1.0 + 1.0 / math.sqrt(2.0)
+    #: γ = 1 + 1/√2 (the default: R(z) > 0 on the negative axis, so stiff binding does not
+    #: overshoot) and γ = 1 - 1/√2 (also L-stable; its pole is at hσ = 3.41 instead of 0.59,
+    #: so it follows a growing mode with about five times larger steps)
+    variants = (1.0 + 1.0 / math.sqrt(2.0), 1.0 - 1.0 / math.sqrt(2.0))
+
+    @property
+    def gamma(self) -> float:
+        return self.variants[self.variant]
 
     def _w_solve(self, gh: float, jinv: np.ndarray | None, rhs: np.ndarray, fixed: list) -> np.ndarray:
         """Solve W k = rhs with W = (I - γh J_f)(I - γh J_D): reactions first, then diffusion."""
@@ -228,9 +261,7 @@ class ROS2(Scheme):
             z = rhs * jinv
         else:
             z = np.einsum("vij,jv->iv", jinv, rhs)
-        # W is free in a W-method: round gamma*h up to a ladder of ratio sqrt(2) so that a
-        # handful of factorizations serve the whole run (R(-inf) stays in [0, 0.26]).
-        gh = W_LADDER ** math.ceil(math.log(gh, W_LADDER) - 1e-9)
+        gh = _ladder_ceil(gh)
         for i, d in enumerate(self.D):
             if d > 0:
                 z[i] = disc.solver(gh * d, i)(disc.species_mass[i] * z[i], fixed[i])
@@ -239,6 +270,20 @@ class ROS2(Scheme):
         return z
 
     moving = True
+
+    def amplification(self, h: float, jac: np.ndarray, qd: np.ndarray, variant: int = 0) -> np.ndarray:
+        eye = np.eye(jac.shape[-1])
+        gh = self.variants[variant] * h
+        a = jac - qd[:, :, None] * eye
+        w_reaction = eye - gh * jac
+        w_diffusion = 1.0 + _ladder_ceil(gh) * qd  # diagonal
+
+        def w_solve(rhs):
+            return np.linalg.solve(w_reaction, rhs) / w_diffusion[:, :, None]
+
+        k1 = w_solve(a)
+        k2 = w_solve(a @ (eye + h * k1) - 2.0 * k1)
+        return eye + h * (1.5 * k1 + 0.5 * k2)
 
     def step(self, t: float, h: float, u: np.ndarray, moved: Moved | None = None) -> StepResult:
         gh = self.gamma * h
@@ -274,6 +319,10 @@ class IMEXEuler(_MilneEstimate):
 
     moving = True
 
+    def amplification(self, h: float, jac: np.ndarray, qd: np.ndarray, variant: int = 0) -> np.ndarray:
+        eye = np.eye(jac.shape[-1])
+        return (eye + h * jac) / (1.0 + h * qd)[:, :, None]
+
     def step(self, t: float, h: float, u: np.ndarray, moved: Moved | None = None) -> StepResult:
         disc = self.disc
         targets = self.dirichlet_targets(t + h)
@@ -307,6 +356,10 @@ class ImplicitEulerNewton(_MilneEstimate):
     order = 1
     max_iterations = 12
     tolerance = 1e-10
+
+    def amplification(self, h: float, jac: np.ndarray, qd: np.ndarray, variant: int = 0) -> np.ndarray:
+        eye = np.eye(jac.shape[-1])
+        return np.linalg.inv(eye - h * (jac - qd[:, :, None] * eye))
 
     def __init__(self, disc: Discretization):
         super().__init__(disc)

@@ -31,9 +31,9 @@ from ngorgano.case import (
 from ngorgano.errors import CaseError, ExpressionError, NgorganoError
 from ngorgano.expressions import Expression
 
-TOP_KEYS = "name, parameters, geometry, species, reactions, time, output, solver, growth, remesh"
+TOP_KEYS = "name, parameters, geometry, species, reactions, time, output, solver, growth, remesh, random"
 SPECIES_KEYS = "D, initial, region, boundary"
-TIME_KEYS = "t_end, dt, rtol, atol, dt_min, dt_max, adaptive"
+TIME_KEYS = "t_end, dt, rtol, atol, dt_min, dt_max, adaptive, resolve_instabilities"
 
 
 def base() -> dict[str, Any]:
@@ -746,11 +746,31 @@ def test_to_dict_resolves_defaults() -> None:
         "geometry": {"kind": "sphere"},
         "species": {"u": {"D": 1.0, "initial": 0.0}},
         "reactions": {},
-        "time": {"t_end": 1.0, "rtol": 1e-3, "atol": 1e-6, "adaptive": True},
+        "time": {"t_end": 1.0, "rtol": 1e-3, "atol": 1e-6, "adaptive": True, "resolve_instabilities": True},
         "output": {"every": 0.05, "fields": ["u"], "checkpoint_every": 600.0},
         "solver": {"scheme": "ros2", "linear": "direct", "positive": True},
         "remesh": {"min_quality": 0.2, "enabled": True, "conservative": True, "max_stretch": 1.5},
+        "random": {"seed": 0},
     }
+
+
+@pytest.mark.parametrize(
+    ("section", "message"),
+    [
+        ({"random": {"seed": -1}}, "random.seed: expected a whole number >= 0, got -1"),
+        ({"random": {"seed": 1.5}}, "random.seed: expected a whole number >= 0, got 1.5"),
+        ({"random": {"sed": 1}}, "random.sed: unknown key; did you mean 'seed'? (valid keys: seed)"),
+        (
+            {"time": {"t_end": 1.0, "resolve_instabilities": 1}},
+            "time.resolve_instabilities: expected true or false, got 1",
+        ),
+    ],
+)
+def test_random_and_instability_keys(section: dict, message: str) -> None:
+    data = {"geometry": {"kind": "sphere"}, "species": {"u": {}}, "time": {"t_end": 1.0}, **section}
+    with pytest.raises(CaseError) as err:
+        Case.from_dict(data)
+    assert str(err.value) == message
 
 
 @pytest.mark.parametrize(

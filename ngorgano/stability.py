@@ -1,0 +1,279 @@
+r"""Linear stability of the reaction–diffusion system, locally at each vertex.
+
+Frozen at the state of vertex :math:`v`, a perturbation :math:`\hat u\,e^{ik\cdot x}` of the
+semi-discrete system grows at the rate
+
+.. math:: \sigma_v(q) = \max \operatorname{Re}\,\lambda\big(J(u_v) - q\,\mathrm{diag}(D)\big),
+          \qquad q = |k|^2 \in [0, q_{\max}],
+
+with :math:`J` the Jacobian of the vertex kinetics (reactions and boundary fluxes) and
+:math:`q_{\max}` a bound of the spectrum of :math:`M_L^{-1}K` (the mesh carries no finer
+modes). A Turing pattern is a band of :math:`q > 0` with :math:`\sigma > 0` while
+:math:`\sigma(0) < 0`.
+
+:class:`ModeLimiter` uses this for step-size control. An L-stable scheme damps a mode that
+grows faster than its step can follow, and the embedded error estimate is damped with it,
+so an error-controlled run can step over a pattern that grows from small noise without
+noticing. The limiter bounds the step so that the scheme's own one-step amplification of the
+fastest growing mode at each vertex, :math:`\mu(h)`, follows the exact one:
+
+.. math:: \big|\ln|\mu(h)| - h\,\sigma_v\big| \le \varepsilon\, h\,\sigma_{\max},
+          \qquad \varepsilon = 0.01,
+
+so the growth rate of every mode that matters is right to 1% of the fastest one, whatever
+the amplitude of the perturbation. It is off when nothing grows
+(:math:`\sigma_{\max} t_{\mathrm{end}} \le 0.01`: diffusion, decay, binding), and a step
+the controller chose that already meets the bound is left alone.
+
+The amplification is that of the scheme as implemented (for ROS2 the factored W, whose
+error :math:`\gamma^2h^2 J_f J_D` dominates for Turing kinetics). A scheme may offer
+variants (ROS2: :math:`\gamma = 1 \pm 1/\sqrt2`); the limiter takes the one that allows the
+larger step, a variant other than the default only if it amplifies no mode, at any
+wavenumber, at the fastest and at the stiffest vertices, more than that mode grows.
+
+Cost: one Jacobian evaluation and the rates on a grid of about 20 wavenumbers per vertex
+(closed forms for one and two species; for more, batched eigenvalues on at most
+:data:`SAMPLE` vertices), only when the state has changed by :data:`REFRESH_CHANGE` since
+the last analysis. ``[time] resolve_instabilities = false`` switches the limiter off.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+#: relative accuracy of the growth rate per step (of the fastest growing mode's rate)
+RATE_ACCURACY = 0.01
+#: the growth over the whole run below which a mode is ignored (σ·t_end)
+NEGLIGIBLE_GROWTH = 0.01
+#: the state may change by this fraction of its range before the rates are recomputed
+REFRESH_CHANGE = 0.1
+#: with three or more species (batched eigenvalue solves) at most this many vertices are
+#: analysed: an even sample and the extreme vertices of every species
+SAMPLE = 512
+#: vertices whose fastest mode is checked against the scheme (the fastest ones)
+TOP_VERTICES = 16
+
+
+def q_grid(q_max: float, length: float, n_per_decade: int = 4) -> np.ndarray:
+    """0 and a geometric grid of squared wavenumbers from ``(pi/length)**2 / 4`` to ``q_max``."""
+    q_lo = (math.pi / length) ** 2 / 4
+    if q_max <= q_lo:
+        return np.array([0.0, q_lo])
+    n = max(2, int(math.ceil(math.log10(q_max / q_lo) * n_per_decade)) + 1)
+    return np.concatenate([[0.0], np.geomspace(q_lo, q_max, n)])
+
+
+def growth_rates(jac: np.ndarray, D: np.ndarray, q: np.ndarray) -> np.ndarray:
+    r"""Largest real part of the eigenvalues of :math:`J_v - q\,\mathrm{diag}(D)`.
+
+    Parameters
+    ----------
+    jac
+        (nv, ns, ns) Jacobians.
+    D
+        (ns,) diffusivities.
+    q
+        (nq,) squared wavenumbers.
+
+    Returns
+    -------
+    (nv, nq) growth rates. One and two species use closed forms, more species a batched
+    eigenvalue solve.
+    """
+    nv, ns, _ = jac.shape
+    if ns == 1:
+        return jac[:, 0, 0][:, None] - q[None, :] * D[0]
+    if ns == 2:
+        a = jac[:, 0, 0][:, None] - q[None, :] * D[0]
+        d = jac[:, 1, 1][:, None] - q[None, :] * D[1]
+        bc = (jac[:, 0, 1] * jac[:, 1, 0])[:, None]
+        half = 0.5 * (a + d)
+        disc = 0.25 * (a - d) ** 2 + bc
+        return half + np.sqrt(np.maximum(disc, 0.0))
+    shifted = jac[:, None, :, :] - (q[:, None] * D[None, :])[None, :, :, None] * np.eye(ns)
+    return np.linalg.eigvals(shifted).real.max(axis=-1)
+
+
+def fastest_modes(
+    jac: np.ndarray, D: np.ndarray, q: np.ndarray, refine: int = 0
+) -> tuple[np.ndarray, np.ndarray]:
+    """Per vertex, the largest growth rate over ``q`` and the ``q`` where it is reached.
+
+    With ``refine`` > 0 each vertex's maximum is then searched again on a grid of that many
+    points between the neighbours of the best grid point.
+    """
+    rates = growth_rates(jac, D, q)
+    best = rates.argmax(axis=1)
+    sigma = rates[np.arange(len(best)), best]
+    q_best = q[best]
+    if refine and len(q) > 2:
+        lo = q[np.maximum(best - 1, 0)]
+        hi = q[np.minimum(best + 1, len(q) - 1)]
+        s = np.linspace(0.0, 1.0, refine)
+        for v in range(len(best)):
+            fine = lo[v] + (hi[v] - lo[v]) * s
+            r = growth_rates(jac[v : v + 1], D, fine)[0]
+            k = int(r.argmax())
+            if r[k] > sigma[v]:
+                sigma[v], q_best[v] = r[k], fine[k]
+    return sigma, q_best
+
+
+class ModeLimiter:
+    """The largest step that resolves the growing modes of the current state (see the module).
+
+    Parameters
+    ----------
+    scheme
+        The time-stepping scheme; its :meth:`~ngorgano.steppers.Scheme.amplification` gives
+        the one-step amplification matrix of a frozen-coefficient mode.
+    time
+        The case's time settings: ``t_end`` (modes that cannot grow noticeably by then are
+        ignored) and the tolerances of the error control.
+    """
+
+    def __init__(self, scheme, time):
+        self.scheme = scheme
+        disc = scheme.disc
+        self.time = time
+        self.t_end = time.t_end
+        self.D = np.asarray(scheme.D, float)
+        extent = np.ptp(disc.points, axis=0).max() if disc.nv else 1.0
+        self.q = q_grid(max(disc.stiffness_bound, 1.0), float(extent) or 1.0, 4 if len(self.D) <= 2 else 2)
+        self.active = [np.ones(disc.nv, bool) for _ in self.D]
+        for i, inactive in enumerate(disc.inactive):
+            self.active[i][inactive] = False
+        self._reference: np.ndarray | None = None
+        self.sigma_max = -math.inf  # fastest local growth rate of the last analysis
+        self.where = -1  # the vertex where it is reached
+        self.q_star = 0.0
+        self._top: tuple[np.ndarray, ...] | None = None
+        self._cache: dict[tuple[float, int], bool] = {}
+        self.analyses = 0
+
+    def _stale(self, u: np.ndarray) -> bool:
+        ref = self._reference
+        if ref is None or ref.shape != u.shape:
+            return True
+        scale = np.abs(ref).max(axis=1) + 1e-300
+        return bool((np.abs(u - ref).max(axis=1) > REFRESH_CHANGE * scale).any())
+
+    def analyse(self, t: float, u: np.ndarray) -> None:
+        """Local growth rates of the state ``u`` (vertex Jacobians, their fastest modes)."""
+        kin = self.scheme.kinetics
+        self._reference = u.copy()
+        self._cache = {}
+        self.analyses += 1
+        if kin.empty:
+            self.sigma_max, self._top = -math.inf, None
+            return
+        jac = kin.jacobian(t, u)
+        ns = len(self.D)
+        if ns > 2 and len(jac) > SAMPLE:
+            pick = np.unique(
+                np.concatenate(
+                    [
+                        np.linspace(0, len(jac) - 1, SAMPLE).astype(np.int64),
+                        u.argmax(axis=1),
+                        u.argmin(axis=1),
+                    ]
+                )
+            )
+        else:
+            pick = np.arange(len(jac))
+        jac = jac[pick]
+        # a species counts as absent (0) where it does not live
+        for i, active in enumerate(self.active):
+            absent = ~active[pick]
+            if absent.any():
+                jac[absent, i, :] = 0.0
+                jac[absent, :, i] = 0.0
+        jac[~np.isfinite(jac)] = 0.0
+        sigma, _ = fastest_modes(jac, self.D, self.q)
+        order = np.argsort(sigma)[::-1][:TOP_VERTICES]
+        top_sigma, top_q = fastest_modes(jac[order], self.D, self.q, refine=17)
+        k = int(np.argmax(top_sigma))
+        self.sigma_max, self.q_star = float(top_sigma[k]), float(top_q[k])
+        self.where = int(pick[order[k]])
+        # the stiffest vertices too: a variant must not amplify their decaying modes
+        stiff = np.argsort(np.abs(jac).sum(axis=(1, 2)))[::-1][:TOP_VERTICES]
+        self._top = (jac[order], top_sigma, top_q, jac[stiff])
+
+    def growing(self) -> bool:
+        """Is there a mode that grows noticeably before ``t_end``?"""
+        return self._top is not None and self.sigma_max * self.t_end > NEGLIGIBLE_GROWTH
+
+    def resolves(self, h: float, variant: int = 0) -> bool:
+        """Does a step ``h`` of the scheme's ``variant`` follow every checked growing mode to
+        :data:`RATE_ACCURACY` and amplify no mode more than it grows?"""
+        key = (h, variant)
+        if key in self._cache:
+            return self._cache[key]
+        jac, sigma, q, stiff = self._top
+        grows = sigma > 0
+        jac, sigma, q = jac[grows], sigma[grows], q[grows]
+        scheme, D = self.scheme, self.D
+        mu = np.linalg.eigvals(scheme.amplification(h, jac, q[:, None] * D[None, :], variant))
+        # the eigenvalue that continues the growing mode: the one closest to exp(h*sigma)
+        exact = np.exp(h * sigma)
+        pick = np.abs(mu - exact[:, None]).argmin(axis=1)
+        modulus = np.abs(mu[np.arange(len(pick)), pick])
+        with np.errstate(divide="ignore"):
+            err = np.abs(np.log(modulus) - h * sigma)
+        slack = RATE_ACCURACY * h * self.sigma_max
+        ok = bool((err <= slack).all())
+        if ok and variant:  # stable for every wavenumber, at the fastest and the stiffest vertices
+            both = np.concatenate([jac, stiff])
+            nq, nb, ns = len(self.q), len(both), len(D)
+            rates = growth_rates(both, D, self.q)  # (nb, nq)
+            amp = scheme.amplification(
+                h, np.repeat(both, nq, axis=0), np.tile(self.q[:, None] * D[None, :], (nb, 1)), variant
+            )
+            rho = np.abs(np.linalg.eigvals(amp.reshape(-1, ns, ns))).max(axis=1)
+            bound = np.exp(h * np.maximum(rates.ravel(), 0.0) + slack)
+            ok = bool((rho <= bound).all())
+        self._cache[key] = ok
+        return ok
+
+    def limit(self, t: float, u: np.ndarray, h: float, ladder: float) -> tuple[float, int]:
+        """The largest step on the ladder ``h, h/ladder, h/ladder**2, ...`` that resolves the
+        growing modes of ``u``, and the scheme variant that takes it (``h`` and the
+        default variant when nothing grows or ``h`` already resolves them)."""
+        if self._stale(u):
+            self.analyse(t, u)
+        if not self.growing() or self.resolves(h, 0):
+            return h, 0
+        best, choice = 0.0, 0
+        for variant in range(len(self.scheme.variants)):
+            step = h
+            while not self.resolves(step, variant) and step * self.sigma_max > 1e-6:
+                step /= ladder
+            if step > best * (1 + 1e-12):
+                best, choice = step, variant
+        return best, choice
+
+    # ------------------------------------------------------------------ checkpoints
+
+    def state(self) -> dict[str, np.ndarray]:
+        """The last analysis (a resumed run must limit its steps exactly as before)."""
+        if self._reference is None:
+            return {}
+        out = {
+            "reference": self._reference,
+            "scalars": np.array([self.sigma_max, self.where, self.q_star]),
+        }
+        if self._top is not None:
+            out.update(zip(("top_jac", "top_sigma", "top_q", "stiff_jac"), self._top, strict=True))
+        return out
+
+    def restore(self, state: dict[str, np.ndarray]) -> None:
+        if "reference" not in state:
+            return
+        self._reference = np.array(state["reference"])
+        s = state["scalars"]
+        self.sigma_max, self.where, self.q_star = float(s[0]), int(s[1]), float(s[2])
+        keys = ("top_jac", "top_sigma", "top_q", "stiff_jac")
+        self._top = tuple(np.array(state[k]) for k in keys) if "top_jac" in state else None
+        self._cache = {}
