@@ -21,6 +21,7 @@ from .case import (
 )
 from .errors import CaseError, ExpressionError, GeometryError, MeshQualityError, NgorganoError, NumericalError
 from .geometry import build_mesh
+from .linearization import TuringReport, turing
 from .observers import Snapshots
 from .simulation import Observer, Result, Simulation
 
@@ -44,8 +45,10 @@ __all__ = [
     "SolverSettings",
     "Species",
     "TimeSettings",
+    "TuringReport",
     "build_mesh",
     "builtin_cases",
     "load_case",
     "run",
+    "turing",
 ]

@@ -7,6 +7,7 @@ Ctrl-C or SIGTERM stopped a run (``run.json`` says so; ``--resume`` continues it
 from __future__ import annotations
 
 import argparse
+import math
 import os
 import signal
 import sys
@@ -50,6 +51,20 @@ def _parser() -> argparse.ArgumentParser:
     m = sub.add_parser("mesh", help="write the initial mesh with region labels")
     case_args(m)
     m.add_argument("--out", type=Path, required=True, help="output file (.vtu)")
+    tu = sub.add_parser(
+        "turing",
+        help="linear stability: steady state, dispersion relation, unstable band, leading modes on the mesh",
+    )
+    case_args(tu)
+    tu.add_argument(
+        "--out",
+        type=Path,
+        help="directory for the plots, modes.vtu and turing.json (default: runs/<case name>/turing)",
+    )
+    tu.add_argument(
+        "--modes", type=int, default=6, help="eigenmodes of the discrete system to compute (0: none)"
+    )
+    tu.add_argument("--json", action="store_true", help="print one JSON object instead of the report")
     ls = sub.add_parser("list", help="built-in cases and geometry kinds")
     ls.add_argument("--debug", action="store_true", help="show tracebacks")
     return p
@@ -188,6 +203,76 @@ def _cmd_mesh(args) -> int:
     return EXIT_OK
 
 
+def _fmt_state(values: dict[str, float]) -> str:
+    return ", ".join(f"{k} = {v:.6g}" for k, v in values.items())
+
+
+def _cmd_turing(args) -> int:
+    import json
+
+    from .case import load_case
+    from .linearization import turing
+
+    case = load_case(args.case, args.overrides)
+    out = args.out if args.out is not None else Path("runs") / case.name / "turing"
+    if args.modes < 0:
+        raise CaseError(f"--modes: expected a number >= 0, got {args.modes}")
+    report = turing(case, n_modes=args.modes, out=out)
+    if args.json:
+        print(json.dumps(report.as_dict()))
+        return EXIT_OK
+    print(f"{case.name}: linear stability of {len(report.species)} species ({', '.join(report.species)})")
+    for s in report.states:
+        d = s.dispersion
+        print(f"tissue {s.tissue}: homogeneous steady state {_fmt_state(s.values)}")
+        eig = ", ".join(
+            f"{e.real:.6g}{e.imag:+.6g}i" if abs(e.imag) > 0 else f"{e.real:.6g}" for e in s.eigenvalues
+        )
+        print(
+            f"  without diffusion: {'stable' if s.stable_without_diffusion else 'UNSTABLE'} (eigenvalues {eig})"
+        )
+        if d.critical_ratio is not None:
+            names = report.species if d.activator is None else (d.activator, d.inhibitor)
+            i_a, i_i = list(s.values).index(names[0]), list(s.values).index(names[1])
+            ratio = s.D[i_i] / s.D[i_a] if s.D[i_a] > 0 else float("inf")
+            print(
+                f"  Turing: activator {names[0]}, inhibitor {names[1]}; critical ratio D_{names[1]}/D_{names[0]} "
+                f"= {d.critical_ratio:.6g} (this case: {ratio:.6g})"
+            )
+        if d.bands:
+            for lo, hi in d.bands:
+                wl = (2 * math.pi / math.sqrt(hi), 2 * math.pi / math.sqrt(lo) if lo > 0 else float("inf"))
+                print(f"  unstable band k^2 in [{lo:.6g}, {hi:.6g}] (wavelengths {wl[0]:.4g} to {wl[1]:.4g})")
+        else:
+            print(
+                "  no unstable band: small perturbations decay at every wavenumber"
+                if d.fastest_sigma < 0
+                else "  unstable at k = 0 (without diffusion)"
+            )
+        if d.fastest_k2:
+            print(
+                f"  fastest: k^2 = {d.fastest_k2:.6g}, wavelength {d.wavelength:.6g}, growth rate {d.fastest_sigma:.6g} "
+                f"(growth time {1 / d.fastest_sigma if d.fastest_sigma > 0 else float('inf'):.4g})"
+            )
+    for note in report.notes:
+        print(f"note: {note}")
+    if report.modes:
+        grow = sum(m.sigma.real > 0 for m in report.modes)
+        print(
+            f"on the mesh ({report.n_vertices} vertices): the {len(report.modes)} leading modes, {grow} growing"
+        )
+        for k, m in enumerate(report.modes, 1):
+            osc = (
+                f" (oscillating, omega = {m.sigma.imag:.4g})"
+                if abs(m.sigma.imag) > 1e-9 * max(1.0, abs(m.sigma.real))
+                else ""
+            )
+            print(f"  mode {k}: sigma = {m.sigma.real:.6g}{osc}")
+    if report.files:
+        print(f"wrote {', '.join(str(p) for p in report.files.values())}")
+    return EXIT_OK
+
+
 def _cmd_list(args) -> int:
     from .case import builtin_cases
     from .geometry import BUILDERS, presets
@@ -205,7 +290,7 @@ def _cmd_list(args) -> int:
     return EXIT_OK
 
 
-COMMANDS = {"run": _cmd_run, "check": _cmd_check, "mesh": _cmd_mesh, "list": _cmd_list}
+COMMANDS = {"run": _cmd_run, "check": _cmd_check, "mesh": _cmd_mesh, "turing": _cmd_turing, "list": _cmd_list}
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -196,7 +196,7 @@ def _np_smoothstep(s: Any, e0: Any, e1: Any) -> Any:
 
 
 #: number of random Fourier modes of a noise field
-NOISE_MODES = 64
+NOISE_MODES = 256
 
 
 @functools.lru_cache(maxsize=64)

@@ -538,3 +538,80 @@ def test_coefficient_with_trial_function(mesh) -> None:
 def test_coefficient_missing_name_raises(mesh) -> None:
     with pytest.raises(ExpressionError, match="no value for name 'y'"):
         expr("x + y").coefficient({"x": 1.0})
+
+
+# ---------------------------------------------------------------------------- noise
+
+COORDS = ("X0", "Y0", "Z0", "x", "L")
+
+
+def noise_at(text: str, points: np.ndarray, seed: int = 0) -> np.ndarray:
+    e = parse(text, where="test", allowed=COORDS).seeded(seed)
+    return e.numpy({"X0": points[:, 0], "Y0": points[:, 1], "Z0": points[:, 2]})
+
+
+def test_noise_is_uniform_in_minus_one_one_with_its_correlation_length():
+    rng = np.random.default_rng(5)
+    p = rng.uniform(0, 4, (200_000, 3))
+    v = noise_at("noise(0.1)", p)
+    assert -1 < v.min() and v.max() < 1
+    # uniform on (-1, 1): mean 0, standard deviation 1/sqrt(3), flat histogram
+    assert abs(v.mean()) < 0.02
+    assert v.std() == pytest.approx(1 / math.sqrt(3), rel=0.03)
+    hist, _ = np.histogram(v, bins=10, range=(-1, 1))
+    assert hist.min() > 0.85 * hist.mean() and hist.max() < 1.15 * hist.mean()
+    # correlation of the Gaussian field exp(-r²/2ℓ²) = 0.61 at r = ℓ, 0.011 at r = 3ℓ (of
+    # its erf image a little less); one field of 256 random modes adds a sampling error of
+    # about 1/sqrt(256) (seeds 0-4: -0.065 to 0.060 at 3ℓ and 5ℓ)
+    near = noise_at("noise(0.1)", p + [0.1, 0, 0])
+    far = noise_at("noise(0.1)", p + [0, 0.3, 0])
+    assert np.corrcoef(v, near)[0, 1] == pytest.approx(0.59, abs=0.05)
+    assert abs(np.corrcoef(v, far)[0, 1]) < 0.1
+
+
+def test_noise_is_reproducible_and_seeded():
+    p = np.array([[0.1, 0.2, 0.3], [1.0, -2.0, 0.5]])
+    a = noise_at("noise(0.2)", p)
+    # the same point gives the same value, alone or among others (any mesh)
+    assert noise_at("noise(0.2)", p[1:])[0] == a[1]
+    np.testing.assert_array_equal(noise_at("noise(0.2)", p), a)
+    rng = np.random.default_rng(0)
+    q = rng.uniform(0, 3, (50_000, 3))
+    base = noise_at("noise(0.1)", q)
+    for other in (noise_at("noise(0.1)", q, seed=1), noise_at("noise(0.1, 1)", q)):
+        assert abs(np.corrcoef(base, other)[0, 1]) < 0.1
+    # no dependence on species: its derivative is 0, so it costs nothing in Jacobians
+    assert (
+        parse("L*noise(0.1)", where="t", allowed=COORDS).derivative("L").text
+        == "noise(0.1, 0, X0, Y0, Z0, 0)"
+    )
+
+
+@pytest.mark.parametrize(
+    ("text", "message"),
+    [
+        ("noise()", "expected a number, name, function call or '(' at column 6 in 'noise()', found ')'"),
+        ("noise(1, 2, 3)", "noise() takes 1 or 2 arguments (length, stream), got 3"),
+    ],
+)
+def test_noise_call_errors(text: str, message: str) -> None:
+    with pytest.raises(ExpressionError) as err:
+        parse(text, where="test", allowed=COORDS)
+    assert message in str(err.value)
+
+
+@pytest.mark.parametrize(
+    ("text", "message"),
+    [
+        ("noise(0)", "noise(length): expected a length > 0, got 0"),
+        ("noise(x)", "noise(length, stream): length must be a number or a parameter"),
+        ("noise(1, 0.5)", "noise(length, stream): expected a whole number >= 0 as stream, got 0.5"),
+    ],
+)
+def test_noise_argument_errors(text: str, message: str) -> None:
+    p = np.zeros((3, 3))
+    with pytest.raises(ExpressionError) as err:
+        parse(text, where="test", allowed=COORDS).numpy(
+            {"X0": p[:, 0], "Y0": p[:, 1], "Z0": p[:, 2], "x": p[:, 0]}
+        )
+    assert str(err.value) == message

@@ -1,0 +1,138 @@
+"""Local growth rates, the schemes' amplification matrices and the step limiter."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from ngorgano import Case, Simulation
+from ngorgano.linearization import laplacian_eigenvalues
+from ngorgano.stability import RATE_ACCURACY, fastest_modes, growth_rates
+from ngorgano.steppers import _ladder_ceil
+
+LR = np.array([[0.8, 1.0], [-1.8, -1.0]])
+
+
+def test_closed_forms_match_eigenvalues():
+    rng = np.random.default_rng(1)
+    q = np.array([0.0, 0.5, 3.0, 40.0])
+    for ns in (1, 2, 3):
+        jac = rng.normal(size=(50, ns, ns))
+        D = rng.uniform(0.0, 2.0, ns)
+        got = growth_rates(jac, D, q)
+        want = np.array([[np.linalg.eigvals(j - qq * np.diag(D)).real.max() for qq in q] for j in jac])
+        np.testing.assert_allclose(got, want, rtol=1e-12, atol=1e-12)
+
+
+def test_fastest_mode_of_the_ligand_receptor_kinetics():
+    # d = 20: σ*/γ = 0.2632 at q* = 0.2368 (J/γ with D_R = 1)
+    sigma, q = fastest_modes(LR[None], np.array([1.0, 20.0]), np.geomspace(1e-3, 10, 30), refine=401)
+    assert sigma[0] == pytest.approx(0.2632, abs=2e-4)
+    assert q[0] == pytest.approx(0.2368, rel=2e-2)
+
+
+def small_case(reactions: dict, species: dict, **extra) -> Case:
+    return Case.from_dict(
+        {
+            "geometry": {"kind": "box", "max": [1.0, 0.3, 0.3], "maxh": 0.15},
+            "species": species,
+            "reactions": reactions,
+            "time": {"t_end": 1.0},
+            **extra,
+        }
+    )
+
+
+@pytest.mark.parametrize("scheme", ["ros2", "imex", "newton"])
+def test_amplification_is_the_scheme_step_on_a_mode(scheme):
+    # linear kinetics J u and a Laplacian eigenvector φ (K φ = q M_L φ): one step maps
+    # û φ to (M(h) û) φ exactly, whatever the scheme does inside
+    case = small_case(
+        {"u": "0.8*u + 1.0*v", "v": "-1.8*u - 1.0*v"},
+        {"u": {"D": 0.05, "initial": 0.0}, "v": {"D": 1.0, "initial": 0.0}},
+        solver={"scheme": scheme},
+    )
+    sim = Simulation(case)
+    disc = sim.disc
+    import scipy.sparse as sp
+    from scipy.sparse.linalg import eigsh
+
+    _, cols, rowptr = disc.stiffness.CSR()
+    k = sp.csr_matrix((disc.stiffness_values(), np.asarray(cols), np.asarray(rowptr)))
+    vals, vecs = eigsh(k.tocsc(), k=4, M=sp.diags(disc.mass).tocsc(), sigma=-1.0)
+    q, phi = vals[2], vecs[:, 2]
+    assert q == pytest.approx(laplacian_eigenvalues(sim.mesh, 4)[2], rel=1e-8)
+    hat = np.array([0.3, -0.7])
+    D = np.array([0.05, 1.0])
+    for h in (0.01, 0.2):
+        for variant in range(len(sim.scheme.variants)):
+            sim.scheme.variant = variant
+            if scheme == "newton":
+                sim.scheme.tolerance = 1e-14
+            out = sim.scheme.step(0.0, h, np.outer(hat, phi)).u
+            amp = sim.scheme.amplification(h, LR[None], (q * D)[None], variant)[0]
+            np.testing.assert_allclose(out, np.outer(amp @ hat, phi), atol=1e-9 * np.abs(out).max())
+
+
+def test_ros2_amplification_is_its_stability_function():
+    # one species, q = 0: R(z) = (1 + (1 - 2γ) z) / (1 - γ z)^2 (with the exact W)
+    from ngorgano.steppers import ROS2
+
+    scheme = ROS2.__new__(ROS2)
+    for variant, gamma in enumerate(ROS2.variants):
+        for z in (-50.0, -1.0, 0.3, 2.0):
+            amp = scheme.amplification(1.0, np.array([[[z]]]), np.zeros((1, 1)), variant)[0, 0, 0]
+            assert amp == pytest.approx((1 + (1 - 2 * gamma) * z) / (1 - gamma * z) ** 2, rel=1e-12)
+    # the diffusion factor uses the rounded ladder value of γh
+    amp = scheme.amplification(0.1, np.zeros((1, 1, 1)), np.array([[10.0]]), 0)[0, 0, 0]
+    c = _ladder_ceil(ROS2.variants[0] * 0.1) * 10.0
+    k1 = -10.0 / (1 + c)
+    k2 = (-10.0 * (1 + 0.1 * k1) - 2 * k1) / (1 + c)
+    assert amp == pytest.approx(1 + 0.1 * (1.5 * k1 + 0.5 * k2), rel=1e-12)
+
+
+def test_limiter_is_off_when_nothing_grows():
+    for reactions, species in [
+        ({"u": "-2*u"}, {"u": {"D": 0.1, "initial": "1 + x"}}),  # decay
+        (  # stiff binding L + R <-> C
+            {"L": "-(2e4*L*R - C)", "R": "-(2e4*L*R - C)", "C": "2e4*L*R - C"},
+            {"L": {"D": 1.0, "initial": 1.0}, "R": {"D": 0.1, "initial": 0.5}, "C": {"D": 0.0}},
+        ),
+        ({}, {"u": {"D": 1.0, "initial": "x"}}),  # diffusion alone
+    ]:
+        sim = Simulation(small_case(reactions, species))
+        lim = sim.limiter
+        h, variant = lim.limit(0.0, sim.u, 0.5, 2.0**0.25)
+        assert (h, variant) == (0.5, 0)
+        assert not lim.growing()
+
+
+def test_limiter_resolves_the_fastest_mode_and_no_more():
+    case = small_case(
+        {"R": "100*(0.1 - R + R^2*L)", "L": "100*(0.9 - R^2*L)"},
+        {"R": {"D": 0.15, "initial": "1 + 0.01*noise(0.1)"}, "L": {"D": 3.0, "initial": 0.9}},
+    )
+    sim = Simulation(case)
+    lim = sim.limiter
+    ladder = 2.0**0.25
+    h, variant = lim.limit(0.0, sim.u, 0.5, ladder)
+    assert lim.growing() and h < 0.5
+    assert lim.sigma_max == pytest.approx(26.3, rel=0.05)  # the noise shifts the local state a little
+    assert lim.resolves(h, variant)
+    assert not any(lim.resolves(h * ladder, v) for v in range(2))
+    # the chosen step follows the fastest mode's rate to 1%
+    jac, sigma, q, _ = lim._top
+    amp = sim.scheme.amplification(h, jac[:1], q[:1, None] * lim.D[None], variant)[0]
+    mu = np.abs(np.linalg.eigvals(amp)).max()
+    assert abs(math.log(mu) / h - sigma[0]) <= RATE_ACCURACY * lim.sigma_max
+    # switched off by the case
+    off = Simulation(
+        small_case(
+            {"R": "100*(0.1 - R + R^2*L)", "L": "100*(0.9 - R^2*L)"},
+            {"R": {"D": 0.15, "initial": 1.0}, "L": {"D": 3.0, "initial": 0.9}},
+            time={"t_end": 1.0, "resolve_instabilities": False},
+        )
+    )
+    assert off.limiter is None
