@@ -492,24 +492,38 @@ def mesh_steady_state(lin: _Linearization, u0: np.ndarray) -> np.ndarray | None:
     return u
 
 
-def leading_modes(lin: _Linearization, u: np.ndarray, k: int, shift: float) -> list[Mode]:
-    """The ``k`` eigenpairs of A(u) nearest ``shift`` (above the fastest growth), fastest first."""
+def leading_modes(lin: _Linearization, u: np.ndarray, k: int, shift: float, frequencies=()) -> list[Mode]:
+    """The ``k`` eigenpairs of A(u) of largest real part, fastest first.
+
+    Shift-invert Arnoldi finds the eigenvalues nearest its shift, so besides the real shift
+    (above the fastest growth) it is also run at ``shift + i·ω`` for each frequency ω of the
+    kinetics: oscillatory modes (e.g. the homogeneous -10 ± 99.5i of the ligand–receptor
+    kinetics) lie far from the real axis and would be missed.
+    """
     from scipy.sparse.linalg import eigs
 
     a = lin.matrix(u)
     k = max(1, min(k, lin.n - 2))
-    vals, vecs = eigs(a, k=k, sigma=shift, which="LM", tol=1e-10, maxiter=5000)
-    order = np.argsort(-vals.real)
+    found: list[tuple[complex, np.ndarray]] = []
+    omegas = sorted({round(abs(w), 12) for w in frequencies if abs(w) > 1e-9})
+    for sigma in [shift, *(shift + 1j * w for w in omegas)]:
+        vals, vecs = eigs(a, k=k, sigma=sigma, which="LM", tol=1e-10, maxiter=5000)
+        for val, vec in zip(vals, vecs.T, strict=True):
+            if val.imag < 0:  # one of each conjugate pair
+                val, vec = val.conjugate(), vec.conjugate()
+            scale = max(1.0, abs(val))
+            if not any(abs(val - f[0]) <= 1e-8 * scale for f in found):
+                found.append((complex(val), vec))
+    found.sort(key=lambda f: -f[0].real)
     modes = []
-    for idx in order:
-        x = vecs[:, idx]
+    for val, x in found[:k]:
         x = x / x[np.argmax(np.abs(x))]  # real where it can be, largest entry 1
         vec = np.full((lin.ns, lin.nv), np.nan)
         real = lin.unpack(x.real, np.zeros((lin.ns, lin.nv)))
         for i in range(lin.ns):
             vec[i, lin.free[i]] = real[i, lin.free[i]]
             vec[i, lin.sim.disc.dirichlet[i][0]] = 0.0
-        modes.append(Mode(complex(vals[idx]), vec))
+        modes.append(Mode(val, vec))
     return modes
 
 
@@ -581,7 +595,8 @@ def turing(
         if not math.isfinite(top):
             top = 0.0
         shift = top + 0.05 * abs(top) + 1e-8 * (1.0 + float(np.abs(lin.matrix(u_star)).max()))
-        report.modes = leading_modes(lin, u_star, n_modes, shift)
+        omegas = [e.imag for st in states for e in st.eigenvalues]
+        report.modes = leading_modes(lin, u_star, n_modes, shift, omegas)
     if out is not None:
         write_report(report, Path(out))
     return report

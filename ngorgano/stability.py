@@ -18,10 +18,16 @@ noticing. The limiter bounds the step so that the scheme's own one-step amplific
 fastest growing mode at each vertex, :math:`\mu(h)`, follows the exact one:
 
 .. math:: \big|\ln|\mu(h)| - h\,\sigma_v\big| \le \varepsilon\, h\,\sigma_{\max},
-          \qquad \varepsilon = 0.01,
+          \qquad \varepsilon = 0.003,
 
-so the growth rate of every mode that matters is right to 1% of the fastest one, whatever
-the amplitude of the perturbation. It is off when nothing grows
+so the growth rate of every mode that matters is right to 0.3% of the fastest one, whatever
+the amplitude of the perturbation (with 1%, a pattern grown from 1% noise on a box was 3% of
+its range off a reference run when it had formed; with 0.3%, 1.5 to 1.75%).
+
+The limit is not lifted once a pattern has formed, although the frozen-coefficient rates
+of a formed, nonlinear pattern are no longer growth rates of anything: lifting it when the
+pattern is 100 tolerances large and has stopped growing took 6x fewer steps on the ball, but
+moved the final pattern's statistics by 2-3% against 0.1-1.6% (see the README). It is off when nothing grows
 (:math:`\sigma_{\max} t_{\mathrm{end}} \le 0.01`: diffusion, decay, binding), and a step
 the controller chose that already meets the bound is left alone.
 
@@ -44,7 +50,7 @@ import math
 import numpy as np
 
 #: relative accuracy of the growth rate per step (of the fastest growing mode's rate)
-RATE_ACCURACY = 0.01
+RATE_ACCURACY = 0.003
 #: the growth over the whole run below which a mode is ignored (σ·t_end)
 NEGLIGIBLE_GROWTH = 0.01
 #: the state may change by this fraction of its range before the rates are recomputed

@@ -22,7 +22,7 @@ more meshes, each in a fresh process for its peak memory), and peak RSS.
 Run::
 
     python scripts/benchmark.py                 # everything, ~20-30 min on 2 cores
-    python scripts/benchmark.py --only scaling  # one part (turing, newton, stiff, scaling, growth, remesh)
+    python scripts/benchmark.py --only scaling  # one part (pattern, turing, newton, stiff, scaling, growth, remesh)
     python scripts/benchmark.py --json bench.json
 """
 
@@ -247,6 +247,89 @@ def _newton_part(spec, mesh):
     return out
 
 
+# ----------------------------------------------------------------------------- pattern
+
+PATTERN = {"case": "turing_sphere", "maxh": 0.1, "t_end": 4.0, "target": 1.5e-2}
+
+
+def pattern_stats(u, mass):
+    """max R and the mass-weighted RMS deviation of R from its mean: the pattern's statistics
+    (the final pattern is multistable, so the fields themselves are not compared)."""
+    r = u[0]
+    mean = mass @ r / mass.sum()
+    return float(r.max()), float(math.sqrt(mass @ (r - mean) ** 2 / mass.sum()))
+
+
+def pattern(spec=PATTERN):
+    """From 1% noise to the steady spot pattern: ngorgano at its default settings against the
+    semi-implicit baseline at the largest step that gives the same final pattern (max and
+    RMS deviation from the mean within 1.5% of a reference run at rtol = 1e-6)."""
+    print(
+        f"\n== pattern: {spec['case']}, maxh {spec['maxh']}, t = 0 -> {spec['t_end']} from 1% noise; "
+        f"final max and deviation within {spec['target']:.1%}"
+    )
+    base = [
+        f"geometry.maxh={spec['maxh']}",
+        f"time.t_end={spec['t_end']}",
+        f"output.every={spec['t_end'] / 8}",
+    ]
+    mesh = ngorgano.build_mesh(ngorgano.load_case(spec["case"], base).geometry)
+    frames = ngorgano.Snapshots()
+    start = time.perf_counter()
+    ref = ngorgano.run(ngorgano.load_case(spec["case"], base + REFERENCE), mesh=mesh, observers=[frames])
+    ref_wall = time.perf_counter() - start
+    mass = ref.simulation.disc.mass
+    ref_stats = pattern_stats(ref.u, mass)
+    before = pattern_stats(frames.u[-2], mass)  # at 7/8 of t_end: has the pattern stopped changing?
+    change = max(abs(a / b - 1) for a, b in zip(before, ref_stats, strict=True))
+    print(
+        f"  mesh {mesh.ne} tetrahedra, {mesh.nv} vertices; reference {ref.steps_accepted} steps, {ref_wall:.1f} s; "
+        f"final max {ref_stats[0]:.4f}, deviation {ref_stats[1]:.4f} (changed by {change:.2%} over the last eighth)"
+    )
+    out = {
+        "mesh": {"tets": mesh.ne, "vertices": mesh.nv},
+        "reference": ref_stats,
+        "last_eighth_change": change,
+    }
+
+    def judged(label, setting, u, wall, steps):
+        st = pattern_stats(u, mass) if np.isfinite(u).all() else (math.inf, math.inf)
+        err = max(abs(a / b - 1) for a, b in zip(st, ref_stats, strict=True))
+        row = {
+            "method": label,
+            "setting": setting,
+            "steps": steps,
+            "wall_s": wall,
+            "max": st[0],
+            "deviation": st[1],
+            "error": err,
+        }
+        print(
+            f"    {label:<14} {setting:<16} steps {steps:>7}  wall {wall:8.2f} s  max {st[0]:.4f}  dev {st[1]:.4f}  error {err:.2%}",
+            flush=True,
+        )
+        return row
+
+    rows = []
+    r, w = run_ngorgano(spec["case"], mesh, base)
+    rows.append(judged("ngorgano", "defaults", r.u, w, r.steps_accepted))
+    sim = ref.simulation
+    rates = turing_rates(sim.case.parameters)
+    u0 = sim.initial_state()
+    best = None
+    for dt in (4e-3, 2e-3, 1e-3, 5e-4, 2.5e-4):
+        u, w, n = semi_implicit(mesh, list(sim.case.diffusivity.values()), rates, u0, spec["t_end"], dt)
+        rows.append(judged("semi-implicit", f"dt={dt:g}", u, w, n))
+        if rows[-1]["error"] <= spec["target"]:
+            best = rows[-1]
+            break
+    out.update(ours=rows[0], semi_implicit=best, rows=rows)
+    if best is not None and rows[0]["error"] <= spec["target"]:
+        out["speedup_vs_semi_implicit"] = best["wall_s"] / rows[0]["wall_s"]
+        print(f"  speed-up vs semi-implicit, same final pattern: {out['speedup_vs_semi_implicit']:.2f}x")
+    return out
+
+
 # ----------------------------------------------------------------------------- scaling
 
 
@@ -425,7 +508,7 @@ def remesh(maxh: float = 10.0, runs: int = 3):
 
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--only", choices=["turing", "newton", "stiff", "scaling", "growth", "remesh"])
+    p.add_argument("--only", choices=["pattern", "turing", "newton", "stiff", "scaling", "growth", "remesh"])
     p.add_argument("--json", help="write the results here")
     p.add_argument("--worker", nargs=3, help=argparse.SUPPRESS)
     args = p.parse_args()
@@ -442,6 +525,8 @@ def main() -> None:
             "versions": ngorgano.observers.package_versions(),
         }
     }
+    if args.only in (None, "pattern"):
+        results["pattern"] = pattern()
     if args.only in (None, "turing", "newton"):
         results["turing"] = compare(
             TURING,

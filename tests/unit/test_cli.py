@@ -15,6 +15,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import pyvista as pv
 from clitools import error_line, ngorgano, read_history
 
 TINY = """\
@@ -602,3 +603,50 @@ def test_check_growing_case_shows_the_remesh_rule(tmp_path: Path, settings, line
     proc = ngorgano("check", "lung_growth", "--set", "geometry.maxh=40", *settings, cwd=tmp_path)
     assert_ok(proc)
     assert line in proc.stdout.splitlines()
+
+
+def test_turing_json_on_the_builtin_case(tmp_path: Path) -> None:
+    proc = ngorgano(
+        "turing", "turing_sphere", "--set", "geometry.maxh=0.3", "--json", "--out", "tu", cwd=tmp_path
+    )
+    assert_ok(proc)
+    data = json.loads(proc.stdout)
+    assert data["steady_state"] == pytest.approx({"R": 1.0, "L": 0.9}, rel=1e-12)
+    assert data["stable_without_diffusion"] is True
+    assert round(data["critical_ratio"], 4) == 8.5676
+    # band and fastest mode of d = 20, γ = 100, D_R = 0.15: k² = q γ / D_R, q in [0.0740, 0.6760]
+    assert data["band"] == pytest.approx([0.07396 * 100 / 0.15, 0.67604 * 100 / 0.15], rel=1e-3)
+    assert data["fastest"]["sigma"] == pytest.approx(26.32, rel=1e-3)
+    assert data["fastest"]["wavelength"] == pytest.approx(0.5, rel=1e-3)
+    modes = data["modes"]
+    assert len(modes) == 6 and modes == sorted(modes, key=lambda m: -m["sigma"])
+    assert 0 < modes[0]["sigma"] <= data["fastest"]["sigma"] * (1 + 1e-9)
+    for name in ("turing.json", "dispersion.csv", "dispersion.png", "modes.vtu", "modes.png"):
+        assert (tmp_path / "tu" / name).stat().st_size > 0
+    grid = pv.read(tmp_path / "tu" / "modes.vtu")
+    assert {"mode1_R", "mode1_L", "steady_R", "region"} <= set(grid.array_names)
+    # each mode scaled so that its largest entry is 1
+    assert max(np.nanmax(np.abs(grid["mode1_R"])), np.nanmax(np.abs(grid["mode1_L"]))) == pytest.approx(1.0)
+
+
+def test_turing_report_and_set(tmp_path: Path) -> None:
+    proc = ngorgano(
+        "turing", "turing_sphere", "--set", "geometry.maxh=0.3", "--set", "parameters.d=5", cwd=tmp_path
+    )
+    assert_ok(proc)
+    lines = proc.stdout.splitlines()
+    assert lines[0] == "turing_sphere: linear stability of 2 species (R, L)"
+    assert "tissue tissue: homogeneous steady state R = 1, L = 0.9" in lines
+    assert "  Turing: activator R, inhibitor L; critical ratio D_L/D_R = 8.56763 (this case: 5)" in lines
+    assert "  no unstable band: small perturbations decay at every wavenumber" in lines
+    assert any(line.startswith("on the mesh (") and line.endswith("0 growing") for line in lines)
+    assert (tmp_path / "runs" / "turing_sphere" / "turing" / "turing.json").exists()
+
+
+def test_turing_errors(tmp_path: Path) -> None:
+    proc = ngorgano("turing", "turing_sphere", "--modes", "-1", cwd=tmp_path)
+    assert error_line(proc, 2) == "error: --modes: expected a number >= 0, got -1"
+    proc = ngorgano("turing", "turing_sphere", "--set", "time.tend=1", cwd=tmp_path)
+    assert error_line(proc, 2).startswith(
+        "error: turing_sphere.toml: time.tend: unknown key; did you mean 't_end'?"
+    )
