@@ -739,11 +739,10 @@ def _render_mode(report: TuringReport, path: Path) -> None:
     import pyvista as pv
 
     from .geometry import cell_arrays
+    from .io import tet_grid
 
     tets, _, _ = cell_arrays(report.mesh, report.points)
-    ne = len(tets)
-    cells = np.hstack([np.full((ne, 1), 4, dtype=np.int64), tets.astype(np.int64)]).ravel()
-    grid = pv.UnstructuredGrid(cells, np.full(ne, pv.CellType.TETRA, dtype=np.uint8), report.points)
+    grid = tet_grid(report.points, tets)
     mode = report.modes[0]
     # the species with the largest share of the mode
     share = [np.nanmax(np.abs(v)) if np.isfinite(v).any() else 0.0 for v in mode.vector]

@@ -40,7 +40,7 @@ wavenumber, at the fastest and at the stiffest vertices, more than that mode gro
 Cost: one Jacobian evaluation and the rates on a grid of about 20 wavenumbers per vertex
 (closed forms for one and two species; for more, batched eigenvalues on at most
 :data:`SAMPLE` vertices), only when the state has changed by :data:`REFRESH_CHANGE` since
-the last analysis. ``[time] resolve_instabilities = false`` switches the limiter off.
+the last analysis (:data:`REFRESH_STABLE` if nothing grew then). ``[time] resolve_instabilities = false`` switches the limiter off.
 """
 
 from __future__ import annotations
@@ -54,7 +54,9 @@ RATE_ACCURACY = 0.003
 #: the growth over the whole run below which a mode is ignored (σ·t_end)
 NEGLIGIBLE_GROWTH = 0.01
 #: the state may change by this fraction of its range before the rates are recomputed
+#: (by REFRESH_STABLE when the last analysis found nothing growing)
 REFRESH_CHANGE = 0.1
+REFRESH_STABLE = 0.25
 #: with three or more species (batched eigenvalue solves) at most this many vertices are
 #: analysed: an even sample and the extreme vertices of every species
 SAMPLE = 512
@@ -164,7 +166,8 @@ class ModeLimiter:
         if ref is None or ref.shape != u.shape:
             return True
         scale = np.abs(ref).max(axis=1) + 1e-300
-        return bool((np.abs(u - ref).max(axis=1) > REFRESH_CHANGE * scale).any())
+        change = REFRESH_CHANGE if self.growing() else REFRESH_STABLE
+        return bool((np.abs(u - ref).max(axis=1) > change * scale).any())
 
     def analyse(self, t: float, u: np.ndarray) -> None:
         """Local growth rates of the state ``u`` (vertex Jacobians, their fastest modes)."""

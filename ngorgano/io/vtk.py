@@ -22,6 +22,17 @@ def atomic_write_text(path: Path, text: str) -> None:
     os.replace(tmp, path)
 
 
+def tet_grid(points: np.ndarray, tets: np.ndarray):
+    """A pyvista unstructured grid of tetrahedra (0-based vertex indices)."""
+    import pyvista as pv
+
+    ne = len(tets)
+    cells = np.hstack([np.full((ne, 1), 4, dtype=np.int64), tets.astype(np.int64)]).ravel()
+    return pv.UnstructuredGrid(
+        cells, np.full(ne, pv.CellType.TETRA, dtype=np.uint8), np.asarray(points, float)
+    )
+
+
 def write_vtu(
     path: Path,
     points: np.ndarray,
@@ -43,13 +54,7 @@ def write_vtu(
     field_data
         Lists of strings stored with the grid (e.g. region names).
     """
-    import pyvista as pv
-
-    ne = len(tets)
-    cells = np.hstack([np.full((ne, 1), 4, dtype=np.int64), tets.astype(np.int64)]).ravel()
-    grid = pv.UnstructuredGrid(
-        cells, np.full(ne, pv.CellType.TETRA, dtype=np.uint8), np.asarray(points, float)
-    )
+    grid = tet_grid(points, tets)
     for name, values in point_data.items():
         grid.point_data[name] = np.asarray(values)
     for name, values in cell_data.items():
