@@ -232,3 +232,66 @@ def test_three_species_with_a_complex():
     assert s.stable_without_diffusion and s.dispersion.critical_ratio is None
     assert report.as_dict()["critical_ratio"] is None
     assert all(m.sigma.real < 0 for m in report.modes)
+
+
+# ---------------------------------------------------------------------------- default settings pattern
+
+
+OPEN = pytest.mark.xfail(
+    strict=True,
+    reason="known gap: at d = 50 from 1% noise the default run is 4.9% of R's range off the "
+    "reference one frame after the pattern has formed (2% required); see the README",
+)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize(
+    ("d", "noise"),
+    [
+        (10.0, 1e-2),
+        (10.0, 1e-4),
+        (20.0, 1e-2),
+        (20.0, 1e-4),
+        pytest.param(50.0, 1e-2, marks=OPEN),
+        (50.0, 1e-4),
+    ],
+    ids=lambda v: f"{v:g}",
+)
+def test_default_settings_pattern_like_the_reference(d, noise):
+    # the unit cube; the run lasts until the pattern has formed and a while after
+    geometry = {"kind": "box", "min": [0, 0, 0], "max": [1, 1, 1], "maxh": 0.1}
+    probe = lr_case(geometry, d, 100.0, 0.15, "1", t_end=1.0)
+    sigma = ngorgano.turing(probe, n_modes=0).primary.dispersion.fastest_sigma
+    t_end = round((math.log(1 / noise) + 10.0) / sigma, 3)
+    runs = {}
+    for label, time_ in (("default", {"t_end": t_end}), ("reference", {"t_end": t_end, "rtol": 1e-6})):
+        case = lr_case(
+            geometry,
+            d,
+            100.0,
+            0.15,
+            f"1 + {noise}*noise(0.1)",
+            t_end,
+            output={"every": t_end / 16},
+            time=time_,
+        )
+        frames = Snapshots()
+        result = ngorgano.run(case, observers=[frames])
+        runs[label] = (np.array(frames.u), result)
+    u, ref = runs["default"][0], runs["reference"][0]
+    mass = runs["reference"][1].simulation.disc.mass
+    peak = ref[:, 0].max(axis=1)
+    formed = int(np.argmax(peak >= 0.9 * peak.max()))  # the first frame with the pattern's height
+    assert 0 < formed < len(peak) - 2
+    for k in (formed, formed + 1):
+        for i in (0, 1):
+            err = np.abs(u[k, i] - ref[k, i]).max() / np.ptp(ref[k, i])
+            assert err < 2e-2, f"frame {k}, species {i}: {err:.3%} of the range"
+
+    def stats(v):
+        r = v[0]
+        mean = mass @ r / mass.sum()
+        return r.max(), math.sqrt(mass @ (r - mean) ** 2 / mass.sum())
+
+    for a, b in zip(stats(u[-1]), stats(ref[-1]), strict=True):
+        assert a == pytest.approx(b, rel=2e-2)
