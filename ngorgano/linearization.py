@@ -378,6 +378,7 @@ class _Linearization:
             keep[disc.dirichlet[i][0]] = False
             self.free.append(np.flatnonzero(keep))
         self.offsets = np.concatenate([[0], np.cumsum([len(f) for f in self.free])])
+        self.uniform_start = False  # the start state is the steady state (set by turing())
         self.n = int(self.offsets[-1])
         vals, cols, rowptr = disc.stiffness.CSR()
         self._pattern = (np.asarray(cols, np.int64).copy(), np.asarray(rowptr, np.int64).copy())
@@ -422,11 +423,10 @@ class _Linearization:
         a = sp.csr_matrix(
             (np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))), shape=(self.n, self.n)
         )
-        blocks = [None if d is None else d for d in self._diffusion]
         diff = sp.block_diag(
             [
-                b if b is not None else sp.csr_matrix((len(f), len(f)))
-                for b, f in zip(blocks, self.free, strict=True)
+                d if d is not None else sp.csr_matrix((len(f), len(f)))
+                for d, f in zip(self._diffusion, self.free, strict=True)
             ]
         )
         return (a + scale * diff).tocsc()
