@@ -239,8 +239,9 @@ def test_three_species_with_a_complex():
 
 OPEN = pytest.mark.xfail(
     strict=True,
-    reason="known gap: at d = 50 from 1% noise the default run is 4.9% of R's range off the "
-    "reference one frame after the pattern has formed (2% required); see the README",
+    reason="known gap: at d = 50 from 1% noise the spots keep splitting after they form (peak 8.7 "
+    "-> 7.4), and there the default run is 4.9% and 7.9% of R's range off the reference (rtol = 1e-4: "
+    "3.4% and 5.0%; a rate accuracy of 1e-3: 2.8% and 4.1%) where 2% is required; see the README",
 )
 
 
