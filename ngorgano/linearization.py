@@ -492,21 +492,27 @@ def mesh_steady_state(lin: _Linearization, u0: np.ndarray) -> np.ndarray | None:
     return u
 
 
-def leading_modes(lin: _Linearization, u: np.ndarray, k: int, shift: float, frequencies=()) -> list[Mode]:
+def leading_modes(lin: _Linearization, u: np.ndarray, k: int, shift: float, oscillations=()) -> list[Mode]:
     """The ``k`` eigenpairs of A(u) of largest real part, fastest first.
 
     Shift-invert Arnoldi finds the eigenvalues nearest its shift, so besides the real shift
-    (above the fastest growth) it is also run at ``shift + i·ω`` for each frequency ω of the
-    kinetics: oscillatory modes (e.g. the homogeneous -10 ± 99.5i of the ligand–receptor
-    kinetics) lie far from the real axis and would be missed.
+    (above the fastest growth) it is also run at ``shift + i·ω`` for each oscillation
+    ``(re, ω)`` of the kinetics whose real part could still rank among the ``k`` found:
+    oscillatory modes (e.g. the homogeneous -10 ± 99.5i of the ligand–receptor kinetics)
+    lie far from the real axis and would be missed.
     """
     from scipy.sparse.linalg import eigs
 
     a = lin.matrix(u)
     k = max(1, min(k, lin.n - 2))
     found: list[tuple[complex, np.ndarray]] = []
-    omegas = sorted({round(abs(w), 12) for w in frequencies if abs(w) > 1e-9})
-    for sigma in [shift, *(shift + 1j * w for w in omegas)]:
+    waves = sorted({(round(re, 12), round(abs(w), 12)) for re, w in oscillations if abs(w) > 1e-9})
+    for sigma in [shift, *(shift + 1j * w for _, w in waves)]:
+        if sigma != shift:
+            re = next(r for r, w in waves if shift + 1j * w == sigma)
+            ranked = sorted((f[0].real for f in found), reverse=True)
+            if len(ranked) >= k and ranked[k - 1] >= re:
+                continue  # k modes at least as fast as this oscillation can be
         vals, vecs = eigs(a, k=k, sigma=sigma, which="LM", tol=1e-10, maxiter=5000)
         for val, vec in zip(vals, vecs.T, strict=True):
             if val.imag < 0:  # one of each conjugate pair
@@ -595,8 +601,8 @@ def turing(
         if not math.isfinite(top):
             top = 0.0
         shift = top + 0.05 * abs(top) + 1e-8 * (1.0 + float(np.abs(lin.matrix(u_star)).max()))
-        omegas = [e.imag for st in states for e in st.eigenvalues]
-        report.modes = leading_modes(lin, u_star, n_modes, shift, omegas)
+        waves = [(e.real, e.imag) for st in states for e in st.eigenvalues]
+        report.modes = leading_modes(lin, u_star, n_modes, shift, waves)
     if out is not None:
         write_report(report, Path(out))
     return report
