@@ -46,9 +46,9 @@ print(f"d = {args.d:g}: growth rate {params['gamma'] * sigma.max():.1f}, fastest
 geometry = Geometry(kind="sphere", maxh=0.1, options={"radius": 1.0})
 
 # --- model ---------------------------------------------------------------------------
-noise = "0.01*(cos(11*x + 1)*cos(13*y + 2)*cos(12*z + 3) + sin(17*x - 3*y + 5*z))"
+noise = "0.01*noise(0.1)"  # steady state ± 1% random (values in (-1, 1), correlation length 0.1)
 species = {
-    "R": Species(D="D_R", initial=f"a + b + {noise}"),
+    "R": Species(D="D_R", initial=f"(a + b)*(1 + {noise})"),
     "L": Species(D="d*D_R", initial="b/(a + b)^2"),
 }
 reactions = {"R": "gamma*(a - R + R^2*L)", "L": "gamma*(b - R^2*L)"}
@@ -60,7 +60,7 @@ case = Case(
     geometry=geometry,
     species=species,
     reactions=reactions,
-    time=TimeSettings(t_end=args.t_end, dt=1e-3, rtol=1e-4),
+    time=TimeSettings(t_end=args.t_end, dt=1e-3),  # the default step control follows the growth
     output=OutputSettings(every=args.t_end / 10),
 )
 
