@@ -294,10 +294,9 @@ class Discretization:
         """Values of K and M_L over one domain, on the pattern of the full matrices."""
         return self._values[region]
 
-    def stiffness_values(self, species: int | None = None) -> np.ndarray:
-        """The values of K (over the species' domain if it has one) on the CSR pattern of
+    def stiffness_values(self, region: str | None = None) -> np.ndarray:
+        """The values of K (over one domain if ``region`` is given) on the CSR pattern of
         :attr:`stiffness` (``stiffness.CSR()`` gives its columns and row pointers)."""
-        region = None if species is None else self.regions[species]
         return self._values[region][0].copy()
 
     def apply_stiffness(self, u: np.ndarray, species: int | None = None) -> np.ndarray:

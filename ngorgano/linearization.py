@@ -380,14 +380,12 @@ class _Linearization:
         self.offsets = np.concatenate([[0], np.cumsum([len(f) for f in self.free])])
         self.uniform_start = False  # the start state is the steady state (set by turing())
         self.n = int(self.offsets[-1])
-        vals, cols, rowptr = disc.stiffness.CSR()
-        self._pattern = (np.asarray(cols, np.int64).copy(), np.asarray(rowptr, np.int64).copy())
         self._diffusion = []
         for i, spc in enumerate(sim.model.species):
             if spc.D <= 0:
                 self._diffusion.append(None)
                 continue
-            k = sp.csr_matrix((disc.stiffness_values(i), *self._pattern), shape=(nv, nv))
+            k = stiffness_matrix(disc, disc.regions[i])
             m = disc.species_mass[i]
             inv_m = np.divide(1.0, m, out=np.zeros_like(m), where=m > 0)
             f = self.free[i]
@@ -639,6 +637,17 @@ def _start_state(sim, states: list[SteadyState]) -> np.ndarray:
     return u
 
 
+def stiffness_matrix(disc, region: str | None = None):
+    """The P1 stiffness matrix K of a :class:`~ngorgano.discretization.Discretization` (over
+    one domain if ``region`` is given) as a scipy CSR matrix."""
+    import scipy.sparse as sp
+
+    _, cols, rowptr = disc.stiffness.CSR()
+    return sp.csr_matrix(
+        (disc.stiffness_values(region), np.asarray(cols), np.asarray(rowptr)), shape=(disc.nv, disc.nv)
+    )
+
+
 def laplacian_eigenvalues(mesh, k: int = 10, region: str | None = None) -> np.ndarray:
     r"""The ``k`` smallest eigenvalues of the P1 Neumann Laplacian with lumped mass,
     :math:`K\phi = q\,M_L\phi` (over one domain if ``region`` is given): the squared
@@ -650,10 +659,7 @@ def laplacian_eigenvalues(mesh, k: int = 10, region: str | None = None) -> np.nd
     from .model import Model
 
     disc = Discretization(mesh, Model(species=(), parameters={}, boundaries=(), domains=()))
-    _, cols, rowptr = disc.stiffness.CSR()
-    values = disc._values[region] if region is not None else disc._values[None]
-    nv = disc.nv
-    kmat = sp.csr_matrix((values[0], np.asarray(cols), np.asarray(rowptr)), shape=(nv, nv))
+    kmat = stiffness_matrix(disc, region)
     m = disc.mass if region is None else disc.domain_mass[region]
     keep = np.flatnonzero(m > 0)
     kmat = kmat[keep][:, keep]

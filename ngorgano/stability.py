@@ -146,20 +146,13 @@ class ModeLimiter:
         self.scheme = scheme
         disc = scheme.disc
         self.time = time
-        self.t_end = time.t_end
         self.D = np.asarray(scheme.D, float)
         extent = np.ptp(disc.points, axis=0).max() if disc.nv else 1.0
         self.q = q_grid(max(disc.stiffness_bound, 1.0), float(extent) or 1.0, 4 if len(self.D) <= 2 else 2)
-        self.active = [np.ones(disc.nv, bool) for _ in self.D]
-        for i, inactive in enumerate(disc.inactive):
-            self.active[i][inactive] = False
         self._reference: np.ndarray | None = None
         self.sigma_max = -math.inf  # fastest local growth rate of the last analysis
-        self.where = -1  # the vertex where it is reached
-        self.q_star = 0.0
         self._top: tuple[np.ndarray, ...] | None = None
         self._cache: dict[tuple[float, int], bool] = {}
-        self.analyses = 0
 
     def _stale(self, u: np.ndarray) -> bool:
         ref = self._reference
@@ -174,11 +167,14 @@ class ModeLimiter:
         kin = self.scheme.kinetics
         self._reference = u.copy()
         self._cache = {}
-        self.analyses += 1
         if kin.empty:
             self.sigma_max, self._top = -math.inf, None
             return
         jac = kin.jacobian(t, u)
+        # a species counts as absent (0) where it does not live
+        for i, inactive in enumerate(self.scheme.disc.inactive):
+            jac[inactive, i, :] = 0.0
+            jac[inactive, :, i] = 0.0
         ns = len(self.D)
         if ns > 2 and len(jac) > SAMPLE:
             pick = np.unique(
@@ -193,26 +189,18 @@ class ModeLimiter:
         else:
             pick = np.arange(len(jac))
         jac = jac[pick]
-        # a species counts as absent (0) where it does not live
-        for i, active in enumerate(self.active):
-            absent = ~active[pick]
-            if absent.any():
-                jac[absent, i, :] = 0.0
-                jac[absent, :, i] = 0.0
         jac[~np.isfinite(jac)] = 0.0
         sigma, _ = fastest_modes(jac, self.D, self.q)
         order = np.argsort(sigma)[::-1][:TOP_VERTICES]
         top_sigma, top_q = fastest_modes(jac[order], self.D, self.q, refine=17)
-        k = int(np.argmax(top_sigma))
-        self.sigma_max, self.q_star = float(top_sigma[k]), float(top_q[k])
-        self.where = int(pick[order[k]])
+        self.sigma_max = float(top_sigma.max())
         # the stiffest vertices too: a variant must not amplify their decaying modes
         stiff = np.argsort(np.abs(jac).sum(axis=(1, 2)))[::-1][:TOP_VERTICES]
         self._top = (jac[order], top_sigma, top_q, jac[stiff])
 
     def growing(self) -> bool:
         """Is there a mode that grows noticeably before ``t_end``?"""
-        return self._top is not None and self.sigma_max * self.t_end > NEGLIGIBLE_GROWTH
+        return self._top is not None and self.sigma_max * self.time.t_end > NEGLIGIBLE_GROWTH
 
     def resolves(self, h: float, variant: int = 0) -> bool:
         """Does a step ``h`` of the scheme's ``variant`` follow every checked growing mode to
@@ -269,10 +257,7 @@ class ModeLimiter:
         """The last analysis (a resumed run must limit its steps exactly as before)."""
         if self._reference is None:
             return {}
-        out = {
-            "reference": self._reference,
-            "scalars": np.array([self.sigma_max, self.where, self.q_star]),
-        }
+        out = {"reference": self._reference, "sigma_max": np.array(self.sigma_max)}
         if self._top is not None:
             out.update(zip(("top_jac", "top_sigma", "top_q", "stiff_jac"), self._top, strict=True))
         return out
@@ -281,8 +266,7 @@ class ModeLimiter:
         if "reference" not in state:
             return
         self._reference = np.array(state["reference"])
-        s = state["scalars"]
-        self.sigma_max, self.where, self.q_star = float(s[0]), int(s[1]), float(s[2])
+        self.sigma_max = float(state["sigma_max"])
         keys = ("top_jac", "top_sigma", "top_q", "stiff_jac")
         self._top = tuple(np.array(state[k]) for k in keys) if "top_jac" in state else None
         self._cache = {}

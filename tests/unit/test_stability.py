@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from ngorgano import Case, Simulation
-from ngorgano.linearization import laplacian_eigenvalues
+from ngorgano.linearization import laplacian_eigenvalues, stiffness_matrix
 from ngorgano.stability import RATE_ACCURACY, fastest_modes, growth_rates
 from ngorgano.steppers import _ladder_ceil
 
@@ -59,8 +59,7 @@ def test_amplification_is_the_scheme_step_on_a_mode(scheme):
     import scipy.sparse as sp
     from scipy.sparse.linalg import eigsh
 
-    _, cols, rowptr = disc.stiffness.CSR()
-    k = sp.csr_matrix((disc.stiffness_values(), np.asarray(cols), np.asarray(rowptr)))
+    k = stiffness_matrix(disc)
     vals, vecs = eigsh(k.tocsc(), k=4, M=sp.diags(disc.mass).tocsc(), sigma=-1.0)
     q, phi = vals[2], vecs[:, 2]
     assert q == pytest.approx(laplacian_eigenvalues(sim.mesh, 4)[2], rel=1e-8)
