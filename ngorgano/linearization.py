@@ -243,28 +243,45 @@ def _critical_ratio(jac: np.ndarray, names: tuple[str, ...]) -> tuple[float | No
     return root * root, label[0], label[1]
 
 
-def _newton(f, jac, u0: np.ndarray, iterations: int = 60) -> np.ndarray | None:
-    """A root of ``f`` from ``u0`` (damped Newton; least squares where J is singular)."""
-    u = u0.copy()
-    scale = 1.0 + float(np.abs(u0).max())
-    r = f(u)
+def _damped_newton(f, solve, x0: np.ndarray, tol, final: float, lam_min: float, iterations: int):
+    """A root of ``f`` from ``x0`` by Newton steps ``solve(x, r)`` with a backtracking line
+    search (halving down to ``lam_min``), or ``None``. ``tol(x)`` is the residual accepted
+    at any iterate, ``final`` the one accepted after the last iteration."""
+    x = x0.copy()
+    r = f(x)
     for _ in range(iterations):
         if not np.all(np.isfinite(r)):
             return None
-        if float(np.abs(r).max()) <= 1e-12 * scale * (1.0 + float(np.abs(jac(u)).max())):
-            return u
-        step = np.linalg.lstsq(jac(u), -r, rcond=None)[0]
+        if float(np.abs(r).max()) <= tol(x):
+            return x
+        step = solve(x, r)
+        if step is None:
+            return None
         lam, norm = 1.0, float(np.linalg.norm(r))
-        while lam > 1e-6:
-            trial = u + lam * step
+        while lam > lam_min:
+            trial = x + lam * step
             rt = f(trial)
             if np.all(np.isfinite(rt)) and np.linalg.norm(rt) < norm * (1 - 1e-4 * lam):
                 break
             lam /= 2
         else:
             return None
-        u, r = trial, rt
-    return u if float(np.abs(r).max()) <= 1e-8 * scale else None
+        x, r = trial, rt
+    return x if float(np.abs(r).max()) <= final else None
+
+
+def _newton(f, jac, u0: np.ndarray, iterations: int = 60) -> np.ndarray | None:
+    """A root of ``f`` from ``u0`` (damped Newton; least squares where J is singular)."""
+    scale = 1.0 + float(np.abs(u0).max())
+    return _damped_newton(
+        f,
+        lambda u, r: np.linalg.lstsq(jac(u), -r, rcond=None)[0],
+        u0,
+        lambda u: 1e-12 * scale * (1.0 + float(np.abs(jac(u)).max())),
+        1e-8 * scale,
+        1e-6,
+        iterations,
+    )
 
 
 def homogeneous_states(sim, notes: list[str]) -> list[SteadyState]:
@@ -441,31 +458,27 @@ def _newton_mesh(lin: _Linearization, u: np.ndarray, scale: float, iterations: i
     """Newton's method with a line search on F_s(u) = f(u) + s·(diffusion), or ``None``."""
     from scipy.sparse.linalg import splu
 
-    r = lin.residual(u, scale)
     # round-off of F is about eps·|A|·|u|: ask for a thousand times that
     size = float(abs(lin.matrix(u, scale)).max())
     tol = 1e-12 * (1.0 + float(np.abs(lin.pack(u)).max())) * max(1.0, size)
-    for _ in range(iterations):
-        if not np.all(np.isfinite(r)):
-            return None
-        if float(np.abs(r).max()) <= tol:
-            return u
+
+    def solve(x, r):
         with np.errstate(all="ignore"):
             try:
-                step = splu(-lin.matrix(u, scale)).solve(r)
+                return splu(-lin.matrix(lin.unpack(x, u), scale)).solve(r)
             except RuntimeError:  # singular
                 return None
-        lam, norm = 1.0, float(np.linalg.norm(r))
-        while lam > 1e-3:
-            trial = lin.unpack(lin.pack(u) + lam * step, u)
-            rt = lin.residual(trial, scale)
-            if np.all(np.isfinite(rt)) and np.linalg.norm(rt) < (1 - 1e-4 * lam) * norm:
-                break
-            lam /= 2
-        else:
-            return None
-        u, r = trial, rt
-    return u if float(np.abs(r).max()) <= tol else None
+
+    root = _damped_newton(
+        lambda x: lin.residual(lin.unpack(x, u), scale),
+        solve,
+        lin.pack(u),
+        lambda x: tol,
+        tol,
+        1e-3,
+        iterations,
+    )
+    return None if root is None else lin.unpack(root, u)
 
 
 def mesh_steady_state(lin: _Linearization, u0: np.ndarray) -> np.ndarray | None:
@@ -572,7 +585,7 @@ def turing(
         notes.append(
             f"{', '.join(shared)} move{'s' if len(shared) == 1 else ''} between the tissues "
             f"({', '.join(sim.disc.domains)}): each tissue's homogeneous state ignores that exchange; "
-            "the modes on the mesh include it"
+            "only the analysis on the mesh includes it"
         )
     report = TuringReport(case=case, species=sim.names, states=states, notes=notes, mesh=sim.mesh)
     report.points = sim.disc.points
