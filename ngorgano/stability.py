@@ -24,12 +24,13 @@ so the growth rate of every mode that matters is right to 0.3% of the fastest on
 the amplitude of the perturbation (with 1%, a pattern grown from 1% noise on a box was 3% of
 its range off a reference run when it had formed; with 0.3%, 1.5 to 1.75%).
 
-The limit is not lifted once a pattern has formed, although the frozen-coefficient rates
-of a formed, nonlinear pattern are no longer growth rates of anything: lifting it when the
-pattern is 100 tolerances large and has stopped growing took 6x fewer steps on the ball, but
-moved the final pattern's statistics by 2-3% against 0.1-1.6% (see the README). It is off when nothing grows
-(:math:`\sigma_{\max} t_{\mathrm{end}} \le 0.01`: diffusion, decay, binding), and a step
-the controller chose that already meets the bound is left alone.
+The limit is not lifted once a pattern has formed. The frozen-coefficient rates of a formed,
+nonlinear pattern overestimate its growth (about 40 on the ball of the README's pattern
+benchmark, where the discrete Jacobian's rightmost eigenvalue is 9 to 14), but they are not
+empty: the pattern keeps rearranging along those modes, and with the limit lifted the long
+L-stable steps damped them and froze the pattern on an unstable arrangement. It is off
+when nothing grows (:math:`\sigma_{\max} t_{\mathrm{end}} \le 0.01`: diffusion, decay,
+binding), and a step the controller chose that already meets the bound is left alone.
 
 The amplification is that of the scheme as implemented (for ROS2 the factored W, whose
 error :math:`\gamma^2h^2 J_f J_D` dominates for Turing kinetics). A scheme may offer
