@@ -22,12 +22,30 @@ def atomic_write_text(path: Path, text: str) -> None:
     os.replace(tmp, path)
 
 
+def positive_tets(points: np.ndarray, tets: np.ndarray) -> np.ndarray:
+    r"""``tets`` with every tetrahedron ordered to positive volume in VTK's convention.
+
+    VTK's tetrahedron (0, 1, 2, 3) is positive when
+    :math:`(x_1 - x_0)\times(x_2 - x_0)\cdot(x_3 - x_0) > 0`; Netgen orders its elements the
+    other way. Swapping vertices 1 and 2 of a negative one flips its sign.
+    """
+    tets = np.asarray(tets, np.int64)
+    p = np.asarray(points, float)[tets]
+    det = np.einsum("ij,ij->i", np.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0]), p[:, 3] - p[:, 0])
+    out = tets.copy()
+    neg = det < 0
+    out[neg, 1], out[neg, 2] = tets[neg, 2], tets[neg, 1]
+    return out
+
+
 def tet_grid(points: np.ndarray, tets: np.ndarray):
-    """A pyvista unstructured grid of tetrahedra (0-based vertex indices)."""
+    """A pyvista unstructured grid of tetrahedra (0-based vertex indices), each of positive
+    volume (see :func:`positive_tets`)."""
     import pyvista as pv
 
     ne = len(tets)
-    cells = np.hstack([np.full((ne, 1), 4, dtype=np.int64), tets.astype(np.int64)]).ravel()
+    tets = positive_tets(points, tets)
+    cells = np.hstack([np.full((ne, 1), 4, dtype=np.int64), tets]).ravel()
     return pv.UnstructuredGrid(
         cells, np.full(ne, pv.CellType.TETRA, dtype=np.uint8), np.asarray(points, float)
     )
@@ -52,7 +70,9 @@ def write_vtu(
     point_data, cell_data
         Arrays of length nv and ne.
     field_data
-        Lists of strings stored with the grid (e.g. region names).
+        Lists of strings stored with the grid (e.g. region names), each as one ``uint8``
+        array of its UTF-8 text, one string per line: VTK's string arrays are not read by
+        meshio (see :func:`field_strings`).
     """
     grid = tet_grid(points, tets)
     for name, values in point_data.items():
@@ -60,7 +80,7 @@ def write_vtu(
     for name, values in cell_data.items():
         grid.cell_data[name] = np.asarray(values)
     for name, values in (field_data or {}).items():
-        grid.field_data[name] = np.array(list(values))
+        grid.field_data[name] = np.frombuffer("\n".join(values).encode(), np.uint8)
     tmp = path.with_name(f".{path.stem}.tmp{path.suffix}")
     grid.save(tmp, binary=True)
     os.replace(tmp, path)
@@ -79,11 +99,23 @@ def write_pvd(path: Path, entries: Sequence[tuple[float, str]]) -> None:
     atomic_write_text(path, "\n".join(lines))
 
 
+def field_strings(field_data: Mapping, name: str = "region_names") -> list[str]:
+    """The strings stored by :func:`write_vtu` under ``name`` in a grid's field data.
+
+    Works with pyvista's ``grid.field_data`` and meshio's ``mesh.field_data`` alike.
+    """
+    values = np.asarray(field_data[name])
+    if values.dtype.kind in "US" or values.dtype == object:  # a string array
+        return [str(v) for v in values.ravel()]
+    text = values.astype(np.uint8).tobytes().decode()
+    return text.split("\n") if text else []
+
+
 def read_frame(run: str | Path, index: int = -1):
     """One frame of a run directory as a pyvista grid (default: the last).
 
     The grid has the species as point arrays and ``region`` / ``quality`` as cell arrays;
-    ``grid.field_data["region_names"]`` names the region indices.
+    ``field_strings(grid.field_data)`` names the region indices.
     """
     import pyvista as pv
 
@@ -95,6 +127,6 @@ def read_frame(run: str | Path, index: int = -1):
 
 def region_cells(grid, name: str):
     """The cells of one named region of a frame (see :func:`read_frame`)."""
-    names = [str(n) for n in grid.field_data["region_names"]]
+    names = field_strings(grid.field_data)
     k = names.index(name)
     return grid.threshold([k - 0.5, k + 0.5], scalars="region")

@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 import pyvista as pv
 
-from ngorgano.io import read_frame
+from ngorgano.io import field_strings, read_frame
 
 
 def run(case: str, out: Path, *overrides: str) -> pv.UnstructuredGrid:
@@ -30,7 +30,7 @@ def run(case: str, out: Path, *overrides: str) -> pv.UnstructuredGrid:
 
 def domain_vertices(frame: pv.UnstructuredGrid, name: str) -> np.ndarray:
     """Vertices of the cells of one region (its closure, interfaces included)."""
-    names = [str(n) for n in frame.field_data["region_names"]]
+    names = field_strings(frame.field_data)
     cells = np.flatnonzero(frame.cell_data["region"] == names.index(name))
     conn = frame.cells_dict[pv.CellType.TETRA][cells]
     return np.unique(conn)
