@@ -406,6 +406,7 @@ def _validate(case: Case) -> None:
             raise CaseError(f"species.{name}: the name is already used by a parameter or is reserved")
 
     space = (*COORDINATES, *MATERIAL_COORDINATES, "t")
+    used: set[str] = set()  # names the expressions refer to
     diffusivity: dict[str, float] = {}
     initial: dict[str, Expression] = {}
     flux: dict[tuple[str, str], Expression] = {}
@@ -413,6 +414,7 @@ def _validate(case: Case) -> None:
     for name, sp in case.species.items():
         base = f"species.{name}"
         d = _expression(sp.D, f"{base}.D", params)
+        used.update(d.names)
         D = _number(d.substitute(params).value(), f"{base}.D", minimum=0.0)
         diffusivity[name] = D
         initial[name] = _expression(sp.initial, f"{base}.initial", (*params, *space))
@@ -481,6 +483,9 @@ def _validate(case: Case) -> None:
     s = case.solver
     if not isinstance(s.scheme, str):
         raise CaseError(f"solver.scheme: expected a scheme name, got {s.scheme!r}")
+    from .steppers import get_scheme  # noqa: PLC0415 - the schemes import this module
+
+    get_scheme(s.scheme)  # an unknown scheme is reported before any meshing
     if not isinstance(s.positive, bool):
         raise CaseError(f"solver.positive: expected true or false, got {s.positive!r}")
     if s.linear not in LINEAR_SOLVERS:
@@ -489,6 +494,18 @@ def _validate(case: Case) -> None:
         )
 
     _validate_growth(case, params, names, space)
+    exprs = [*initial.values(), *flux.values(), *value.values(), *reactions.values()]
+    exprs += [*(case.growth_velocity or ()), *([case.growth_speed] if case.growth_speed else [])]
+    for e in exprs:
+        used.update(e.names)
+    unused = [p for p in params if p not in used and not p.startswith("_")]
+    if unused:
+        hint = _suggest(unused[0], [p for p in params if p in used]) or "."
+        raise CaseError(
+            f"parameters.{unused[0]}: no expression uses the parameter '{unused[0]}'"
+            + (f" (nor {', '.join(repr(u) for u in unused[1:])})" if len(unused) > 1 else "")
+            + f"{hint} A parameter whose name starts with '_' may stay unused."
+        )
     seed = case.random.seed
     if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
         raise CaseError(f"random.seed: expected a whole number >= 0, got {seed!r}")

@@ -7,8 +7,10 @@ Ctrl-C or SIGTERM stopped a run (``run.json`` says so; ``--resume`` continues it
 from __future__ import annotations
 
 import argparse
+import json
 import math
 import os
+import re
 import signal
 import sys
 import traceback
@@ -21,8 +23,11 @@ EXIT_INTERRUPTED, EXIT_TERMINATED = 130, 143  # 128 + SIGINT, 128 + SIGTERM
 
 
 def _parser() -> argparse.ArgumentParser:
+    from . import __version__
+
     p = argparse.ArgumentParser(prog="ngorgano", description="Reaction–diffusion on organ-shaped 3D domains.")
-    sub = p.add_subparsers(dest="command", required=True)
+    p.add_argument("--version", action="version", version=f"ngorgano {__version__}")
+    sub = p.add_subparsers(dest="command", title="commands", metavar="COMMAND")
 
     def case_args(sp):
         sp.add_argument("case", help="a case file (.toml) or a built-in case name (see 'ngorgano list')")
@@ -277,16 +282,19 @@ def _cmd_list(args) -> int:
     from .case import builtin_cases
     from .geometry import BUILDERS, presets
 
+    def plain(text: str) -> str:  # docstrings are RST: ``name`` reads as 'name' here
+        return re.sub(r"``([^`]+)``", r"'\1'", text)
+
     print("built-in cases:")
     for name, doc in builtin_cases().items():
-        print(f"  {name:<22} {doc}")
-    print("geometry kinds:")
+        print(f"  {name:<22} {plain(doc)}")
+    print("geometry kinds (default keys as TOML):")
     for name, b in BUILDERS.items():
-        keys = ", ".join(f"{k} = {v}" for k, v in b.defaults.items())
-        print(f"  {name:<22} {b.doc.splitlines()[0] if b.doc else ''} [{keys}]")
+        keys = ", ".join(f"{k} = {json.dumps(v, ensure_ascii=False)}" for k, v in b.defaults.items())
+        print(f"  {name:<22} {plain(b.doc.splitlines()[0]) if b.doc else ''} [{keys}]")
     print("geometry presets (geometry.preset = NAME):")
     for name, doc in presets().items():
-        print(f"  {name:<22} {doc}")
+        print(f"  {name:<22} {plain(doc)}")
     return EXIT_OK
 
 
@@ -295,7 +303,11 @@ COMMANDS = {"run": _cmd_run, "check": _cmd_check, "mesh": _cmd_mesh, "turing": _
 
 def main(argv: list[str] | None = None) -> int:
     """Entry point of the ``ngorgano`` console script; returns the exit code."""
-    args = _parser().parse_args(argv)
+    parser = _parser()
+    args = parser.parse_args(argv)
+    if args.command is None:  # plain `ngorgano`: what it can do
+        parser.print_help()
+        return EXIT_OK
     debug = getattr(args, "debug", False)
     try:
         return COMMANDS[args.command](args)

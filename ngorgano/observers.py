@@ -22,6 +22,7 @@ from pathlib import Path
 import numpy as np
 
 from . import checkpoint
+from .errors import CaseError
 from .geometry import cell_arrays
 from .io import atomic_write_text, write_pvd, write_vtu
 from .simulation import Observer, Simulation
@@ -103,6 +104,16 @@ class RunDirectory(Observer):
         self.record: dict = {}
         self._mesh_saved: object | None = None
         self._checkpointed = _clock.monotonic()
+        # before any meshing: a directory that cannot be written is reported now
+        probe = self.directory / ".ngorgano-write-test"
+        try:
+            self.directory.mkdir(parents=True, exist_ok=True)
+            probe.write_bytes(b"")
+            probe.unlink()
+        except OSError as exc:
+            raise CaseError(
+                f"out: cannot write the run directory '{self.directory}': {exc.strerror or exc}"
+            ) from None
 
     def start(self, sim: Simulation) -> None:
         frames = self.directory / "frames"
@@ -209,6 +220,10 @@ class ProgressInfo:
     eta: float | None
 
 
+#: fraction of the run after which the progress line shows an ETA
+ETA_AFTER = 0.02
+
+
 class Progress(Observer):
     """Calls ``callback(ProgressInfo)`` at most every ``interval`` seconds and at the end."""
 
@@ -216,14 +231,26 @@ class Progress(Observer):
         self.callback = callback
         self.interval = interval
         self._last = 0.0
+        self._first: tuple[float, float] | None = None  # (wall clock, t) at the first step
 
     def _info(self, sim: Simulation) -> ProgressInfo:
-        elapsed = _clock.time() - sim.stats.wall_start
+        now = _clock.time()
+        elapsed = now - sim.stats.wall_start
         t_end = sim.case.time.t_end
-        eta = elapsed * (t_end - sim.t) / sim.t if sim.t > 0 else None
+        eta = None
+        if self._first is not None:
+            # from the stepping so far (not the set-up), once 2% of the run is done: the
+            # first steps are short while the step size grows, and would predict far too long
+            wall0, t0 = self._first
+            done = sim.t - t0
+            if done >= ETA_AFTER * (t_end - t0) and done > 0:
+                eta = (now - wall0) * (t_end - sim.t) / done
         return ProgressInfo(
             sim.t, t_end, sim.dt, sim.mesh.ne, sim.stats.remeshes, sim.stats.accepted, elapsed, eta
         )
+
+    def start(self, sim: Simulation) -> None:
+        self._first = (_clock.time(), sim.t)
 
     def step(self, sim: Simulation) -> None:
         now = _clock.time()

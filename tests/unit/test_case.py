@@ -813,3 +813,32 @@ def test_remesh_settings_defaults_and_off() -> None:
     data["remesh"] = {"max_stretch": 0, "conservative": False}
     r = Case.from_dict(data).remesh
     assert (r.max_stretch, r.conservative) == (0.0, False)
+
+
+def test_an_unused_parameter_is_an_error_unless_its_name_starts_with_underscore() -> None:
+    base = {
+        "geometry": {"kind": "sphere"},
+        "species": {"u": {"D": "D0", "initial": "1"}},
+        "reactions": {"u": "-k*u"},
+        "time": {"t_end": 1.0},
+    }
+    with pytest.raises(CaseError) as info:
+        Case.from_dict({**base, "parameters": {"k": 1.0, "D0": 0.1, "kk": 2.0, "q": 3.0}})
+    assert str(info.value) == (
+        "parameters.kk: no expression uses the parameter 'kk' (nor 'q'); did you mean 'k'? "
+        "A parameter whose name starts with '_' may stay unused."
+    )
+    case = Case.from_dict({**base, "parameters": {"k": 1.0, "D0": 0.1, "_note": 2.0}})
+    assert case.parameters["_note"] == 2.0
+
+
+def test_unknown_scheme_is_reported_by_the_case() -> None:
+    with pytest.raises(CaseError, match=r"^solver.scheme: unknown scheme 'ros3'; did you mean 'ros2'\?"):
+        Case.from_dict(
+            {
+                "geometry": {"kind": "sphere"},
+                "species": {"u": {"initial": "1"}},
+                "time": {"t_end": 1.0},
+                "solver": {"scheme": "ros3"},
+            }
+        )

@@ -18,6 +18,8 @@ import pytest
 import pyvista as pv
 from clitools import error_line, ngorgano, read_history
 
+from ngorgano import __version__ as ngorgano_version
+
 TINY = """\
 name = "tiny"
 
@@ -271,6 +273,13 @@ BAD_SET = [
     (["foo"], ["--set foo: expected key.path=value"]),
     (["time..t_end=1"], ["--set time..t_end=1: empty key"]),
     (["time.t_end.x=1"], ["--set time.t_end.x=1", "'t_end' is a value, not a table"]),
+    (
+        ["parameters.kk=2"],
+        [
+            "case.toml: parameters.kk: no expression uses the parameter 'kk'; did you mean 'k'? "
+            "A parameter whose name starts with '_' may stay unused."
+        ],
+    ),
 ]
 
 
@@ -376,6 +385,26 @@ def test_blowup_frames_written_so_far_are_readable(blowup) -> None:
 # ---------------------------------------------------------------------------
 
 
+def test_no_arguments_lists_the_commands(tmp_path: Path) -> None:
+    proc = ngorgano(cwd=tmp_path)
+    assert_ok(proc)
+    for command in ("run", "check", "mesh", "turing", "list"):
+        assert re.search(rf"^\s+{command}\s+\S", proc.stdout, re.M), command
+
+
+def test_version(tmp_path: Path) -> None:
+    proc = ngorgano("--version", cwd=tmp_path)
+    assert_ok(proc)
+    assert proc.stdout.strip() == f"ngorgano {ngorgano_version}"
+
+
+def test_unwritable_out_is_reported_before_meshing(tmp_path: Path) -> None:
+    write(tmp_path, TINY)
+    (tmp_path / "afile").write_text("")
+    line = error_line(ngorgano("run", "case.toml", "--out", "afile/run", cwd=tmp_path), 2)
+    assert line == "error: out: cannot write the run directory 'afile/run': Not a directory"
+
+
 def test_list(tmp_path: Path) -> None:
     proc = ngorgano("list", cwd=tmp_path)
     assert_ok(proc)
@@ -385,6 +414,9 @@ def test_list(tmp_path: Path) -> None:
     assert "turing_sphere" in cases_part and "complex_formation" in cases_part
     for kind in ("sphere", "ellipsoid", "box", "cylinder"):
         assert re.search(rf"^\s+{kind}\s", kinds_part, re.M), kind
+    assert "``" not in out  # docstrings' RST quotes are rendered plainly
+    assert "domain 'tissue', boundary 'surface'" in kinds_part
+    assert 'file = "", scale = 1.0' in kinds_part  # defaults as TOML
 
 
 def test_check_box(tmp_path: Path) -> None:

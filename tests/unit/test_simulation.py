@@ -20,3 +20,29 @@ def test_registry_lists_schemes_and_rejects_unknown_names():
         CaseError, match=r"unknown scheme 'ros3'; did you mean 'ros2'\? \(available: ros2, imex, newton\)"
     ):
         get_scheme("ros3")
+
+
+def test_eta_waits_for_two_percent_of_the_run_and_ignores_the_set_up(monkeypatch):
+    from types import SimpleNamespace
+
+    from ngorgano import observers
+
+    now = [100.0]
+    monkeypatch.setattr(observers._clock, "time", lambda: now[0])
+    sim = SimpleNamespace(
+        t=0.5,  # a resumed run
+        dt=1e-6,
+        case=SimpleNamespace(time=SimpleNamespace(t_end=10.5)),
+        mesh=SimpleNamespace(ne=10),
+        stats=SimpleNamespace(wall_start=40.0, remeshes=0, accepted=0),  # 60 s of set-up
+    )
+    shown = []
+    progress = observers.Progress(shown.append, interval=0.0)
+    progress.start(sim)
+    now[0], sim.t = 101.0, 0.5 + 1e-5  # the first, tiny steps: no estimate yet
+    progress.step(sim)
+    assert shown[-1].eta is None
+    now[0], sim.t = 110.0, 1.0  # 5% of the remaining run in 10 s of stepping
+    progress.step(sim)
+    assert shown[-1].eta == pytest.approx(10.0 * 9.5 / 0.5)
+    assert shown[-1].elapsed == pytest.approx(70.0)

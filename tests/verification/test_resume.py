@@ -260,9 +260,9 @@ def test_a_failed_run_keeps_its_checkpoint_and_resumes_with_remeshing_on(tmp_pat
     ("setting", "message"),
     [
         (
-            "parameters.k=2",
+            "parameters._k=2",  # kept although unused: the leading '_'
             "run/checkpoint: --resume: the case differs from the checkpointed run at "
-            "'parameters.k': expected no value, found 2.0 (only time.t_end, time.dt_min, time.dt_max, "
+            "'parameters._k': expected no value, found 2.0 (only time.t_end, time.dt_min, time.dt_max, "
             "time.rtol, time.atol, remesh.*, output.checkpoint_every may change; start a new run directory "
             "otherwise)",
         ),
