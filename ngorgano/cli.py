@@ -70,6 +70,27 @@ def _parser() -> argparse.ArgumentParser:
         "--modes", type=int, default=6, help="eigenmodes of the discrete system to compute (0: none)"
     )
     tu.add_argument("--json", action="store_true", help="print one JSON object instead of the report")
+    rd = sub.add_parser("render", help="PNG of a frame or GIF/MP4 of a whole run (off-screen)")
+    rd.add_argument("run", type=Path, help="run directory")
+    rd.add_argument("--field", help="species to colour by (default: the first)")
+    which = rd.add_mutually_exclusive_group()
+    which.add_argument("--time", type=float, help="model time of the frame (the nearest; default: the last)")
+    which.add_argument("--all", action="store_true", help="every frame, as an animation (.gif or .mp4)")
+    cut = rd.add_mutually_exclusive_group()
+    cut.add_argument("--slice", metavar="AXIS=VALUE", help="draw the section by a plane, e.g. --slice y=0")
+    cut.add_argument("--clip", metavar="AXIS=VALUE", help="draw the part with AXIS >= VALUE, e.g. --clip x=0")
+    rd.add_argument(
+        "--out",
+        type=Path,
+        help="file; its suffix picks the format: .png, .gif, .mp4 (default: RUN/<field>.png|.gif)",
+    )
+    rd.add_argument("--size", default="1024x768", help="WIDTHxHEIGHT in pixels (default 1024x768)")
+    rd.add_argument("--debug", action="store_true", help="show tracebacks")
+    pl = sub.add_parser("plot", help="PNG plots of history.csv: masses, volume and area, quality, step size")
+    pl.add_argument("run", type=Path, help="run directory")
+    pl.add_argument("--out", type=Path, help="PNG file (default: RUN/history.png)")
+    pl.add_argument("--size", default="1100x750", help="WIDTHxHEIGHT in pixels (default 1100x750)")
+    pl.add_argument("--debug", action="store_true", help="show tracebacks")
     ls = sub.add_parser("list", help="built-in cases and geometry kinds")
     ls.add_argument("--debug", action="store_true", help="show tracebacks")
     return p
@@ -278,6 +299,31 @@ def _cmd_turing(args) -> int:
     return EXIT_OK
 
 
+def _cmd_render(args) -> int:
+    from .views import Cut, parse_size, render
+
+    plane = {
+        "slice": Cut.parse(args.slice, "--slice") if args.slice else None,
+        "clip": Cut.parse(args.clip, "--clip") if args.clip else None,
+    }
+    size = parse_size(args.size)
+    done = render(
+        args.run, args.out, field=args.field, time=args.time, every_frame=args.all, size=size, **plane
+    )
+    frames = f"{len(done.times)} frames" if len(done.times) > 1 else f"t = {done.times[0]:g}"
+    print(
+        f"wrote {done.path} ({done.field}, {frames}, colour range {done.clim[0]:.4g} to {done.clim[1]:.4g})"
+    )
+    return EXIT_OK
+
+
+def _cmd_plot(args) -> int:
+    from .views import parse_size, plot_history
+
+    print(f"wrote {plot_history(args.run, args.out, parse_size(args.size))}")
+    return EXIT_OK
+
+
 def _cmd_list(args) -> int:
     from .case import builtin_cases
     from .geometry import BUILDERS, presets
@@ -298,7 +344,15 @@ def _cmd_list(args) -> int:
     return EXIT_OK
 
 
-COMMANDS = {"run": _cmd_run, "check": _cmd_check, "mesh": _cmd_mesh, "turing": _cmd_turing, "list": _cmd_list}
+COMMANDS = {
+    "run": _cmd_run,
+    "check": _cmd_check,
+    "mesh": _cmd_mesh,
+    "turing": _cmd_turing,
+    "render": _cmd_render,
+    "plot": _cmd_plot,
+    "list": _cmd_list,
+}
 
 
 def main(argv: list[str] | None = None) -> int:

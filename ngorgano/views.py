@@ -1,0 +1,313 @@
+"""Pictures of a run directory: frames rendered off-screen, and plots of ``history.csv``.
+
+:func:`render` draws one species of a frame, or of every frame as an animation, with
+pyvista (off-screen) and, for animations, imageio: one colour scale across all frames
+(remeshes included), grey where a tissue-restricted species is not defined, the model time
+in the corner. The suffix of ``out`` picks the format: ``.png``, ``.gif`` or ``.mp4``
+(MP4 needs the ``video`` extra, imageio-ffmpeg). :func:`plot_history` draws the masses, the
+volume and area, the minimum element quality with the remeshes marked, and the step size
+with matplotlib.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from .errors import CaseError
+
+FORMATS = (".png", ".gif", ".mp4")
+WINDOW = (1024, 768)
+
+
+@dataclass(frozen=True)
+class Rendered:
+    """What :func:`render` drew: the file, the frames' times and the one colour range."""
+
+    path: Path
+    times: tuple[float, ...]
+    field: str
+    clim: tuple[float, float]
+
+
+def parse_size(text: str, option: str = "--size") -> tuple[int, int]:
+    """``"800x600"`` as (width, height) in pixels."""
+    w, sep, h = text.lower().partition("x")
+    if not sep or not w.strip().isdigit() or not h.strip().isdigit() or int(w) < 16 or int(h) < 16:
+        raise CaseError(f"{option} {text}: expected WIDTHxHEIGHT in pixels, e.g. 1024x768")
+    return int(w), int(h)
+
+
+@dataclass(frozen=True)
+class Cut:
+    """A plane ``axis = value`` (``x=0``), to slice the frame or to clip it (keep ``axis >= value``)."""
+
+    axis: str
+    value: float
+
+    @classmethod
+    def parse(cls, text: str, option: str) -> Cut:
+        axis, sep, value = text.partition("=")
+        axis = axis.strip().lower()
+        try:
+            number = float(value)
+        except ValueError:
+            number = math.nan
+        if not sep or axis not in ("x", "y", "z") or not math.isfinite(number):
+            raise CaseError(f"{option} {text}: expected a plane such as x=0 (axis x, y or z, a number)")
+        return cls(axis, number)
+
+    @property
+    def origin(self) -> tuple[float, float, float]:
+        return tuple(self.value if a == self.axis else 0.0 for a in "xyz")
+
+
+def _frames(run: Path) -> list[tuple[float, Path]]:
+    """(time, file) of every frame that ``result.pvd`` lists."""
+    import xml.etree.ElementTree as ET
+
+    pvd = run / "result.pvd"
+    if not pvd.is_file():
+        raise CaseError(f"{run}: not a run directory (no result.pvd)")
+    entries = [(float(d.get("timestep")), run / d.get("file")) for d in ET.parse(pvd).iter("DataSet")]
+    if not entries:
+        raise CaseError(f"{pvd}: lists no frames")
+    return entries
+
+
+def _record(run: Path) -> dict:
+    path = run / "run.json"
+    return json.loads(path.read_text(encoding="utf-8")) if path.is_file() else {}
+
+
+def _default_view(record: dict) -> tuple[Cut | None, str]:
+    """The cut and camera for a case: the limb bud's mid-plane y = 0, the lung bud from the
+    side, anything else from an oblique angle."""
+    geometry = record.get("case", {}).get("geometry", {})
+    shape = str(geometry.get("preset") or geometry.get("kind") or "")
+    if shape.startswith("limb_bud"):
+        return Cut("y", 0.0), "xz"
+    if shape.startswith("lung_bud"):
+        return None, "xz"
+    return None, "iso"
+
+
+def render(
+    run: str | Path,
+    out: str | Path | None = None,
+    *,
+    field: str | None = None,
+    time: float | None = None,
+    every_frame: bool = False,
+    slice: Cut | None = None,  # noqa: A002 - the option's name
+    clip: Cut | None = None,
+    size: tuple[int, int] = WINDOW,
+) -> Rendered:
+    """Render a species of a run as a PNG (one frame) or an animation (every frame).
+
+    Parameters
+    ----------
+    run
+        The run directory (with ``result.pvd``).
+    out
+        The picture: ``.png`` (one frame), ``.gif`` or ``.mp4`` (every frame); default
+        ``RUN/<field>.png``, or ``RUN/<field>.gif`` with ``every_frame``.
+    field
+        The species (default: the first point array of the frames).
+    time
+        The model time of the frame to draw (the nearest frame; default: the last).
+    every_frame
+        Draw every frame (an animation; implied by a ``.gif`` or ``.mp4`` suffix).
+    slice, clip
+        Draw the section by a plane, or the part on the plane's positive side; default: the
+        organ presets' views (the limb bud's mid-plane y = 0), else the whole surface.
+    size
+        Width and height in pixels (even numbers for MP4).
+
+    Returns
+    -------
+    Rendered
+        The path written, the times drawn, the species and its colour range (the same for
+        every frame: the range of the species over all of them).
+    """
+    import pyvista as pv
+
+    run = Path(run)
+    if out is None:
+        out = run / (".gif" if every_frame else ".png")  # named after the field below
+        named = False
+    else:
+        out, named = Path(out), True
+    suffix = out.suffix.lower() if named else out.name
+    if suffix not in FORMATS:
+        raise CaseError(f"--out {out}: expected a file ending in {', '.join(FORMATS)}")
+    animated = suffix != ".png"
+    if every_frame and not animated:
+        raise CaseError(f"--out {out}: --all draws every frame: give a .gif or .mp4 file")
+    if animated and time is not None:
+        raise CaseError(f"--out {out}: --time picks one frame: give a .png file")
+    if suffix == ".mp4":
+        try:
+            import imageio_ffmpeg  # noqa: F401
+        except ImportError:
+            raise CaseError(
+                f"--out {out}: MP4 needs imageio-ffmpeg (pip install 'ngorgano[video]'); .gif needs nothing"
+            ) from None
+    entries = _frames(run)
+    if not animated:
+        if time is None:
+            entries = entries[-1:]
+        else:
+            k = int(np.argmin([abs(t - time) for t, _ in entries]))
+            entries = entries[k : k + 1]
+    grids = [(t, pv.read(f)) for t, f in entries]
+    names = list(grids[0][1].point_data)
+    species = [n for n in names if n != "velocity"]
+    if field is None:
+        if not species:
+            raise CaseError(f"{run}: the frames have no species to draw")
+        field = species[0]
+    if field not in names:
+        raise CaseError(f"--field {field}: no such point array in {run} (found: {', '.join(names)})")
+    if not named:
+        out = run / f"{field}{suffix}"
+    cut, camera = _default_view(_record(run))
+    if slice is not None or clip is not None:
+        cut = None
+    values = [np.asarray(g.point_data[field], float) for _, g in grids]
+    finite = np.concatenate([v[np.isfinite(v)] for v in values])
+    if finite.size == 0:
+        raise CaseError(f"--field {field}: no finite values in {run}")
+    clim = (float(finite.min()), float(finite.max()))
+    if clim[1] <= clim[0]:
+        clim = (clim[0] - 0.5, clim[0] + 0.5)
+    out.parent.mkdir(parents=True, exist_ok=True)
+
+    def draw(plotter, t: float, grid) -> None:
+        plotter.clear()
+        if slice is not None or cut is not None:
+            plane = slice or cut
+            shown = grid.slice(normal=plane.axis, origin=plane.origin)
+        elif clip is not None:
+            shown = grid.clip(normal=f"-{clip.axis}", origin=clip.origin)
+        else:
+            defined = np.isfinite(np.asarray(grid.point_data[field], float))
+            if defined.all():
+                shown = grid.extract_surface(algorithm="dataset_surface")
+            else:  # a tissue-restricted species: its tissue, inside the rest seen through
+                tissue = grid.extract_points(defined, adjacent_cells=False)
+                shown = tissue.extract_surface(algorithm="dataset_surface")
+                whole = grid.extract_surface(algorithm="dataset_surface")
+                plotter.add_mesh(whole, color="lightgrey", opacity=0.15)
+        plotter.add_mesh(
+            shown,
+            scalars=field,
+            cmap="viridis",
+            clim=clim,
+            nan_color="lightgrey",
+            scalar_bar_args={"title": field, "fmt": "%.4g", "color": "black"},
+        )
+        plotter.add_text(f"t = {t:.4g}", position="upper_left", font_size=12, color="black")
+
+    if suffix == ".mp4" and (size[0] % 16 or size[1] % 16):
+        raise CaseError(f"--size {size[0]}x{size[1]}: MP4 frames need multiples of 16 pixels")
+    plotter = pv.Plotter(off_screen=True, window_size=list(size))
+    plotter.set_background("white")
+    try:
+        if not animated:
+            t, grid = grids[0]
+            draw(plotter, t, grid)
+            _camera(plotter, camera, (slice or cut))
+            plotter.screenshot(str(out))
+            return Rendered(out, (t,), field, clim)
+        import imageio.v2 as imageio
+
+        kwargs = {"fps": 4} if suffix == ".mp4" else {"duration": 250, "loop": 0}
+        with imageio.get_writer(str(out), **kwargs) as writer:
+            for k, (t, grid) in enumerate(grids):
+                draw(plotter, t, grid)
+                if k == 0:  # one camera for the whole animation
+                    _camera(plotter, camera, (slice or cut))
+                writer.append_data(plotter.screenshot(return_img=True))
+    finally:
+        plotter.close()
+    return Rendered(out, tuple(t for t, _ in grids), field, clim)
+
+
+def _camera(plotter, camera: str, plane: Cut | None) -> None:
+    if plane is not None:  # look at the section face on
+        {"x": plotter.view_yz, "y": plotter.view_xz, "z": plotter.view_xy}[plane.axis]()
+    elif camera == "xz":
+        plotter.view_xz()
+    else:
+        plotter.view_isometric()
+    plotter.reset_camera()
+
+
+def read_history(run: str | Path) -> dict[str, np.ndarray]:
+    """The columns of a run's ``history.csv`` as arrays."""
+    path = Path(run) / "history.csv"
+    if not path.is_file():
+        raise CaseError(f"{run}: not a run directory (no history.csv)")
+    with path.open(newline="", encoding="utf-8") as f:
+        rows = list(csv.DictReader(f))
+    if not rows:
+        raise CaseError(f"{path}: has no rows")
+    return {k: np.array([float(r[k]) for r in rows]) for k in rows[0]}
+
+
+def plot_history(run: str | Path, out: str | Path | None = None, size: tuple[int, int] = (1100, 750)) -> Path:
+    """Plot a run's ``history.csv``: masses per species, volume and area, minimum element
+    quality with the remeshes marked, and the step size; a PNG (default ``RUN/history.png``)
+    of ``size`` pixels."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    run = Path(run)
+    out = Path(out) if out is not None else run / "history.png"
+    if out.suffix.lower() != ".png":
+        raise CaseError(f"--out {out}: expected a .png file")
+    h = read_history(run)
+    t = h["t"]
+    remeshes = [e["t"] for e in _record(run).get("remesh_events", []) if "t" in e]
+    dpi = 100
+    fig, axes = plt.subplots(
+        2, 2, figsize=(size[0] / dpi, size[1] / dpi), dpi=dpi, sharex=True, constrained_layout=True
+    )
+    ax = axes[0, 0]
+    for name in (k for k in h if k.startswith("mass_")):
+        ax.plot(t, h[name], marker=".", label=name[5:])
+    ax.set_ylabel("mass (amount over the species' domain)")
+    ax.legend(loc="best", fontsize="small")
+    ax = axes[0, 1]
+    ax.plot(t, h["volume"], marker=".", color="C0")
+    ax.set_ylabel("volume", color="C0")
+    twin = ax.twinx()
+    twin.plot(t, h["area"], marker=".", color="C1")
+    twin.set_ylabel("boundary area", color="C1")
+    ax = axes[1, 0]
+    ax.plot(t, h["min_quality"], marker=".", color="C2", label="min element quality")
+    for k, tr in enumerate(remeshes):
+        ax.axvline(tr, color="C3", linestyle="--", linewidth=1, label="remesh" if k == 0 else None)
+    ax.set_ylabel("min quality")
+    ax.set_xlabel("t")
+    ax.legend(loc="best", fontsize="small")
+    ax = axes[1, 1]
+    positive = h["dt"] > 0
+    ax.semilogy(t[positive], h["dt"][positive], marker=".", color="C4")
+    ax.set_ylabel("step size dt")
+    ax.set_xlabel("t")
+    fig.suptitle(f"{run.name}: history ({len(t)} output times, {len(remeshes)} remeshes)")
+    out.parent.mkdir(parents=True, exist_ok=True)
+    for ax in (axes[0, 0], axes[0, 1], axes[1, 0], twin):  # values, not offsets from a value
+        ax.ticklabel_format(axis="y", useOffset=False)
+    fig.savefig(out, dpi=dpi)
+    plt.close(fig)
+    return out
