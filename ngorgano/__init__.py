@@ -24,6 +24,7 @@ from .geometry import build_mesh
 from .linearization import TuringReport, turing
 from .observers import Snapshots
 from .simulation import Observer, Result, Simulation
+from .views import plot_history, render
 
 __version__ = "0.1.0"
 
@@ -49,6 +50,8 @@ __all__ = [
     "build_mesh",
     "builtin_cases",
     "load_case",
+    "plot_history",
+    "render",
     "run",
     "turing",
 ]

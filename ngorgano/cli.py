@@ -119,6 +119,12 @@ def _remeshes(result) -> str:
     return text + (f" (meshing retried at {', '.join(retried)})" if retried else "")
 
 
+def _mesh_source(result) -> str:
+    """' (mesh from the cache in 0.05 s)' or ' (meshed in 7.3 s)' for the summary line."""
+    source = result.simulation.mesh_source if result.simulation is not None else None
+    return "" if source is None else f" ({source.describe()})"
+
+
 def _terminated(signum, frame):
     raise KeyboardInterrupt("SIGTERM")
 
@@ -137,9 +143,13 @@ def _resume_hint(out: Path) -> str:
 def _cmd_run(args) -> int:
     from .api import run
     from .case import load_case
+    from .surfaces import surface_of
 
     case = load_case(args.case, args.overrides)
     out = args.out if args.out is not None else Path("runs") / case.name
+    surface = surface_of(case.geometry)
+    if surface is not None and surface.repairs and not args.quiet:
+        print(f"surface repaired: {'; '.join(surface.repairs)}")
     show = None
     if not args.quiet and sys.stderr.isatty():
         show = _progress_printer(sys.stderr)
@@ -161,22 +171,45 @@ def _cmd_run(args) -> int:
         resumed = f" (resumed at t = {result.resumed_from:g})" if result.resumed_from is not None else ""
         print(
             f"completed: {case.name}{resumed} to t = {result.t:g} in {result.steps_accepted} steps "
-            f"({result.steps_rejected} rejected){_remeshes(result)}, wall {result.wall_time:.1f} s; "
+            f"({result.steps_rejected} rejected){_remeshes(result)}, wall {result.wall_time:.1f} s"
+            f"{_mesh_source(result)}; "
             f"results in {out}/result.pvd"
         )
     return EXIT_OK
 
 
+#: ``check`` warns when an element's quality is below this (presets: 0.29-0.46)
+QUALITY_WARNING = 0.1
+
+
 def _cmd_check(args) -> int:
     from .case import load_case
     from .simulation import mesh_summary
+    from .surfaces import surface_of
 
     case = load_case(args.case, args.overrides)
     _, s, sim = mesh_summary(case)
     print(f"case {case.name}: {len(case.species)} species ({', '.join(case.species)}), valid")
+    pieces = f", {s.components} separate pieces" if s.components > 1 else ""
     print(
-        f"mesh: {s.n_vertices} vertices, {s.n_elements} tetrahedra, quality min {s.min_quality:.3f} mean {s.mean_quality:.3f}"
+        f"mesh: {s.n_vertices} vertices, {s.n_elements} tetrahedra{pieces}, "
+        f"quality min {s.min_quality:.3f} mean {s.mean_quality:.3f}"
     )
+    if s.min_quality < QUALITY_WARNING:
+        print(
+            f"warning: the worst element has quality {s.min_quality:.3f}, below {QUALITY_WARNING:g}: such slivers "
+            "make steps stiff and gradients inaccurate; try a smaller geometry.maxh or, for a surface file, "
+            "geometry.repair = true"
+        )
+    surface = surface_of(case.geometry)
+    if surface is not None:
+        mesh_volume = sum(d["volume"] for d in s.domains.values())
+        print(
+            f"surface: {surface.n_components} closed component{'s' if surface.n_components > 1 else ''}, "
+            f"enclosing {surface.volume:.6g}; the mesh fills {mesh_volume:.6g} ({mesh_volume / surface.volume:.2%})"
+        )
+        for change in surface.repairs:
+            print(f"  repaired: {change}")
     print("domains:")
     for name, d in s.domains.items():
         print(

@@ -228,8 +228,9 @@ def mesh_size(geometry: Geometry) -> float:
     return float(geometry.maxh if geometry.maxh is not None else b.default_maxh(options))
 
 
-def build_mesh(geometry: Geometry):
-    """Build the NGSolve mesh of a case's geometry.
+def build_mesh(geometry: Geometry, cache: bool = True):
+    """Build the NGSolve mesh of a case's geometry (from the mesh cache if it is there,
+    see :mod:`ngorgano.meshcache`).
 
     Raises
     ------
@@ -238,13 +239,26 @@ def build_mesh(geometry: Geometry):
     GeometryError
         When Netgen fails to build or mesh the shape.
     """
-    import ngsolve as ngs
-    from netgen import occ
+    return build_mesh_timed(geometry, cache)[0]
+
+
+def build_mesh_timed(geometry: Geometry, cache: bool = True):
+    """:func:`build_mesh`, and the :class:`~ngorgano.meshcache.MeshSource` that says whether
+    the mesh was built or came from the cache, and how long that took."""
+    from . import meshcache
 
     geometry = with_preset(geometry)
     b, options = resolve(geometry)
-    shape = b.build(options)  # validates the options
     maxh = mesh_size(geometry)
+    k = meshcache.key(b.kind, maxh, options) if cache else None
+    return meshcache.timed(lambda: _generate(b, options, maxh), k)
+
+
+def _generate(b: Builder, options: dict[str, Any], maxh: float):
+    import ngsolve as ngs
+    from netgen import occ
+
+    shape = b.build(options)  # validates the options
     geo = occ.OCCGeometry(shape) if isinstance(shape, occ.TopoDS_Shape) else shape
     try:
         ngmesh = geo.GenerateMesh(maxh=maxh)
@@ -257,6 +271,10 @@ def build_mesh(geometry: Geometry):
     mesh = ngs.Mesh(ngmesh)
     if mesh.ne == 0:
         raise GeometryError(f"geometry: meshing kind '{b.kind}' with maxh = {maxh:g} produced no elements")
+    if b.kind == "surface":  # Netgen leaves slivers in meshes of scanned surfaces
+        from .remesh import improve_mesh
+
+        improve_mesh(mesh)
     return mesh
 
 
@@ -341,6 +359,7 @@ class MeshSummary:
     boundaries: dict[str, dict[str, Any]]  # name -> {"area", "triangles", "between": [domain names]}
     min_quality: float
     mean_quality: float
+    components: int = 1  # connected pieces of the volume mesh (sharing at least a vertex)
 
 
 def summarize(mesh) -> MeshSummary:
@@ -379,7 +398,21 @@ def summarize(mesh) -> MeshSummary:
         boundaries=boundaries,
         min_quality=float(quality.min()),
         mean_quality=float(quality.mean()),
+        components=_pieces(tets, mesh.nv),
     )
+
+
+def _pieces(tets: np.ndarray, nv: int) -> int:
+    """Connected pieces of a tetrahedral mesh (tetrahedra sharing a vertex are connected)."""
+    import scipy.sparse as sp
+    from scipy.sparse.csgraph import connected_components
+
+    i = np.repeat(tets[:, 0], 3)
+    j = tets[:, 1:].ravel()
+    graph = sp.coo_matrix((np.ones(len(i)), (i, j)), shape=(nv, nv))
+    used = np.unique(tets)
+    n, labels = connected_components(graph, directed=False)
+    return len(np.unique(labels[used]))
 
 
 # organ shapes and surface files register themselves on import

@@ -41,6 +41,14 @@ def package_versions() -> dict[str, str]:
     return out
 
 
+def _surface_repairs(case) -> list[str] | None:
+    """What ``geometry.repair`` changed in a surface file (None for other geometries)."""
+    from .surfaces import surface_of
+
+    surface = surface_of(case.geometry)
+    return None if surface is None else list(surface.repairs)
+
+
 class History(Observer):
     """One row per output time: t, dt, mesh size, volume, area, quality, masses."""
 
@@ -123,7 +131,14 @@ class RunDirectory(Observer):
             "source": str(sim.case.source) if sim.case.source else None,
             "versions": package_versions(),
             "scheme": sim.scheme.name,
-            "mesh": {"n_vertices": sim.disc.nv, "n_elements": sim.mesh.ne},
+            "mesh": {
+                "n_vertices": sim.disc.nv,
+                "n_elements": sim.mesh.ne,
+                # built, from the mesh cache, or given by the caller (None)
+                "source": None if sim.mesh_source is None else sim.mesh_source.source,
+                "seconds": None if sim.mesh_source is None else sim.mesh_source.seconds,
+                "surface_repairs": _surface_repairs(sim.case),
+            },
             "start": datetime.now(UTC).isoformat(timespec="seconds"),
             "status": "running",
         }

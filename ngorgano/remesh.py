@@ -34,7 +34,7 @@ import numpy as np
 
 from .errors import MeshQualityError
 from .geometry import element_quality, surface_triangles, tetrahedra, vertex_normals, vertices
-from .triangulation import Remesher, Triangulation, features
+from .triangulation import Remesher, SurfaceIndex, Triangulation, features
 
 #: fresh elements below this quality have their free vertices moved to improve them
 SLIVER_TARGET = 0.4
@@ -208,6 +208,30 @@ def improve_slivers(
                             best, p0, improved = q, points[v].copy(), True
                             moves += 1
                     points[v] = p0
+    return moves
+
+
+def improve_mesh(mesh) -> int:
+    """The sliver improvement of a remesh (:func:`improve_slivers` to :data:`SLIVER_TARGET`)
+    applied to a freshly generated mesh: interior vertices move freely, boundary vertices off
+    the shape's features slide on its boundary triangulation. Moves the mesh's vertices in
+    place; returns the number of moves."""
+    x = vertices(mesh).copy()
+    tets = tetrahedra(mesh)[0]
+    if element_quality(x, tets).min() >= SLIVER_TARGET:
+        return 0
+    tri, used = boundary(mesh, has_folds(mesh))
+    on_boundary = np.zeros(len(x), bool)
+    on_boundary[used] = True
+    smooth = np.flatnonzero(features(tri).kind == 0)
+    labels = np.empty(len(tri.points), np.int64)
+    labels[tri.tris.ravel()] = np.repeat(tri.labels, 3)
+    normals = vertex_normals(tri.points, tri.tris, len(tri.points))[smooth]
+    slide = (used[smooth], labels[smooth], SurfaceIndex(tri), normals)
+    moves = improve_slivers(x, tets, on_boundary, SLIVER_TARGET, slide)
+    if moves:
+        mesh.ngmesh.Coordinates()[:] = x
+        mesh.ngmesh.Update()
     return moves
 
 

@@ -31,8 +31,9 @@ from . import remesh as _remesh
 from .case import Case
 from .discretization import Discretization
 from .errors import CaseError, GeometryError, MeshQualityError, NgorganoError, NumericalError
-from .geometry import build_mesh, element_quality, mesh_size, summarize, triangle_areas
+from .geometry import build_mesh, build_mesh_timed, element_quality, mesh_size, summarize, triangle_areas
 from .growth import Growth, make_growth
+from .meshcache import MeshSource
 from .model import Model, build_model
 from .stability import ModeLimiter
 from .steppers import Scheme, StepResult, get_scheme
@@ -113,8 +114,10 @@ class Simulation:
     def __init__(self, case: Case, mesh=None, observers: Iterable[Observer] = ()):
         self.case = case
         supplied = mesh
+        #: where the first mesh came from (None: the caller's)
+        self.mesh_source: MeshSource | None = None
         if mesh is None:
-            mesh = build_mesh(case.geometry)
+            mesh, self.mesh_source = build_mesh_timed(case.geometry)
         elif case.growth.kind is not None:  # the run moves its mesh: leave the caller's alone
             import ngsolve as ngs
 

@@ -7,15 +7,23 @@ Keys
 ----
 file
     Path of the surface (relative paths are taken from the current directory; the case
-    loader makes them relative to the case file). STL (ascii or binary) is read here;
-    every other format goes through meshio (OBJ, PLY, OFF, VTK, VTU, VTP, ...). Quads and
-    polygons are split into triangles; files with volume cells are refused.
+    loader makes them relative to the case file). STL (ascii or binary) and Wavefront OBJ
+    (``v`` and ``f`` lines; texture coordinates, normals, groups and materials are ignored)
+    are read here; every other format goes through meshio (PLY, OFF, VTK, VTU, VTP, ...).
+    Quads and polygons are split into triangles; files with volume cells are refused.
 scale = 1
     Factor applied to the coordinates (e.g. 0.001 to turn micrometres into millimetres).
+    Messages give locations in the file's own units.
 merge_tolerance = 1e-9
     Vertices closer than this fraction of the bounding-box diagonal are merged (STL is
     a triangle soup: each triangle carries its own copies of its vertices). 0 merges only
     identical coordinates.
+repair = false
+    Fix what scans and exports routinely get wrong before checking (see
+    :func:`repair_surface`): merge close vertices, drop or collapse degenerate triangles,
+    remove duplicate triangles, close holes up to :data:`HOLE_SIZE` of the diagonal, make
+    the orientation consistent. What was changed is reported (``check``, ``run``,
+    ``run.json``'s ``mesh.surface_repairs``).
 
 The default ``maxh`` is the bounding-box diagonal / 15 (of the scaled surface). Netgen
 remeshes the surface to ``maxh``: the new vertices lie on the given triangles, so the
@@ -23,9 +31,12 @@ mesh of a convex shape is slightly smaller than the polyhedron in the file.
 
 Checks
 ------
-Before Netgen sees the surface it is checked with numpy; every failure names the file and
-what was found, e.g. ``geometry.file: lung.stl: open surface: 12 edges belong to only one
-triangle (e.g. the edge from (0.1, 0, 1) to (0.2, 0, 1))``.
+Before Netgen sees the surface it is checked with numpy. Every problem of its topology is
+reported in one message, each with its count and an example location in the file's units,
+e.g. ``geometry.file: heart.stl: 3 problems: 29 duplicate triangles (...; e.g. at (1.2, 0,
+3)); open surface: 12 edges belong to only one triangle, around 2 holes (e.g. the edge from
+(0.1, 0, 1) to (0.2, 0, 1)); inconsistently oriented surface: ...``. Self-intersections are
+looked for once the topology is sound.
 
 * :class:`~ngorgano.errors.CaseError` (the file is not a usable input): the file is
   missing or unreadable, is not a surface (unknown format, garbage, volume cells, 2D
@@ -60,12 +71,14 @@ between two triangles sharing an edge. Netgen may then fail (a
 
 :func:`load_surface` gives the checked :class:`Surface` (cached by path, modification
 time and options); the builder returns a :class:`SurfaceGeometry` whose
-``GenerateMesh(maxh)`` gives the named Netgen mesh.
+``GenerateMesh(maxh)`` gives the named Netgen mesh. Its vertices are then moved to raise
+the worst elements' quality, as after a remesh (:func:`ngorgano.remesh.improve_mesh`).
 """
 
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import functools
 import io
 import math
@@ -82,7 +95,10 @@ from .case import _number
 from .errors import CaseError, GeometryError
 from .geometry import builder
 
-DEFAULTS = {"file": "", "scale": 1.0, "merge_tolerance": 1e-9}
+DEFAULTS = {"file": "", "scale": 1.0, "merge_tolerance": 1e-9, "repair": False}
+#: repair closes holes up to this radius (of the hole's bounding sphere), a fraction of the
+#: bounding-box diagonal
+HOLE_SIZE = 0.1
 MAXH_DIVISOR = 15.0  # default maxh = bounding-box diagonal / 15
 _AREA_TOL = 1e-12  # zero area: below this fraction of diagonal^2
 _CELLS_PER_TRIANGLE = 8  # broad phase: grid cells per triangle on average
@@ -100,6 +116,7 @@ class Surface:
     triangles: np.ndarray  # (nt, 3) int64, every vertex used
     n_components: int
     volume: float  # enclosed volume (cavities subtracted)
+    repairs: tuple[str, ...] = ()  # what geometry.repair changed, one phrase each
 
     @property
     def diagonal(self) -> float:
@@ -163,7 +180,7 @@ class SurfaceGeometry:
 # --------------------------------------------------------------------------- builder
 
 
-def _options(o: dict[str, Any]) -> tuple[Path, float, float]:
+def _options(o: dict[str, Any]) -> tuple[Path, float, float, bool]:
     file = o.get("file", "")
     if isinstance(file, os.PathLike):
         file = os.fspath(file)
@@ -179,10 +196,15 @@ def _options(o: dict[str, Any]) -> tuple[Path, float, float]:
         raise CaseError(
             f"geometry.merge_tolerance: must be < 0.01 (a fraction of the bounding-box diagonal), got {tol:g}"
         )
-    return Path(file).expanduser(), scale, tol
+    repair = o.get("repair", False)
+    if not isinstance(repair, bool):
+        raise CaseError(f"geometry.repair: expected true or false, got {repair!r}")
+    return Path(file).expanduser(), scale, tol, repair
 
 
-def load_surface(file: str | os.PathLike, scale: float = 1.0, merge_tolerance: float = 1e-9) -> Surface:
+def load_surface(
+    file: str | os.PathLike, scale: float = 1.0, merge_tolerance: float = 1e-9, repair: bool = False
+) -> Surface:
     """Read and check a closed surface; cached by path, modification time, size and options.
 
     Raises
@@ -193,7 +215,9 @@ def load_surface(file: str | os.PathLike, scale: float = 1.0, merge_tolerance: f
         The surface is open, non-manifold, inconsistently oriented, degenerate or
         self-intersecting.
     """
-    path, scale, tol = _options({"file": file, "scale": scale, "merge_tolerance": merge_tolerance})
+    path, scale, tol, repair = _options(
+        {"file": file, "scale": scale, "merge_tolerance": merge_tolerance, "repair": repair}
+    )
     try:
         st = path.stat()
     except FileNotFoundError:
@@ -202,26 +226,45 @@ def load_surface(file: str | os.PathLike, scale: float = 1.0, merge_tolerance: f
         raise CaseError(f"geometry.file: {path}: cannot read the file: {exc.strerror}") from None
     if path.is_dir():
         raise CaseError(f"geometry.file: {path}: is a directory, expected a surface file")
-    return _load_cached(str(path), str(path.resolve()), st.st_mtime_ns, st.st_size, scale, tol)
+    return _load_cached(str(path), str(path.resolve()), st.st_mtime_ns, st.st_size, scale, tol, repair)
 
 
 @functools.lru_cache(maxsize=8)
-def _load_cached(shown: str, resolved: str, mtime_ns: int, size: int, scale: float, tol: float) -> Surface:
+def _load_cached(
+    shown: str, resolved: str, mtime_ns: int, size: int, scale: float, tol: float, repair: bool
+) -> Surface:
     path = Path(shown)
-    soup = read_triangles(path)
-    return check_surface(soup * scale, path, merge_tolerance=tol)
+    soup = read_triangles(path) * scale
+    changes: tuple[str, ...] = ()
+    if repair:
+        soup, changes = repair_surface(soup, tol, scale)
+    surface = check_surface(soup, path, merge_tolerance=tol, scale=scale)
+    return dataclasses.replace(surface, repairs=changes) if repair else surface
+
+
+def surface_of(geometry) -> Surface | None:
+    """The checked (and, with ``repair``, repaired) surface of a case's geometry section if
+    it is of kind ``surface``, else ``None`` (read once: :func:`load_surface` caches it)."""
+    from .geometry import resolve, with_preset
+
+    geometry = with_preset(geometry)
+    if geometry.kind != "surface":
+        return None
+    _, o = resolve(geometry)
+    path, scale, tol, repair = _options(o)
+    return load_surface(path, scale, tol, repair)
 
 
 def _default_maxh(o: dict[str, Any]) -> float:
-    path, scale, tol = _options(o)
-    return load_surface(path, scale, tol).diagonal / MAXH_DIVISOR
+    path, scale, tol, repair = _options(o)
+    return load_surface(path, scale, tol, repair).diagonal / MAXH_DIVISOR
 
 
 @builder("surface", DEFAULTS, _default_maxh)
 def _surface(o: dict[str, Any]):
     """Closed triangulated surface read from ``file`` (STL, OBJ, PLY, ...): domain ``tissue``, boundary ``surface``."""
-    path, scale, tol = _options(o)
-    return SurfaceGeometry(load_surface(path, scale, tol))
+    path, scale, tol, repair = _options(o)
+    return SurfaceGeometry(load_surface(path, scale, tol, repair))
 
 
 # --------------------------------------------------------------------------- reading
@@ -241,12 +284,12 @@ _FACET_WORD = re.compile(rb"\bfacet\b", re.IGNORECASE)
 def read_triangles(path: Path) -> np.ndarray:
     """The triangles of a surface file as an (n, 3, 3) float64 array (a triangle soup)."""
     where = f"geometry.file: {path}"
-    if path.suffix.lower() == ".stl":
+    if path.suffix.lower() in (".stl", ".obj"):
         try:
             data = path.read_bytes()
         except OSError as exc:
             raise CaseError(f"{where}: cannot read the file: {exc.strerror}") from None
-        soup = _parse_stl(data, where)
+        soup = _parse_stl(data, where) if path.suffix.lower() == ".stl" else _parse_obj(data, where)
     else:
         soup = _read_meshio(path, where)
     if len(soup) == 0:
@@ -302,6 +345,47 @@ def _ascii_stl(data: bytes, where: str) -> np.ndarray:
     except ValueError as exc:
         raise CaseError(f"{where}: invalid ascii STL: {_one_line(exc)}") from None
     return xyz.reshape(-1, 3, 3)
+
+
+def _parse_obj(data: bytes, where: str) -> np.ndarray:
+    """Wavefront OBJ: ``v`` lines and the vertex part of ``f`` lines (``f 1/1/1 2/2/2 ...``,
+    negative indices counting back from the last vertex); texture coordinates, normals,
+    groups, materials and everything else are ignored. Polygons become fans of triangles."""
+    text = data.decode("utf-8", errors="replace")
+    points: list[list[float]] = []
+    faces: list[tuple[int, ...]] = []
+    for number, line in enumerate(text.splitlines(), start=1):
+        parts = line.split("#", 1)[0].split()
+        if not parts:
+            continue
+        if parts[0] == "v":
+            try:
+                points.append([float(c) for c in parts[1:4]])
+            except ValueError:
+                raise CaseError(
+                    f"{where}: line {number}: a vertex needs three numbers, got {line.strip()!r}"
+                ) from None
+            if len(points[-1]) != 3:
+                raise CaseError(f"{where}: line {number}: a vertex needs three numbers, got {line.strip()!r}")
+        elif parts[0] == "f":
+            try:
+                ids = [int(p.split("/", 1)[0]) for p in parts[1:]]
+            except ValueError:
+                raise CaseError(
+                    f"{where}: line {number}: a face needs vertex numbers, got {line.strip()!r}"
+                ) from None
+            n = len(points)
+            ids = [i - 1 if i > 0 else n + i for i in ids]  # 1-based, or relative to this line
+            if len(ids) < 3 or any(not 0 <= i < n for i in ids):
+                raise CaseError(
+                    f"{where}: line {number}: a face needs three or more existing vertices, got {line.strip()!r}"
+                )
+            faces.append(tuple(ids))
+    if not faces:
+        raise CaseError(f"{where}: not a surface: the file has no faces ('f' lines)")
+    xyz = np.array(points, dtype=np.float64)
+    tris = [(f[0], f[i], f[i + 1]) for f in faces for i in range(1, len(f) - 1)]
+    return xyz[np.array(tris, dtype=np.int64)]
 
 
 _SURFACE_CELLS = {"triangle", "triangle6", "triangle7", "quad", "quad8", "quad9", "polygon"}
@@ -440,14 +524,195 @@ def _merge_vertices(pts: np.ndarray, tol: float) -> tuple[np.ndarray, np.ndarray
     return upts, exact
 
 
+def _fill_small_holes(
+    points: np.ndarray, tris: np.ndarray, max_radius: float
+) -> tuple[np.ndarray, np.ndarray, int, int, int]:
+    """Close each simple loop of open edges whose vertices lie within ``max_radius`` of their
+    centroid by a fan of triangles around a new vertex at the centroid (facing the way the
+    loop's triangles do). Returns the points, triangles, holes closed, triangles added and
+    loops left open."""
+    start, end = tris.reshape(-1), tris[:, [1, 2, 0]].reshape(-1)
+    key = np.minimum(start, end) * len(points) + np.maximum(start, end)
+    _, first, counts = np.unique(key, return_index=True, return_counts=True)
+    open_ = first[counts == 1]
+    if not len(open_):
+        return points, tris, 0, 0, 0
+    # walk each hole against its triangles' direction: the new triangle has edge b -> a
+    nxt: dict[int, int] = {}
+    simple = True
+    for a, b in zip(start[open_], end[open_], strict=True):
+        if int(b) in nxt:
+            simple = False
+        nxt[int(b)] = int(a)
+    new_points, new_tris, closed, left, seen = [], [], 0, 0, set()
+    for v0 in list(nxt):
+        if v0 in seen:
+            continue
+        loop, v = [], v0
+        while v in nxt and v not in seen:
+            seen.add(v)
+            loop.append(v)
+            v = nxt[v]
+        if v != v0 or len(loop) < 3 or not simple:
+            left += 1
+            continue
+        ring = points[loop]
+        centre = ring.mean(axis=0)
+        if np.linalg.norm(ring - centre, axis=1).max() > max_radius:
+            left += 1
+            continue
+        c = len(points) + len(new_points)
+        new_points.append(centre)
+        new_tris += [(loop[i], loop[(i + 1) % len(loop)], c) for i in range(len(loop))]
+        closed += 1
+    if not closed:
+        return points, tris, 0, 0, left
+    points = np.vstack([points, np.array(new_points)])
+    tris = np.vstack([tris, np.array(new_tris, np.int64)])
+    return points, tris, closed, len(new_tris), left
+
+
+def _holes(tris: np.ndarray) -> int:
+    """How many loops of open edges (edges of one triangle) a triangulation has."""
+    tris = np.asarray(tris, np.int64)
+    start, end = tris.reshape(-1), tris[:, [1, 2, 0]].reshape(-1)
+    key = np.minimum(start, end) * (int(tris.max()) + 1) + np.maximum(start, end)
+    _, first, counts = np.unique(key, return_index=True, return_counts=True)
+    open_ = first[counts == 1]
+    return _boundary_loops(start[open_], end[open_]) if len(open_) else 0
+
+
+def _boundary_loops(start: np.ndarray, end: np.ndarray) -> int:
+    """How many loops the open edges (start -> end) form (connected groups of vertices)."""
+    nodes, idx = np.unique(np.concatenate([start, end]), return_inverse=True)
+    idx = idx.reshape(-1)
+    labels = _components(len(nodes), idx[: len(start)], idx[len(start) :])
+    return int(labels.max()) + 1
+
+
 def _signed_volumes(v: np.ndarray) -> np.ndarray:
     """Signed volume contribution of each triangle (v: (n, 3, 3)) w.r.t. the origin."""
     return np.einsum("ij,ij->i", v[:, 0], np.cross(v[:, 1], v[:, 2])) / 6.0
 
 
-def check_surface(soup: np.ndarray, path: Path, merge_tolerance: float = 1e-9) -> Surface:
-    """Merge the vertices of a triangle soup and check it bounds a volume; orient it outwards."""
+def _parity(tris: np.ndarray) -> np.ndarray:
+    """+1 where (a, b, c) is an even permutation of its sorted vertices, -1 where odd."""
+    a, b, c = tris.T
+    return np.where(((a < b) & (b < c)) | ((b < c) & (c < a)) | ((c < a) & (a < b)), 1, -1)
+
+
+def repair_surface(
+    soup: np.ndarray, merge_tolerance: float, scale: float = 1.0
+) -> tuple[np.ndarray, tuple[str, ...]]:
+    """Fix what scans and exports routinely get wrong; return the new soup and what changed.
+
+    In order: vertices closer than ``merge_tolerance`` of the diagonal are merged (numpy);
+    triangles with a repeated vertex are dropped; zero-area triangles are collapsed along
+    their shortest edge; duplicate triangles are removed (one kept, none where the copies
+    face opposite ways, i.e. an internal double wall); holes whose rim lies within
+    :data:`HOLE_SIZE` of the diagonal of its centroid are closed by a fan around the
+    centroid; the orientation is made consistent across every edge (VTK's
+    ``vtkPolyDataNormals`` through pyvista); :func:`check_surface` then turns each component
+    outwards. VTK is already a dependency and propagates orientation robustly (pymeshlab
+    would add a large binary dependency, trimesh a second mesh library for one call). Its
+    ``vtkFillHolesFilter`` was not used: its size criterion, a "bounding circumsphere
+    radius", did not match the holes' radius (a hole of radius 1.9 was filled only from a
+    size of 5), and the fan keeps the limit exact.
+    """
+    import pyvista as pv
+
+    changes = []
+    pts = soup.reshape(-1, 3)
+    diag = float(np.linalg.norm(pts.max(axis=0) - pts.min(axis=0)))
+    exact = len(np.unique(_row_groups(pts)))
+    points, groups = _merge_vertices(pts, merge_tolerance * diag)
+    if len(points) < exact:
+        changes.append(f"merged {exact - len(points)} vertices closer than merge_tolerance to another")
+    tris = groups.reshape(-1, 3).astype(np.int64)
+
+    def drop_repeated(t: np.ndarray) -> np.ndarray:
+        return t[(t[:, 0] != t[:, 1]) & (t[:, 1] != t[:, 2]) & (t[:, 0] != t[:, 2])]
+
+    n0 = len(tris)
+    tris = drop_repeated(tris)
+    if len(tris) < n0:
+        changes.append(f"dropped {n0 - len(tris)} triangles with a repeated vertex")
+    collapsed = 0
+    for _ in range(10):  # zero-area triangles: collapse the shortest edge, drop what folds away
+        v = points[tris]
+        area = 0.5 * np.linalg.norm(np.cross(v[:, 1] - v[:, 0], v[:, 2] - v[:, 0]), axis=1)
+        flat = np.flatnonzero(area <= _AREA_TOL * diag**2)
+        if not len(flat):
+            break
+        target = np.arange(len(points))
+        for t in flat:
+            lengths = [np.linalg.norm(points[tris[t, k]] - points[tris[t, (k + 1) % 3]]) for k in range(3)]
+            k = int(np.argmin(lengths))
+            a, b = target[tris[t, k]], target[tris[t, (k + 1) % 3]]
+            if a != b:
+                target[target == max(a, b)] = min(a, b)
+        tris = drop_repeated(target[tris])
+        collapsed += len(flat)
+    if collapsed:
+        changes.append(f"collapsed {collapsed} zero-area triangles along their shortest edge")
+    key = np.sort(tris, axis=1)
+    _, inverse, counts = np.unique(key, axis=0, return_inverse=True, return_counts=True)
+    inverse = inverse.reshape(-1)
+    if (counts > 1).any():
+        net = np.bincount(inverse, weights=_parity(tris), minlength=len(counts))
+        keep = np.zeros(len(tris), bool)
+        seen = np.zeros(len(counts), bool)
+        for i in np.argsort(inverse, kind="stable"):
+            g = inverse[i]
+            if not seen[g] and net[g] != 0 and np.sign(net[g]) == _parity(tris[i : i + 1])[0]:
+                keep[i], seen[g] = True, True
+        removed = len(tris) - int(keep.sum())
+        tris = tris[keep]
+        changes.append(f"removed {removed} duplicate triangles")
+    points, tris, closed, added, left = _fill_small_holes(points, tris, HOLE_SIZE * diag)
+    if closed:
+        more = f" ({left} larger than {HOLE_SIZE:g} of the diagonal left open)" if left else ""
+        changes.append(f"closed {closed} hole{'s' if closed != 1 else ''} with {added} triangles{more}")
+    faces = np.hstack([np.full((len(tris), 1), 3), tris]).ravel()
+    mesh = pv.PolyData(points, faces)
+    mesh = mesh.triangulate()
+    before = mesh.faces.reshape(-1, 4)[:, 1:].copy()
+    oriented = mesh.compute_normals(
+        cell_normals=False,
+        point_normals=True,
+        split_vertices=False,
+        consistent_normals=True,
+        auto_orient_normals=False,
+    )
+    after_tris = oriented.faces.reshape(-1, 4)[:, 1:]
+    if len(after_tris) == len(before):
+        flipped = int((_parity(after_tris) != _parity(before)).sum())
+        # the larger part of a component sets its orientation; count the smaller side
+        if flipped:
+            changes.append(
+                f"reversed {min(flipped, len(before) - flipped)} triangles to make the orientation consistent"
+            )
+        tris = np.asarray(after_tris, np.int64)
+    else:  # pragma: no cover - VTK keeps the triangles
+        tris = before
+    points = np.asarray(oriented.points, np.float64)
+    return points[tris], tuple(changes)
+
+
+def check_surface(soup: np.ndarray, path: Path, merge_tolerance: float = 1e-9, scale: float = 1.0) -> Surface:
+    """Merge the vertices of a triangle soup and check it bounds a volume; orient it outwards.
+
+    ``soup`` is in the case's units (the file's times ``scale``); the messages give
+    coordinates in the file's own units. Every problem of the surface's topology
+    (degenerate and duplicate triangles, open and non-manifold edges, inconsistent
+    orientation, non-manifold vertices) is reported in one :class:`GeometryError`, each with
+    its count and an example location.
+    """
     where = f"geometry.file: {path}"
+
+    def fmt(p: np.ndarray) -> str:  # a location as the file has it
+        return _fmt(np.asarray(p) / scale)
+
     with np.errstate(over="ignore"):
         soup = soup.astype(np.float32).astype(np.float64)  # what Netgen will read from the binary STL
     if not np.isfinite(soup).all():
@@ -465,30 +730,35 @@ def check_surface(soup: np.ndarray, path: Path, merge_tolerance: float = 1e-9) -
     kept = (tris[:, 0] != tris[:, 1]) & (tris[:, 1] != tris[:, 2]) & (tris[:, 0] != tris[:, 2])
     file_index = np.flatnonzero(kept)  # for messages: triangle numbers in the file
     tris, soup = tris[kept], soup[kept]
-    nt = len(tris)
-    if nt == 0:
+    if len(tris) == 0:
         raise GeometryError(f"{where}: degenerate surface: every triangle has a repeated vertex")
 
-    # degenerate and duplicate triangles
+    problems = []
+    # degenerate and duplicate triangles (duplicates are left out of the edge checks below)
     v = points[tris] - center
     area = 0.5 * np.linalg.norm(np.cross(v[:, 1] - v[:, 0], v[:, 2] - v[:, 0]), axis=1)
     degenerate = area <= _AREA_TOL * diag**2
     if degenerate.any():
         k = int(degenerate.sum())
         first = int(np.flatnonzero(degenerate)[0])
-        raise GeometryError(
-            f"{where}: degenerate surface: {k} triangle{'s have' if k > 1 else ' has'} zero area "
-            f"(first: triangle {int(file_index[first])}, counting from 0, at {_fmt(soup[first].mean(axis=0))})"
+        problems.append(
+            f"{k} degenerate triangle{'s' if k > 1 else ''} of zero area (e.g. triangle "
+            f"{int(file_index[first])}, counting from 0, at {fmt(soup[first].mean(axis=0))})"
         )
     key = np.sort(tris, axis=1)
     _, first_idx, counts = np.unique(key, axis=0, return_index=True, return_counts=True)
     if (counts > 1).any():
         k = int((counts - 1)[counts > 1].sum())
         first = int(first_idx[np.flatnonzero(counts > 1)[0]])
-        raise GeometryError(
-            f"{where}: {k} duplicate triangle{'s' if k > 1 else ''} (the same three vertices as another; "
-            f"e.g. at {_fmt(soup[first].mean(axis=0))})"
+        problems.append(
+            f"{k} duplicate triangle{'s' if k > 1 else ''} (the same three vertices as another; "
+            f"e.g. at {fmt(soup[first].mean(axis=0))})"
         )
+    keep = np.zeros(len(tris), bool)  # one of each set of duplicates (a flat one still closes)
+    keep[first_idx] = True
+    if not keep.all():
+        file_index, tris, soup, v = file_index[keep], tris[keep], soup[keep], v[keep]
+    nt = len(tris)
 
     # edges: closed, manifold, consistently oriented
     start = tris.reshape(-1)
@@ -497,21 +767,25 @@ def check_surface(soup: np.ndarray, path: Path, merge_tolerance: float = 1e-9) -
     ekey = a * len(points) + b
     order = np.argsort(ekey, kind="stable")
     uniq, estart, ecount = np.unique(ekey[order], return_index=True, return_counts=True)
-    problems = []
+    edge_problems = False
     if (ecount == 1).any():
         k = int((ecount == 1).sum())
         e = order[estart[np.flatnonzero(ecount == 1)[0]]]
+        loops = _boundary_loops(start[order[estart[ecount == 1]]], end[order[estart[ecount == 1]]])
         problems.append(
-            f"open surface: {k} edge{'s belong' if k > 1 else ' belongs'} to only one triangle "
-            f"(e.g. the edge from {_fmt(points[start[e]])} to {_fmt(points[end[e]])})"
+            f"open surface: {k} edge{'s belong' if k > 1 else ' belongs'} to only one triangle, "
+            f"around {loops} hole{'s' if loops > 1 else ''} (e.g. the edge from {fmt(points[start[e]])} "
+            f"to {fmt(points[end[e]])})"
         )
+        edge_problems = True
     if (ecount > 2).any():
         k = int((ecount > 2).sum())
         e = order[estart[np.flatnonzero(ecount > 2)[0]]]
         problems.append(
             f"non-manifold surface: {k} edge{'s are' if k > 1 else ' is'} shared by more than two "
-            f"triangles (e.g. the edge from {_fmt(points[start[e]])} to {_fmt(points[end[e]])})"
+            f"triangles (e.g. the edge from {fmt(points[start[e]])} to {fmt(points[end[e]])})"
         )
+        edge_problems = True
     pairs = np.flatnonzero(ecount == 2)
     h1, h2 = order[estart[pairs]], order[estart[pairs] + 1]  # the two half-edges of each edge
     same_dir = start[h1] == start[h2]
@@ -521,25 +795,30 @@ def check_surface(soup: np.ndarray, path: Path, merge_tolerance: float = 1e-9) -
         problems.append(
             f"inconsistently oriented surface: {k} edge{'s are' if k > 1 else ' is'} traversed in the same "
             f"direction by both of {'their' if k > 1 else 'its'} triangles (e.g. the edge from "
-            f"{_fmt(points[start[e]])} to {_fmt(points[end[e]])}; make all normals point the same way)"
+            f"{fmt(points[start[e]])} to {fmt(points[end[e]])}; make all normals point the same way)"
         )
-    if problems:
-        raise GeometryError(f"{where}: " + "; ".join(problems))
 
-    # vertex manifoldness: the triangles around each vertex form one fan
-    # corner 3t+k sits at vertex tris[t, k]; half-edge 3t+k starts there and ends at corner 3t+(k+1)%3
-    nxt = (np.arange(3 * nt) // 3) * 3 + (np.arange(3 * nt) % 3 + 1) % 3
-    ci = np.concatenate([h1, nxt[h1]])
-    cj = np.concatenate([nxt[h2], h2])
-    fans = _components(3 * nt, ci, cj)
-    fan_vertex = np.zeros(fans.max() + 1, np.int64)
-    fan_vertex[fans] = start
-    vert, nfans = np.unique(fan_vertex, return_counts=True)
-    if (nfans > 1).any():
-        k = int((nfans > 1).sum())
+    if not edge_problems:
+        # vertex manifoldness: the triangles around each vertex form one fan
+        # corner 3t+k sits at vertex tris[t, k]; half-edge 3t+k starts there and ends at corner 3t+(k+1)%3
+        nxt = (np.arange(3 * nt) // 3) * 3 + (np.arange(3 * nt) % 3 + 1) % 3
+        ci = np.concatenate([h1, nxt[h1]])
+        cj = np.concatenate([nxt[h2], h2])
+        fans = _components(3 * nt, ci, cj)
+        fan_vertex = np.zeros(fans.max() + 1, np.int64)
+        fan_vertex[fans] = start
+        vert, nfans = np.unique(fan_vertex, return_counts=True)
+        if (nfans > 1).any():
+            k = int((nfans > 1).sum())
+            problems.append(
+                f"non-manifold surface: {k} vertex{'es' if k > 1 else ''} where separate sheets "
+                f"touch (e.g. at {fmt(points[vert[np.flatnonzero(nfans > 1)[0]]])})"
+            )
+    if problems:
+        units = "" if scale == 1.0 else " (coordinates as in the file, before geometry.scale)"
+        head = f"{len(problems)} problems: " if len(problems) > 1 else ""
         raise GeometryError(
-            f"{where}: non-manifold surface: {k} vertex{'es' if k > 1 else ''} where separate sheets "
-            f"touch (e.g. at {_fmt(points[vert[np.flatnonzero(nfans > 1)[0]]])})"
+            f"{where}: {head}" + "; ".join(problems) + units + "; geometry.repair = true fixes the usual ones"
         )
 
     # self-intersection
@@ -550,7 +829,7 @@ def check_surface(soup: np.ndarray, path: Path, merge_tolerance: float = 1e-9) -
         raise GeometryError(
             f"{where}: self-intersecting surface: {k} pair{'s' if k > 1 else ''} of triangles cross "
             f"(e.g. triangles {int(file_index[ti[0]])} and {int(file_index[tj[0]])}, counting from 0, "
-            f"near {_fmt(mid)})"
+            f"near {fmt(mid)})"
         )
 
     # components, nesting and orientation
@@ -561,7 +840,7 @@ def check_surface(soup: np.ndarray, path: Path, merge_tolerance: float = 1e-9) -
     if flat.any():
         c = int(np.flatnonzero(flat)[0])
         raise GeometryError(
-            f"{where}: a closed component encloses no volume (near {_fmt(soup[np.flatnonzero(comp == c)[0]][0])})"
+            f"{where}: a closed component encloses no volume (near {fmt(soup[np.flatnonzero(comp == c)[0]][0])})"
         )
     depth = _nesting_depth(v, tris, comp, ncomp) if ncomp > 1 else np.zeros(1, np.int64)
     want = np.where(depth % 2 == 0, 1.0, -1.0)

@@ -276,7 +276,9 @@ def plot_history(run: str | Path, out: str | Path | None = None, size: tuple[int
         raise CaseError(f"--out {out}: expected a .png file")
     h = read_history(run)
     t = h["t"]
-    remeshes = [e["t"] for e in _record(run).get("remesh_events", []) if "t" in e]
+    record = _record(run)
+    remeshes = [e["t"] for e in record.get("remesh_events", []) if "t" in e]
+    name = record.get("case", {}).get("name") or run.name
     dpi = 100
     fig, axes = plt.subplots(
         2, 2, figsize=(size[0] / dpi, size[1] / dpi), dpi=dpi, sharex=True, constrained_layout=True
@@ -304,7 +306,7 @@ def plot_history(run: str | Path, out: str | Path | None = None, size: tuple[int
     ax.semilogy(t[positive], h["dt"][positive], marker=".", color="C4")
     ax.set_ylabel("step size dt")
     ax.set_xlabel("t")
-    fig.suptitle(f"{run.name}: history ({len(t)} output times, {len(remeshes)} remeshes)")
+    fig.suptitle(f"{name}: history ({len(t)} output times, {len(remeshes)} remeshes)")
     out.parent.mkdir(parents=True, exist_ok=True)
     for ax in (axes[0, 0], axes[0, 1], axes[1, 0], twin):  # values, not offsets from a value
         ax.ticklabel_format(axis="y", useOffset=False)

@@ -7,7 +7,9 @@ renders the last frame:
 * ``limb_patterning``: AER-FGF, SHH and GREM1 on the dorsal-ventral mid-plane y = 0
   (grey: where a species is not defined, the ectoderm for SHH and GREM1);
 * ``limb_growth``: the mid-plane y = 0 with its mesh at t = 0 and at the end (after the
-  remeshes), coloured by AER-FGF.
+  remeshes), coloured by AER-FGF;
+* ``lung_growth``: ``ngorgano.render`` of every frame as a GIF (one colour scale across its
+  remeshes) and ``ngorgano.plot_history`` of its history.
 
 (``scripts/lung_growth.py`` renders the growing lung bud.)
 
@@ -86,13 +88,23 @@ def limb_growth(run: Path, png: Path) -> None:
     p.screenshot(str(png))
 
 
+def lung_growth(run: Path, gif: Path) -> None:
+    ngorgano.render(run, gif, field="R", size=(480, 360))
+    ngorgano.plot_history(run, gif.with_name("lung_growth_history.png"), size=(900, 600))
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--runs", type=Path, default=Path("runs"), help="run directories (default: runs)")
     args = ap.parse_args()
     pv.OFF_SCREEN = True
-    for case, render in (("lung_turing", lung), ("limb_patterning", limb), ("limb_growth", limb_growth)):
-        png = HERE / "figures" / f"{case}.png"
+    for case, render, suffix in (
+        ("lung_turing", lung, ".png"),
+        ("limb_patterning", limb, ".png"),
+        ("limb_growth", limb_growth, ".png"),
+        ("lung_growth", lung_growth, ".gif"),
+    ):
+        png = HERE / "figures" / f"{case}{suffix}"
         render(ensure_run(case, args.runs), png)
         print(f"wrote {png.relative_to(HERE.parent)}")
 

@@ -120,7 +120,8 @@ def test_obj_meshes_with_default_maxh_and_named_regions(ellipsoid_files):
 
 def test_builder_is_registered_with_its_keys():
     b = BUILDERS["surface"]
-    assert set(b.defaults) == {"file", "scale", "merge_tolerance"}
+    assert set(b.defaults) == {"file", "scale", "merge_tolerance", "repair"}
+    assert b.defaults["repair"] is False
     assert b.defaults["scale"] == 1.0
     assert "tissue" in b.doc and "surface" in b.doc
 
@@ -274,7 +275,10 @@ def test_zero_area_triangle(tmp_path):
     tris = np.array([[0, 2, 1], [0, 3, 2], [1, 2, 3], [0, 4, 3], [4, 1, 3], [0, 1, 4]])
     with np.errstate(invalid="ignore", divide="ignore"):  # the writer normalizes a zero normal
         path = write_stl(tmp_path / "flat.stl", points, tris)
-    assert "degenerate surface: 1 triangle has zero area (first: triangle 5" in geometry_error(path)
+    assert (
+        "1 degenerate triangle of zero area (e.g. triangle 5, counting from 0, at (0.5, 0, 0))"
+        in geometry_error(path)
+    )
 
 
 def test_duplicate_triangle(tmp_path):
