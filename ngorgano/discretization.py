@@ -26,7 +26,7 @@ from collections.abc import Callable
 
 import numpy as np
 
-from .errors import CaseError
+from .errors import CaseError, NumericalError
 from .geometry import surface_triangles, tetrahedra, triangle_areas, vertices
 from .model import Model
 from .threads import parallel
@@ -54,6 +54,7 @@ def vertex_intrules(ngs) -> dict:
 CG_ALWAYS_UNTIL = 5.0
 CG_FIRST_UNTIL = 1e3
 LAZY_USES = 16
+CG_MAXITER = 5000
 LARGE_MESH = 15_000  # vertices
 
 
@@ -112,6 +113,8 @@ class Discretization:
         self._vec_in = self.stiffness.CreateColVector()
         self._vec_out = self.stiffness.CreateColVector()
         self.factorizations = 0
+        #: CG solves that stopped at their iteration limit and were solved directly instead
+        self.fallbacks: list[dict] = []
         # material coordinates X0, Y0, Z0: the vertex positions at t = 0 (the tissue moves with the mesh)
         self.material = vertices(mesh).copy()
         self.set_points(self.material.copy())
@@ -374,7 +377,9 @@ class _System:
 
     def _cg(self):
         tol = 1e-12 if self.disc.linear == "cg" else 1e-14
-        return self.disc.ngs.la.CGSolver(self.mat, self.mat.CreateSmoother(self.free), tol=tol, maxiter=5000)
+        return self.disc.ngs.la.CGSolver(
+            self.mat, self.mat.CreateSmoother(self.free), tol=tol, maxiter=CG_MAXITER
+        )
 
     def __call__(self, b: np.ndarray, g: np.ndarray | None = None) -> np.ndarray:
         disc, dofs = self.disc, self.dofs
@@ -398,10 +403,56 @@ class _System:
         self.rhs.FV().NumPy()[:] = r
         with parallel():
             self.sol.data = self.inv * self.rhs
+        if not self.direct and not cg_converged(self.inv) and np.isfinite(r).all():
+            self._not_converged()
         x[:] += self.sol.FV().NumPy()
         if len(dofs):
             x[dofs] = g if g is not None else 0.0
         return x
+
+    def _not_converged(self) -> None:
+        """A CG solve stopped at its iteration limit: factorize and solve again (``linear =
+        "direct"``, recorded in :attr:`Discretization.fallbacks`), or raise (``"cg"``)."""
+        disc = self.disc
+        name = disc.model.names[self.species]
+        it, residual = self.inv.iterations, cg_residual(self.inv)
+        what = f"the CG solve of M_L + {self.c:.4g}·K for species '{name}'"
+        if disc.linear == "cg":
+            raise NumericalError(
+                f"{what} did not converge in {it} iterations (relative residual {residual:.3g} > "
+                f"{self.inv.tol:g}); try solver.linear = 'direct'",
+                species=name,
+            )
+        disc.fallbacks.append(
+            {
+                "species": name,
+                "c": self.c,
+                "iterations": it,
+                "relative_residual": residual,
+                "solved": "direct",
+            }
+        )
+        self.inv, self.direct = self._factorize(), True
+        with parallel():
+            self.sol.data = self.inv * self.rhs
+
+
+def cg_residual(solver) -> float:
+    """The last residual of an NGSolve Krylov solve relative to its first."""
+    res = list(solver.residuals)
+    if not res or res[0] == 0:
+        return 0.0
+    return float(res[-1] / res[0])
+
+
+def cg_converged(solver) -> bool:
+    """Did an NGSolve Krylov solve reach its tolerance (``tol`` relative to the first
+    residual, or ``atol``), not merely its iteration limit?"""
+    res = list(solver.residuals)
+    if not res or res[0] == 0:
+        return True
+    target = max(res[0] * solver.tol if solver.tol is not None else 0.0, solver.atol or 0.0)
+    return bool(res[-1] <= target)
 
 
 def bit_array(n: int, cleared: np.ndarray):

@@ -36,13 +36,14 @@ from abc import ABC, abstractmethod
 import numpy as np
 
 from .case import Case, _suggest
-from .discretization import Discretization, bit_array
+from .discretization import Discretization, bit_array, cg_converged, cg_residual
 from .errors import CaseError
 from .geometry import vertex_normals
 
 #: up to this many unknowns the elastic mesh-motion matrix (constant: it lives on the
 #: reference mesh) is factorized once; beyond, CG from the previous solution is cheaper
 DIRECT_ELASTIC_DOFS = 60_000
+MOTION_MAXITER = 10_000  # CG iterations of the elastic mesh motion before a direct solve
 
 
 class Growth(ABC):
@@ -321,6 +322,7 @@ class _ElasticMotion(_LaplaceMotion):
         self.sol = self.mat.CreateColVector()
         self.last = np.zeros(3 * self.nv)
         self._unit: dict[int, float] = {}
+        self._free: dict[int, object] = {}  # each CG solver's free dofs (for a direct fallback)
         self.iterations = 0
         self.inv1 = self._cg(np.union1d(moving, fixed))
         self.inv2 = self._cg(np.union1d(np.union1d(moving, fixed), sliding)) if len(sliding) else None
@@ -345,7 +347,9 @@ class _ElasticMotion(_LaplaceMotion):
         if 3 * self.nv <= DIRECT_ELASTIC_DOFS:  # the reference matrix is constant: factor it once
             self.disc.factorizations += 1
             return self.mat.Inverse(free, inverse="sparsecholesky")
-        return self.ngs.la.CGSolver(self.mat, self.mat.CreateSmoother(free), tol=1e-10, maxiter=10000)
+        cg = self.ngs.la.CGSolver(self.mat, self.mat.CreateSmoother(free), tol=1e-10, maxiter=MOTION_MAXITER)
+        self._free[id(cg)] = free
+        return cg
 
     def extend(self, moving_disp: np.ndarray, slide, keep: bool = True) -> np.ndarray:
         last = self.last
@@ -370,6 +374,22 @@ class _ElasticMotion(_LaplaceMotion):
             inv.tol = 1e-10 if unit is None else 1e-30
         dx = self.rhs.CreateVector()
         dx.data = inv * self.rhs
+        if cg and not cg_converged(inv) and np.isfinite(self.rhs.FV().NumPy()).all():
+            # stopped at the iteration limit: factorize this system and solve it directly
+            self.disc.fallbacks.append(
+                {
+                    "species": None,
+                    "system": "mesh motion",
+                    "iterations": inv.iterations,
+                    "relative_residual": cg_residual(inv),
+                    "solved": "direct",
+                }
+            )
+            direct = self.mat.Inverse(self._free.pop(id(inv)), inverse="sparsecholesky")
+            self.disc.factorizations += 1
+            self.inv1, self.inv2 = (direct if s is inv else s for s in (self.inv1, self.inv2))
+            inv, cg = direct, False
+            dx.data = inv * self.rhs
         if cg:
             if unit is None and amp > 0 and not self.last.any():  # a zero guess: calibrate
                 self._unit[id(inv)] = inv.residuals[0] / amp

@@ -205,6 +205,7 @@ class RunDirectory(Observer):
                 "steps_accepted": sim.stats.accepted,
                 "steps_rejected": sim.stats.rejected,
                 "factorizations": sim.disc.factorizations,
+                "linear_fallbacks": sim.disc.fallbacks,
                 "positivity_clips": sim.stats.clips,
                 "largest_negative_clipped": sim.stats.clipped,
                 "steps_limited_by_growing_modes": sim.stats.mode_limited,

@@ -314,6 +314,10 @@ class Simulation:
                         result, geo_norm = self._attempt(h)
                 except np.linalg.LinAlgError:  # a singular stage matrix: the step is too large
                     result, geo_norm = StepResult(self.u, None, converged=False), 0.0
+                except NumericalError as exc:  # e.g. a linear solve that did not converge: say when
+                    if exc.t is not None:
+                        raise
+                    raise NumericalError(f"t = {self.t:.6g}: {exc}", t=self.t, species=exc.species) from None
                 finite = np.isfinite(result.u).all(axis=1)
                 bad = None if finite.all() else self.names[int(np.argmin(finite))]
                 if not tt.adaptive:
@@ -496,6 +500,7 @@ class Simulation:
         t1 = _clock.perf_counter()
         self._setup(self.case)
         event.setup_seconds = _clock.perf_counter() - t1
+        self.disc.fallbacks = old_disc.fallbacks  # the run's record, across meshes
         self.disc.material = material
         disc = self.disc
         ns = len(self.names)

@@ -154,3 +154,50 @@ def test_restricted_species_has_unknowns_on_its_domain_closure_only(two_tissues)
     # the restricted species' mass is the core's lumped mass; the others' the whole ball's
     assert disc.species_mass[disc.model.index("R")].sum() == pytest.approx(disc.domain_mass["core"].sum())
     assert disc.species_mass[disc.model.index("L")].sum() == pytest.approx(disc.mass.sum())
+
+
+def test_a_cg_solve_at_its_iteration_limit_falls_back_to_a_direct_solve(monkeypatch, tmp_path):
+    import json
+
+    import ngorgano
+    from ngorgano import discretization
+
+    monkeypatch.setattr(discretization, "CG_MAXITER", 2)
+    case = [
+        "geometry.maxh=0.3",
+        "time.t_end=0.01",
+        "output.every=0.01",
+        "time.dt=1e-3",
+        "time.adaptive=false",
+    ]
+    result = ngorgano.run("complex_formation", tmp_path / "run", overrides=case)
+    fallbacks = json.loads((tmp_path / "run" / "run.json").read_text())["linear_fallbacks"]
+    assert fallbacks, "the two-iteration CG cannot converge"
+    assert {f["solved"] for f in fallbacks} == {"direct"}
+    assert {f["iterations"] for f in fallbacks} == {2}
+    assert all(f["relative_residual"] > 1e-14 for f in fallbacks)
+    monkeypatch.setattr(discretization, "CG_MAXITER", 5000)
+    reference = ngorgano.run("complex_formation", overrides=case)
+    np.testing.assert_allclose(result.u, reference.u, rtol=1e-10, atol=1e-12)  # the same solution
+
+
+def test_a_cg_solve_at_its_iteration_limit_is_an_error_with_linear_cg(monkeypatch):
+    import ngorgano
+    from ngorgano import discretization
+    from ngorgano.errors import NumericalError
+
+    monkeypatch.setattr(discretization, "CG_MAXITER", 2)
+    case = [
+        "geometry.maxh=0.3",
+        "time.t_end=0.01",
+        "solver.linear='cg'",
+        "time.dt=1e-3",
+        "time.adaptive=false",
+    ]
+    with pytest.raises(NumericalError) as info:
+        ngorgano.run("complex_formation", overrides=case)
+    message = str(info.value)
+    assert message.startswith("t = 0: the CG solve of M_L + ")
+    assert "did not converge in 2 iterations (relative residual " in message
+    assert message.endswith("> 1e-12); try solver.linear = 'direct'")
+    assert info.value.t == 0.0 and info.value.species in ("L", "R", "C")
