@@ -11,7 +11,17 @@ from __future__ import annotations
 
 
 class NgorganoError(Exception):
-    """Base class of every error raised by ngorgano."""
+    """Base class of every error raised by ngorgano.
+
+    A message is one line: line breaks and other control characters that a value quoted in
+    it may carry (a ``--set`` value, a name read from a file) are written as escapes.
+    """
+
+    def __init__(self, message: object = "", *args: object):
+        text = str(message)
+        if any(ord(c) < 32 for c in text):
+            text = "".join(c.encode("unicode_escape").decode() if ord(c) < 32 else c for c in text)
+        super().__init__(text, *args)
 
 
 class CaseError(NgorganoError, ValueError):
