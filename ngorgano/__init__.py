@@ -19,7 +19,15 @@ from .case import (
     builtin_cases,
     load_case,
 )
-from .errors import CaseError, ExpressionError, GeometryError, MeshQualityError, NgorganoError, NumericalError
+from .errors import (
+    CaseError,
+    ExpressionError,
+    GeometryError,
+    MeshQualityError,
+    NgorganoError,
+    NumericalError,
+    OutputError,
+)
 from .geometry import build_mesh
 from .linearization import TuringReport, turing
 from .observers import Snapshots
@@ -39,6 +47,7 @@ __all__ = [
     "NgorganoError",
     "NumericalError",
     "Observer",
+    "OutputError",
     "OutputSettings",
     "Result",
     "Simulation",

@@ -66,14 +66,21 @@ def run(
         case = ck.adopt(case)
     history = History()
     obs: list[Observer] = [history]
+    directory = None
     if out is not None:
-        obs.append(RunDirectory(out, history, resumed=ck.run if ck is not None else None))
+        directory = RunDirectory(out, history, resumed=ck.run if ck is not None else None)
+        obs.append(directory)
     if progress is not None:
         obs.append(Progress(progress))
     obs.extend(observers)
     start = _clock.time()
-    with located(case):
-        sim = Simulation(case, mesh=mesh, observers=obs) if ck is None else ck.simulation(case, obs)
+    try:
+        with located(case):
+            sim = Simulation(case, mesh=mesh, observers=obs) if ck is None else ck.simulation(case, obs)
+    except BaseException:  # the run never started: free its directory
+        if directory is not None:
+            directory.close()
+        raise
     status, message = "completed", None
     try:
         sim.run()

@@ -1,6 +1,7 @@
 """The ``ngorgano`` command: a thin renderer over the public API.
 
-Exit codes: 0 success, 2 invalid case (or geometry), 3 numerical failure; 130 or 143 when
+Exit codes: 0 success, 2 invalid case (or geometry), 3 numerical failure, 4 the run
+directory could not be written (disk full, ...); 130 or 143 when
 Ctrl-C or SIGTERM stopped a run (``run.json`` says so; ``--resume`` continues it).
 """
 
@@ -16,9 +17,9 @@ import sys
 import traceback
 from pathlib import Path
 
-from .errors import CaseError, GeometryError, NgorganoError, NumericalError
+from .errors import CaseError, GeometryError, NgorganoError, NumericalError, OutputError
 
-EXIT_OK, EXIT_CASE, EXIT_NUMERICAL = 0, 2, 3
+EXIT_OK, EXIT_CASE, EXIT_NUMERICAL, EXIT_OUTPUT = 0, 2, 3, 4
 EXIT_INTERRUPTED, EXIT_TERMINATED = 130, 143  # 128 + SIGINT, 128 + SIGTERM
 
 
@@ -408,6 +409,11 @@ def main(argv: list[str] | None = None) -> int:
             traceback.print_exc()
         print(f"failed: {exc}", file=sys.stderr)
         return EXIT_NUMERICAL
+    except OutputError as exc:
+        if debug:
+            traceback.print_exc()
+        print(f"failed: {exc}", file=sys.stderr)
+        return EXIT_OUTPUT
     except NgorganoError as exc:  # pragma: no cover - every error has a class above
         print(f"error: {exc}", file=sys.stderr)
         return EXIT_CASE

@@ -45,5 +45,9 @@ class NumericalError(NgorganoError, RuntimeError):
         self.species = species
 
 
+class OutputError(NgorganoError, OSError):
+    """The run directory could not be written (disk full, permissions, in use by another run)."""
+
+
 class MeshQualityError(NumericalError):
     """Elements degraded or inverted and the run cannot continue."""

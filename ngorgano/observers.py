@@ -8,10 +8,12 @@ progress information to a callback (the CLI renders it).
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import io
 import json
 import math
+import os
 import platform
 import time as _clock
 from collections.abc import Callable
@@ -22,7 +24,7 @@ from pathlib import Path
 import numpy as np
 
 from . import checkpoint
-from .errors import CaseError
+from .errors import CaseError, OutputError
 from .geometry import cell_arrays
 from .io import atomic_write_text, write_pvd, write_vtu
 from .simulation import Observer, Simulation
@@ -96,6 +98,30 @@ class Snapshots(Observer):
         self.u.append(sim.u.copy())
 
 
+def _lock(directory: Path):
+    """An exclusive lock on ``directory`` for one run (released when the run ends or the
+    process dies); a :class:`CaseError` if another run holds it."""
+    import fcntl
+
+    path = directory / ".ngorgano.lock"
+    f = path.open("a+")
+    try:
+        fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        f.seek(0)
+        holder = f.read().strip() or "unknown"
+        f.close()
+        raise CaseError(
+            f"out: the run directory '{directory}' is in use by another run (process {holder}); "
+            "wait for it, or give another --out"
+        ) from None
+    f.seek(0)
+    f.truncate()
+    f.write(str(os.getpid()))
+    f.flush()
+    return f
+
+
 class RunDirectory(Observer):
     """Writes the run directory: frames, ``result.pvd``, ``history.csv``, ``run.json`` and,
     at every frame, ``checkpoint/`` (see :mod:`ngorgano.checkpoint`).
@@ -122,8 +148,30 @@ class RunDirectory(Observer):
             raise CaseError(
                 f"out: cannot write the run directory '{self.directory}': {exc.strerror or exc}"
             ) from None
+        self._lock = _lock(self.directory)
+
+    def close(self) -> None:
+        """Let other runs use the directory (at the end of a run, or when it could not start)."""
+        if self._lock is not None:
+            self._lock.close()
+            self._lock = None
+
+    def _written(self, sim: Simulation, write: Callable[[], None]) -> None:
+        """Run ``write``; an operating-system error (disk full, ...) stops the run with an
+        :class:`OutputError` that says what was kept."""
+        try:
+            write()
+        except OSError as exc:
+            where = Path(exc.filename).name if exc.filename else "its files"
+            raise OutputError(
+                f"out: cannot write {where} in '{self.directory}' at t = {sim.t:.6g}: {exc.strerror or exc}; "
+                "the frames written before are complete and listed in result.pvd"
+            ) from None
 
     def start(self, sim: Simulation) -> None:
+        self._written(sim, lambda: self._start(sim))
+
+    def _start(self, sim: Simulation) -> None:
         frames = self.directory / "frames"
         frames.mkdir(parents=True, exist_ok=True)
         self.record = {
@@ -160,6 +208,9 @@ class RunDirectory(Observer):
         self._write_record(sim)
 
     def frame(self, sim: Simulation) -> None:
+        self._written(sim, lambda: self._frame(sim))
+
+    def _frame(self, sim: Simulation) -> None:
         k = len(self.entries)
         name = f"frame_{k:05d}.vtu"
         tets, cells, names = cell_arrays(sim.mesh, sim.disc.points)
@@ -173,6 +224,9 @@ class RunDirectory(Observer):
         self._checkpoint(sim)
 
     def step(self, sim: Simulation) -> None:
+        self._written(sim, lambda: self._step(sim))
+
+    def _step(self, sim: Simulation) -> None:
         if len(sim.remesh_events) != len(self.record.get("remesh_events", ())):  # a remesh: record it now
             self._write_record(sim)
         every = sim.case.output.checkpoint_every
@@ -193,7 +247,14 @@ class RunDirectory(Observer):
     def finish(self, sim: Simulation, status: str, message: str | None) -> None:
         self.record["status"] = status
         self.record["message"] = message
-        self._write_record(sim)
+        try:
+            if status == "completed":
+                self._written(sim, lambda: self._write_record(sim))
+            else:
+                with contextlib.suppress(OSError):  # the failure is already being reported
+                    self._write_record(sim)
+        finally:
+            self.close()
 
     def _write_record(self, sim: Simulation) -> None:
         wall = _clock.time() - sim.stats.wall_start
