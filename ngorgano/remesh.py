@@ -84,6 +84,22 @@ def boundary(mesh, folds: bool = True) -> tuple[Triangulation, np.ndarray]:
     return Triangulation(vertices(mesh)[used], local[tris], np.asarray(index), folds=folds), used
 
 
+def self_crossing(tri: Triangulation) -> tuple[str, int] | None:
+    """Where a boundary triangulation crosses itself (a growth that folds the surface onto
+    itself), as ``("(x, y, z)", number of crossing pairs)``, or ``None``. Interfaces between
+    tissues count as part of the boundary; triangles sharing a vertex never count."""
+    from .surfaces import intersecting_pairs
+
+    x = tri.points
+    centre = 0.5 * (x.min(axis=0) + x.max(axis=0))
+    diag = float(np.linalg.norm(x.max(axis=0) - x.min(axis=0)))
+    i, j = intersecting_pairs(x - centre, tri.tris, diag)
+    if not len(i):
+        return None
+    p = 0.5 * (x[tri.tris[i[0]]].mean(axis=0) + x[tri.tris[j[0]]].mean(axis=0))
+    return "(" + ", ".join(f"{v:.4g}" for v in p) + ")", len(i)
+
+
 def has_folds(mesh) -> bool:
     """Does a boundary of the mesh fold sharply inside one face descriptor (an STL box,
     say)? Shapes built from CAD faces have their sharp edges between face descriptors;
@@ -286,6 +302,16 @@ def rebuild(
         When no attempt gives a valid mesh.
     """
     old, used = boundary(mesh, folds)
+    crossing = self_crossing(old)
+    if crossing is not None:
+        where, k = crossing
+        raise MeshQualityError(
+            f"t = {event.t:.6g}: the surface folds onto itself near {where}: {k} pair{'s' if k > 1 else ''} "
+            "of its triangles cross, so no mesh can fill it (the growth creases the surface there; "
+            "the frames so far are kept)",
+            t=event.t,
+            species=None,
+        )
     local = None if vertex_sizes is None else np.asarray(vertex_sizes, float)[used]
     attempts = (1.0, *RETRY_FACTORS)
     for k, factor in enumerate(attempts):

@@ -822,7 +822,7 @@ def check_surface(soup: np.ndarray, path: Path, merge_tolerance: float = 1e-9, s
         )
 
     # self-intersection
-    ti, tj = _intersecting_pairs(points - center, tris, diag)
+    ti, tj = intersecting_pairs(points - center, tris, diag)
     if len(ti):
         k = len(ti)
         mid = 0.5 * (soup[ti[0]].mean(axis=0) + soup[tj[0]].mean(axis=0))
@@ -941,7 +941,7 @@ def _orient(a, b, c, d):
     return np.einsum("ij,ij->i", b - a, np.cross(c - a, d - a))
 
 
-def _intersecting_pairs(points: np.ndarray, tris: np.ndarray, diag: float) -> tuple[np.ndarray, np.ndarray]:
+def intersecting_pairs(points: np.ndarray, tris: np.ndarray, diag: float) -> tuple[np.ndarray, np.ndarray]:
     """Pairs of triangles that cross each other (touching does not count)."""
     v = points[tris]
     lo, hi = v.min(axis=1), v.max(axis=1)
