@@ -7,6 +7,8 @@ The Python API and the ``ngorgano`` command are two doors into the same objects:
     result.history["mass_R"]
 """
 
+# the organ shapes and surface files register their geometry kinds on import
+from . import organs, surfaces  # noqa: F401, I001 - before anything looks a kind up
 from .api import run
 from .case import (
     BoundaryCondition,

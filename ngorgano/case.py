@@ -40,18 +40,18 @@ RESERVED = frozenset({*COORDINATES, *MATERIAL_COORDINATES, "t", "pi"})
 # --------------------------------------------------------------------------- helpers
 
 
-def _suggest(word: str, options: Iterable[str]) -> str:
+def suggest(word: str, options: Iterable[str]) -> str:
     close = difflib.get_close_matches(word, list(options), n=1, cutoff=0.6)
     return f"; did you mean '{close[0]}'?" if close else ""
 
 
-def _check_keys(table: Mapping[str, Any], allowed: Iterable[str], where: str) -> None:
+def check_keys(table: Mapping[str, Any], allowed: Iterable[str], where: str) -> None:
     allowed = list(allowed)
     for key in table:
         if key not in allowed:
             prefix = f"{where}." if where else ""
             raise CaseError(
-                f"{prefix}{key}: unknown key{_suggest(key, allowed)} (valid keys: {', '.join(allowed)})"
+                f"{prefix}{key}: unknown key{suggest(key, allowed)} (valid keys: {', '.join(allowed)})"
             )
 
 
@@ -61,7 +61,7 @@ def _table(value: Any, where: str) -> Mapping[str, Any]:
     return value
 
 
-def _number(value: Any, where: str, *, minimum: float | None = None, strict: bool = False) -> float:
+def check_number(value: Any, where: str, *, minimum: float | None = None, strict: bool = False) -> float:
     if isinstance(value, bool) or not isinstance(value, int | float):
         raise CaseError(f"{where}: expected a number, got {type(value).__name__} {value!r}")
     value = float(value)
@@ -394,7 +394,7 @@ def _validate(case: Case) -> None:
         _name(key, where)
         if key in RESERVED:
             raise CaseError(f"{where}: '{key}' is reserved (x, y, z, t, X0, Y0, Z0, pi)")
-        params[key] = _number(value, where)
+        params[key] = check_number(value, where)
     setattr_(case, "parameters", params)
 
     if not case.species:
@@ -415,7 +415,7 @@ def _validate(case: Case) -> None:
         base = f"species.{name}"
         d = _expression(sp.D, f"{base}.D", params)
         used.update(d.names)
-        D = _number(d.substitute(params).value(), f"{base}.D", minimum=0.0)
+        D = check_number(d.substitute(params).value(), f"{base}.D", minimum=0.0)
         diffusivity[name] = D
         initial[name] = _expression(sp.initial, f"{base}.initial", (*params, *space))
         if sp.region is not None:
@@ -438,7 +438,7 @@ def _validate(case: Case) -> None:
         where = f"reactions.{name}"
         if name not in case.species:
             raise CaseError(
-                f"{where}: '{name}' is not a species{_suggest(name, names)} (species: {', '.join(names)})"
+                f"{where}: '{name}' is not a species{suggest(name, names)} (species: {', '.join(names)})"
             )
         if isinstance(text, Expression):
             text = text.text
@@ -450,13 +450,13 @@ def _validate(case: Case) -> None:
     setattr_(case, "value", value)
 
     t = case.time
-    t_end = _number(t.t_end, "time.t_end", minimum=0.0, strict=True)
+    t_end = check_number(t.t_end, "time.t_end", minimum=0.0, strict=True)
     for key in ("dt", "dt_min", "dt_max"):
         v = getattr(t, key)
         if v is not None:
-            _number(v, f"time.{key}", minimum=0.0, strict=True)
-    _number(t.rtol, "time.rtol", minimum=0.0, strict=True)
-    _number(t.atol, "time.atol", minimum=0.0, strict=True)
+            check_number(v, f"time.{key}", minimum=0.0, strict=True)
+    check_number(t.rtol, "time.rtol", minimum=0.0, strict=True)
+    check_number(t.atol, "time.atol", minimum=0.0, strict=True)
     for key in ("adaptive", "resolve_instabilities"):
         if not isinstance(getattr(t, key), bool):
             raise CaseError(f"time.{key}: expected true or false, got {getattr(t, key)!r}")
@@ -467,8 +467,8 @@ def _validate(case: Case) -> None:
 
     o = case.output
     if o.every is not None:
-        _number(o.every, "output.every", minimum=0.0, strict=True)
-    _number(o.checkpoint_every, "output.checkpoint_every", minimum=0.0)
+        check_number(o.every, "output.every", minimum=0.0, strict=True)
+    check_number(o.checkpoint_every, "output.checkpoint_every", minimum=0.0)
     if o.fields is not None:
         fields = tuple(o.fields) if not isinstance(o.fields, str) else None
         if fields is None:
@@ -476,7 +476,7 @@ def _validate(case: Case) -> None:
         for f in fields:
             if f not in case.species:
                 raise CaseError(
-                    f"output.fields: unknown species '{f}'{_suggest(str(f), names)} (species: {', '.join(names)})"
+                    f"output.fields: unknown species '{f}'{suggest(str(f), names)} (species: {', '.join(names)})"
                 )
         object.__setattr__(o, "fields", fields)
 
@@ -490,7 +490,7 @@ def _validate(case: Case) -> None:
         raise CaseError(f"solver.positive: expected true or false, got {s.positive!r}")
     if s.linear not in LINEAR_SOLVERS:
         raise CaseError(
-            f"solver.linear: unknown linear solver {s.linear!r}{_suggest(str(s.linear), LINEAR_SOLVERS)} (available: {', '.join(LINEAR_SOLVERS)})"
+            f"solver.linear: unknown linear solver {s.linear!r}{suggest(str(s.linear), LINEAR_SOLVERS)} (available: {', '.join(LINEAR_SOLVERS)})"
         )
 
     _validate_growth(case, params, names, space)
@@ -500,7 +500,7 @@ def _validate(case: Case) -> None:
         used.update(e.names)
     unused = [p for p in params if p not in used and not p.startswith("_")]
     if unused:
-        hint = _suggest(unused[0], [p for p in params if p in used]) or "."
+        hint = suggest(unused[0], [p for p in params if p in used]) or "."
         raise CaseError(
             f"parameters.{unused[0]}: no expression uses the parameter '{unused[0]}'"
             + (f" (nor {', '.join(repr(u) for u in unused[1:])})" if len(unused) > 1 else "")
@@ -510,10 +510,10 @@ def _validate(case: Case) -> None:
     if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
         raise CaseError(f"random.seed: expected a whole number >= 0, got {seed!r}")
     r = case.remesh
-    _number(r.min_quality, "remesh.min_quality", minimum=0.0)
+    check_number(r.min_quality, "remesh.min_quality", minimum=0.0)
     if not r.min_quality < 1:
         raise CaseError(f"remesh.min_quality: must be below 1 (a regular tetrahedron), got {r.min_quality:g}")
-    _number(r.max_stretch, "remesh.max_stretch", minimum=0.0)
+    check_number(r.max_stretch, "remesh.max_stretch", minimum=0.0)
     if 0 < r.max_stretch <= 1:
         raise CaseError(f"remesh.max_stretch: must be above 1 (or 0 to turn it off), got {r.max_stretch:g}")
     for key in ("enabled", "conservative"):
@@ -524,7 +524,7 @@ def _validate(case: Case) -> None:
     if g.kind is None and g.preset is None:
         raise CaseError("geometry: give a 'kind' (sphere, box, ...) or a 'preset'")
     if g.maxh is not None:
-        _number(g.maxh, "geometry.maxh", minimum=0.0, strict=True)
+        check_number(g.maxh, "geometry.maxh", minimum=0.0, strict=True)
 
 
 def _validate_growth(case: Case, params: dict[str, float], names: list[str], space: tuple[str, ...]) -> None:
@@ -540,7 +540,7 @@ def _validate_growth(case: Case, params: dict[str, float], names: list[str], spa
         return
     if g.kind not in GROWTH_KINDS:
         raise CaseError(
-            f"growth.kind: unknown kind {g.kind!r}{_suggest(str(g.kind), GROWTH_KINDS)} "
+            f"growth.kind: unknown kind {g.kind!r}{suggest(str(g.kind), GROWTH_KINDS)} "
             f"(available: {', '.join(GROWTH_KINDS)})"
         )
     allowed = (*params, *names, *space)
@@ -576,7 +576,7 @@ def _validate_growth(case: Case, params: dict[str, float], names: list[str], spa
         raise CaseError(f"growth.fixed: the moving boundary '{g.boundary}' cannot also be fixed")
     if g.mesh_motion not in MESH_MOTIONS:
         raise CaseError(
-            f"growth.mesh_motion: unknown mesh motion {g.mesh_motion!r}{_suggest(str(g.mesh_motion), MESH_MOTIONS)} "
+            f"growth.mesh_motion: unknown mesh motion {g.mesh_motion!r}{suggest(str(g.mesh_motion), MESH_MOTIONS)} "
             f"(available: {', '.join(MESH_MOTIONS)})"
         )
     if g.region is not None and not isinstance(g.region, str):
@@ -585,7 +585,7 @@ def _validate_growth(case: Case, params: dict[str, float], names: list[str], spa
 
 def _from_dict(data: Mapping[str, Any], source: Path | None) -> Case:
     data = _table(data, "case")
-    _check_keys(data, SECTION_KEYS[""], "")
+    check_keys(data, SECTION_KEYS[""], "")
     name = data.get("name", source.stem if source else "case")
     if not isinstance(name, str) or not name:
         raise CaseError(f"name: expected a non-empty string, got {name!r}")
@@ -600,7 +600,7 @@ def _from_dict(data: Mapping[str, Any], source: Path | None) -> Case:
         if v is not None and not isinstance(v, str):
             raise CaseError(f"geometry.{key}: expected a name, got {v!r}")
     if maxh is not None:
-        maxh = _number(maxh, "geometry.maxh", minimum=0.0, strict=True)
+        maxh = check_number(maxh, "geometry.maxh", minimum=0.0, strict=True)
     # a shape file named in a case file is found next to it
     file = geo.get("file")
     if isinstance(file, str) and source is not None and source.is_file() and not Path(file).is_absolute():
@@ -611,12 +611,12 @@ def _from_dict(data: Mapping[str, Any], source: Path | None) -> Case:
     for sname, table in _table(data.get("species", {}), "species").items():
         where = f"species.{sname}"
         table = _table(table, where)
-        _check_keys(table, SECTION_KEYS["species"], where)
+        check_keys(table, SECTION_KEYS["species"], where)
         boundary = {}
         for bname, bc in _table(table.get("boundary", {}), f"{where}.boundary").items():
             bwhere = f"{where}.boundary.{bname}"
             bc = _table(bc, bwhere)
-            _check_keys(bc, SECTION_KEYS["boundary"], bwhere)
+            check_keys(bc, SECTION_KEYS["boundary"], bwhere)
             boundary[bname] = BoundaryCondition(flux=bc.get("flux"), value=bc.get("value"))
         region = table.get("region")
         if region is not None and not isinstance(region, str):
@@ -628,34 +628,34 @@ def _from_dict(data: Mapping[str, Any], source: Path | None) -> Case:
     reactions = dict(_table(data.get("reactions", {}), "reactions"))
 
     tt = _table(data.get("time", {}), "time")
-    _check_keys(tt, SECTION_KEYS["time"], "time")
+    check_keys(tt, SECTION_KEYS["time"], "time")
     if "t_end" not in tt:
         raise CaseError("time.t_end: required (the model time at which the run ends)")
     time = TimeSettings(**tt)
 
     ot = dict(_table(data.get("output", {}), "output"))
-    _check_keys(ot, SECTION_KEYS["output"], "output")
+    check_keys(ot, SECTION_KEYS["output"], "output")
     if "fields" in ot and isinstance(ot["fields"], list):
         ot["fields"] = tuple(ot["fields"])
     output = OutputSettings(**ot)
 
     st = _table(data.get("solver", {}), "solver")
-    _check_keys(st, SECTION_KEYS["solver"], "solver")
+    check_keys(st, SECTION_KEYS["solver"], "solver")
     solver = SolverSettings(**st)
 
     gt = dict(_table(data.get("growth", {}), "growth"))
-    _check_keys(gt, SECTION_KEYS["growth"], "growth")
+    check_keys(gt, SECTION_KEYS["growth"], "growth")
     for key in ("velocity", "fixed"):
         if isinstance(gt.get(key), list):
             gt[key] = tuple(gt[key])
     growth = GrowthSettings(**gt)
 
     rt = _table(data.get("remesh", {}), "remesh")
-    _check_keys(rt, SECTION_KEYS["remesh"], "remesh")
+    check_keys(rt, SECTION_KEYS["remesh"], "remesh")
     remesh = RemeshSettings(**rt)
 
     rnd = _table(data.get("random", {}), "random")
-    _check_keys(rnd, SECTION_KEYS["random"], "random")
+    check_keys(rnd, SECTION_KEYS["random"], "random")
     random = RandomSettings(**rnd)
 
     return Case(
@@ -703,7 +703,7 @@ def _read(case: str | Path) -> tuple[str, Path]:
         return entry.read_text(encoding="utf-8"), Path(f"{case}.toml")
     names = list(builtin_cases())
     raise CaseError(
-        f"{case}: no such file and not a built-in case{_suggest(str(case), names)} "
+        f"{case}: no such file and not a built-in case{suggest(str(case), names)} "
         f"(built-in: {', '.join(names)})"
     )
 

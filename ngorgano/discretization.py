@@ -88,24 +88,24 @@ class Discretization:
         # so that moving the vertices costs one vectorized pass, not a re-assembly
         self.stiffness = ngs.BilinearForm(ngs.grad(u) * ngs.grad(v) * ngs.dx, symmetric=True).Assemble().mat
         self.tets, self._tet_domain = tetrahedra(mesh)
-        self.tris, self._tri_boundary = surface_triangles(mesh)
+        self.tris, self.tri_boundary = surface_triangles(mesh)
         self._pair_index = _pair_positions(self.stiffness, self.tets, self.nv)
         self._diag_index = _pair_positions(self.stiffness, np.arange(self.nv)[:, None], self.nv)[:, 0, 0]
         self.domains = tuple(dict.fromkeys(mesh.GetMaterials()))
         materials = mesh.GetMaterials()
         self.regions = [sp.region for sp in model.species]
-        self._tet_domain_name = np.array([self.domains.index(n) for n in materials])[self._tet_domain]
+        self.tet_domain_number = np.array([self.domains.index(n) for n in materials])[self._tet_domain]
         # per domain: its elements and their corner vertices (flat), for the lumped masses
-        self._domain_elements = {}
+        self.domain_elements = {}
         for d, name in enumerate(self.domains):
-            elements = np.flatnonzero(self._tet_domain_name == d)
-            self._domain_elements[name] = (elements, self.tets[elements].ravel())
+            elements = np.flatnonzero(self.tet_domain_number == d)
+            self.domain_elements[name] = (elements, self.tets[elements].ravel())
         self._region_pairs = {
-            r: self._pair_index[self._domain_elements[r][0]].ravel() for r in {r for r in self.regions if r}
+            r: self._pair_index[self.domain_elements[r][0]].ravel() for r in {r for r in self.regions if r}
         }
         _, _, rowptr = self.stiffness.CSR()
         self._pattern_rows = np.repeat(np.arange(self.nv), np.diff(np.asarray(rowptr, np.int64)))
-        self._faces = self._face_domains()
+        self.face_sides = self._face_domains()
         self._cache: OrderedDict[tuple, Callable] = OrderedDict()
         self._cache_size = cache_size
         self._free: dict[bytes, object] = {}
@@ -144,7 +144,7 @@ class Discretization:
         nnz = len(self.stiffness.AsVector())
         quarter = vol / 4
         self.domain_mass = {}
-        for name, (elements, corners) in self._domain_elements.items():
+        for name, (elements, corners) in self.domain_elements.items():
             self.domain_mass[name] = np.bincount(corners, np.repeat(quarter[elements], 4), self.nv)
         self.mass = sum(self.domain_mass.values())
 
@@ -157,7 +157,7 @@ class Discretization:
         # the whole domain, and each domain a species is restricted to
         self._values = {None: values(None, self._pair_index.ravel(), self.mass)}
         for name in {r for r in self.regions if r is not None}:
-            elements = self._domain_elements[name][0]
+            elements = self.domain_elements[name][0]
             self._values[name] = values(elements, self._region_pairs[name], self.domain_mass[name])
         kall = self._values[None][0]
         self.stiffness.AsVector().FV().NumPy()[:] = kall
@@ -207,9 +207,9 @@ class Discretization:
                 ids = [
                     i
                     for i, n in enumerate(self.mesh.GetBoundaries())
-                    if n == name and (region is None or region in self._faces[i])
+                    if n == name and (region is None or region in self.face_sides[i])
                 ]
-                self._bsel[key] = np.flatnonzero(np.isin(self._tri_boundary, ids))
+                self._bsel[key] = np.flatnonzero(np.isin(self.tri_boundary, ids))
             sel = self._bsel[key]
             mb = np.zeros(self.nv)
             for k in range(3):
@@ -224,7 +224,7 @@ class Discretization:
     def region_boundaries(self, region: str) -> list[str]:
         """Names of the boundaries that bound a domain."""
         names = self.mesh.GetBoundaries()
-        return list(dict.fromkeys(names[i] for i, f in enumerate(self._faces) if region in f))
+        return list(dict.fromkeys(names[i] for i, f in enumerate(self.face_sides) if region in f))
 
     def _dirichlet_dofs(self) -> list[tuple[np.ndarray, list]]:
         """Per species: all prescribed vertices and a list of (vertices, value expression).
@@ -287,13 +287,18 @@ class Discretization:
             "t": t,
         }
 
+    def species_domains(self, species: int) -> tuple[str, ...]:
+        """The domains a species lives on: its region, or every domain."""
+        region = self.regions[species]
+        return self.domains if region is None else (region,)
+
     def integrate(self, u: np.ndarray) -> np.ndarray:
         """∫ X_i dx over each species' domain (exact for P1 with the lumped mass); u is (ns, nv)."""
         return np.array([row @ m for row, m in zip(np.asarray(u), self.species_mass, strict=True)])
 
     # ------------------------------------------------------------------ operators
 
-    def _region_values(self, region: str | None) -> tuple[np.ndarray, np.ndarray]:
+    def operator_values(self, region: str | None) -> tuple[np.ndarray, np.ndarray]:
         """Values of K and M_L over one domain, on the pattern of the full matrices."""
         return self._values[region]
 
@@ -358,7 +363,7 @@ class _System:
     def __init__(self, disc: Discretization, c: float, species: int, uses: int = 0):
         dofs = disc.dirichlet[species][0]
         self.disc, self.dofs, self.c, self.species = disc, dofs, c, species
-        kvals, mvals = disc._region_values(disc.regions[species])
+        kvals, mvals = disc.operator_values(disc.regions[species])
         self.mat = disc.stiffness.CreateMatrix()
         self.mat.AsVector().FV().NumPy()[:] = mvals + c * kvals
         self.free = disc.free_dofs(dofs)
@@ -395,8 +400,8 @@ class _System:
         x = np.zeros(disc.nv) if g is None or len(dofs) == 0 else _with(dofs, g, disc.nv)
         if len(dofs):
             # move the prescribed part to the right-hand side
-            disc._vec_in.FV().NumPy()[:] = x
-            self.rhs.data = self.mat * disc._vec_in
+            self.sol.FV().NumPy()[:] = x
+            self.rhs.data = self.mat * self.sol
             r = b - self.rhs.FV().NumPy()
         else:
             r = b

@@ -30,7 +30,7 @@ from typing import Any
 
 import numpy as np
 
-from .case import Geometry, _check_keys, _number, _suggest
+from .case import Geometry, check_keys, check_number, suggest
 from .errors import CaseError, GeometryError
 
 
@@ -58,14 +58,14 @@ def builder(kind: str, defaults: Mapping[str, Any], default_maxh: Callable[[dict
     return register
 
 
-def _vector(value: Any, where: str, n: int = 3) -> tuple[float, ...]:
+def check_vector(value: Any, where: str, n: int = 3) -> tuple[float, ...]:
     if not isinstance(value, list | tuple) or len(value) != n:
         raise CaseError(f"{where}: expected a list of {n} numbers, got {value!r}")
-    return tuple(_number(v, where) for v in value)
+    return tuple(check_number(v, where) for v in value)
 
 
-def _positive(value: Any, where: str) -> float:
-    return _number(value, where, minimum=0.0, strict=True)
+def check_positive(value: Any, where: str) -> float:
+    return check_number(value, where, minimum=0.0, strict=True)
 
 
 @builder("sphere", {"radius": 1.0, "center": [0.0, 0.0, 0.0]}, lambda o: o["radius"] / 6)
@@ -73,8 +73,8 @@ def _sphere(o: dict[str, Any]):
     """Ball of the given radius: domain ``tissue``, boundary ``surface``."""
     from netgen import occ
 
-    r = _positive(o["radius"], "geometry.radius")
-    c = _vector(o["center"], "geometry.center")
+    r = check_positive(o["radius"], "geometry.radius")
+    c = check_vector(o["center"], "geometry.center")
     shape = occ.Sphere(occ.Pnt(*c), r)
     shape.faces.name = "surface"
     shape.solids.name = "tissue"
@@ -86,8 +86,8 @@ def _ellipsoid(o: dict[str, Any]):
     """Ellipsoid with half-axes ``radii`` along x, y, z: domain ``tissue``, boundary ``surface``."""
     from netgen import occ
 
-    rx, ry, rz = (_positive(v, "geometry.radii") for v in _vector(o["radii"], "geometry.radii"))
-    c = _vector(o["center"], "geometry.center")
+    rx, ry, rz = (check_positive(v, "geometry.radii") for v in check_vector(o["radii"], "geometry.radii"))
+    c = check_vector(o["center"], "geometry.center")
     # Axes(c, n, h): first radius along n (z), second along h (x), third along n×h (y)
     shape = occ.Ellipsoid(occ.Axes(occ.Pnt(*c), occ.Z, occ.X), rz, rx, ry)
     shape.faces.name = "surface"
@@ -104,8 +104,8 @@ def _box(o: dict[str, Any]):
     """Axis-aligned box: domain ``tissue``, boundaries ``xmin xmax ymin ymax zmin zmax``."""
     from netgen import occ
 
-    lo = _vector(o["min"], "geometry.min")
-    hi = _vector(o["max"], "geometry.max")
+    lo = check_vector(o["min"], "geometry.min")
+    hi = check_vector(o["max"], "geometry.max")
     for i, axis in enumerate("xyz"):
         if hi[i] <= lo[i]:
             raise CaseError(f"geometry.max: {axis} must exceed geometry.min ({lo[i]:g}), got {hi[i]:g}")
@@ -126,10 +126,10 @@ def _cylinder(o: dict[str, Any]):
     """Cylinder from the base ``center`` along ``axis``: domain ``tissue``, boundaries ``side bottom top``."""
     from netgen import occ
 
-    r = _positive(o["radius"], "geometry.radius")
-    h = _positive(o["height"], "geometry.height")
-    c = np.array(_vector(o["center"], "geometry.center"))
-    a = np.array(_vector(o["axis"], "geometry.axis"))
+    r = check_positive(o["radius"], "geometry.radius")
+    h = check_positive(o["height"], "geometry.height")
+    c = np.array(check_vector(o["center"], "geometry.center"))
+    a = np.array(check_vector(o["axis"], "geometry.axis"))
     if np.linalg.norm(a) == 0:
         raise CaseError("geometry.axis: must be a non-zero vector, got [0, 0, 0]")
     a = a / np.linalg.norm(a)
@@ -177,7 +177,7 @@ def load_preset(name: str) -> dict[str, Any]:
     files = _preset_files()
     if name not in files:
         raise CaseError(
-            f"geometry.preset: unknown preset '{name}'{_suggest(name, files)} "
+            f"geometry.preset: unknown preset '{name}'{suggest(name, files)} "
             f"(available: {', '.join(files) or 'none'})"
         )
     try:
@@ -213,11 +213,11 @@ def resolve(geometry: Geometry) -> tuple[Builder, dict[str, Any]]:
     geometry = with_preset(geometry)
     if geometry.kind not in BUILDERS:
         raise CaseError(
-            f"geometry.kind: unknown kind '{geometry.kind}'{_suggest(geometry.kind, BUILDERS)} "
+            f"geometry.kind: unknown kind '{geometry.kind}'{suggest(geometry.kind, BUILDERS)} "
             f"(available: {', '.join(BUILDERS)})"
         )
     b = BUILDERS[geometry.kind]
-    _check_keys(geometry.options, ("kind", "preset", "maxh", *b.defaults), "geometry")
+    check_keys(geometry.options, ("kind", "preset", "maxh", *b.defaults), "geometry")
     return b, {**b.defaults, **geometry.options}
 
 
@@ -413,7 +413,3 @@ def _pieces(tets: np.ndarray, nv: int) -> int:
     used = np.unique(tets)
     n, labels = connected_components(graph, directed=False)
     return len(np.unique(labels[used]))
-
-
-# organ shapes and surface files register themselves on import
-from . import organs, surfaces  # noqa: E402, F401

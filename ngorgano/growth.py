@@ -35,7 +35,7 @@ from abc import ABC, abstractmethod
 
 import numpy as np
 
-from .case import Case, _suggest
+from .case import Case, suggest
 from .discretization import Discretization, bit_array, cg_converged, cg_residual
 from .errors import CaseError
 from .geometry import vertex_normals
@@ -114,10 +114,10 @@ class NormalGrowth(Growth):
             if b not in names:
                 key = "growth.boundary" if b == g.boundary else "growth.fixed"
                 raise CaseError(
-                    f"{key}: unknown boundary '{b}'{_suggest(b, names)} (boundaries of this geometry: {', '.join(names)})"
+                    f"{key}: unknown boundary '{b}'{suggest(b, names)} (boundaries of this geometry: {', '.join(names)})"
                 )
         self.speed = case.growth_speed.substitute(self.parameters).seeded(case.random.seed)
-        faces = disc._faces  # (side 1, side 2) domain names per face descriptor
+        faces = disc.face_sides  # (side 1, side 2) domain names per face descriptor
         ids = [i for i, n in enumerate(disc.mesh.GetBoundaries()) if n == g.boundary]
         sides = {s for i in ids for s in faces[i]} - {None}
         region = g.region
@@ -133,7 +133,7 @@ class NormalGrowth(Growth):
                 f"(it lies between {' and '.join(sorted(sides))})"
             )
         self.region = region
-        tris, index = disc.tris, disc._tri_boundary
+        tris, index = disc.tris, disc.tri_boundary
         self.tris = tris[np.isin(index, ids)]
         self.tri_sign = _outward_signs(disc, self.tris, region)
         self.moving = np.unique(self.tris)
@@ -214,7 +214,7 @@ def make_growth(case: Case, disc: Discretization) -> Growth | None:
 def _outward_signs(disc: Discretization, tris: np.ndarray, region: str) -> np.ndarray:
     """+1 or -1 per triangle so that its normal points out of ``region``."""
     d = disc.domains.index(region)
-    tets = disc.tets[disc._tet_domain_name == d]
+    tets = disc.tets[disc.tet_domain_number == d]
     nv = disc.nv
     faces, opposite = [], []
     for k in range(4):

@@ -17,7 +17,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from .case import Case, _suggest
+from .case import Case, suggest
 from .errors import CaseError
 from .expressions import Expression
 
@@ -71,13 +71,13 @@ def build_model(case: Case, boundaries: tuple[str, ...], domains: tuple[str, ...
     for name, sp in case.species.items():
         if sp.region is not None and sp.region not in unique_dom:
             raise CaseError(
-                f"species.{name}.region: unknown region '{sp.region}'{_suggest(sp.region, unique_dom)} "
+                f"species.{name}.region: unknown region '{sp.region}'{suggest(sp.region, unique_dom)} "
                 f"(domains of this geometry: {', '.join(unique_dom)})"
             )
         for bname in sp.boundary:
             if bname not in unique_bnd:
                 raise CaseError(
-                    f"species.{name}.boundary.{bname}: unknown boundary '{bname}'{_suggest(bname, unique_bnd)} "
+                    f"species.{name}.boundary.{bname}: unknown boundary '{bname}'{suggest(bname, unique_bnd)} "
                     f"(boundaries of this geometry: {', '.join(unique_bnd)})"
                 )
         reaction = case.reactions.get(name)
@@ -111,6 +111,6 @@ def _check_regions(where: str, expr: Expression, domains: tuple[str, ...]) -> No
     for r in sorted(expr.regions):
         if r not in domains:
             raise CaseError(
-                f"{where}: unknown region '{r}' in region(\"{r}\"){_suggest(r, domains)} "
+                f"{where}: unknown region '{r}' in region(\"{r}\"){suggest(r, domains)} "
                 f"(domains of this geometry: {', '.join(domains)})"
             )

@@ -67,9 +67,9 @@ from typing import Any
 
 import numpy as np
 
-from .case import _number
+from .case import check_number
 from .errors import CaseError, GeometryError
-from .geometry import _positive, _vector, builder
+from .geometry import builder, check_positive, check_vector
 
 # smallest gap, as a fraction of the tube radius, between the epithelium and the outer
 # mesenchyme surface (and between two bulb tips)
@@ -131,7 +131,7 @@ class OrganGeometry:
 
 
 def _nonnegative(value: Any, where: str) -> float:
-    return _number(value, where, minimum=0.0)
+    return check_number(value, where, minimum=0.0)
 
 
 def _check_names(shape, faces: set[str], solids: set[str], kind: str) -> None:
@@ -246,8 +246,8 @@ def _lung_bud(o: dict[str, Any]):
     """
     from netgen import occ
 
-    r = _positive(o["stalk_radius"], "geometry.stalk_radius")
-    length = _positive(o["stalk_length"], "geometry.stalk_length")
+    r = check_positive(o["stalk_radius"], "geometry.stalk_radius")
+    length = check_positive(o["stalk_length"], "geometry.stalk_length")
     branches = o["branches"]
     if isinstance(branches, bool) or branches not in (1, 2):
         raise CaseError(f"geometry.branches: must be 1 or 2, got {branches!r}")
@@ -258,7 +258,7 @@ def _lung_bud(o: dict[str, Any]):
             raise CaseError(
                 f"geometry.branch_radius: must be at most 0.9 stalk_radius ({0.9 * r:g}), got {rb:g}"
             )
-        lb = _positive(o["branch_length"], "geometry.branch_length")
+        lb = check_positive(o["branch_length"], "geometry.branch_length")
         tube_r = rb
     else:
         tube_r = r
@@ -266,7 +266,7 @@ def _lung_bud(o: dict[str, Any]):
     if fillet > tube_r:
         raise CaseError(f"geometry.fillet_radius: must be at most the tube radius {tube_r:g}, got {fillet:g}")
     if branches == 2:
-        angle = _number(o["branch_angle"], "geometry.branch_angle")
+        angle = check_number(o["branch_angle"], "geometry.branch_angle")
         half = math.radians(angle) / 2
         # A daughter leaves the branch sphere (radius r, centre at the stalk's end) along a
         # circle whose lowest point is r cos(half + asin(rb/r)) above the stalk's end; the
@@ -301,11 +301,11 @@ def _lung_bud(o: dict[str, Any]):
         raise CaseError(f"geometry.mesenchyme: must be 'ellipsoid' or 'box', got {kind!r}")
     mr = np.array(
         [
-            _positive(v, "geometry.mesenchyme_radii")
-            for v in _vector(o["mesenchyme_radii"], "geometry.mesenchyme_radii")
+            check_positive(v, "geometry.mesenchyme_radii")
+            for v in check_vector(o["mesenchyme_radii"], "geometry.mesenchyme_radii")
         ]
     )
-    mc = np.array(_vector(o["mesenchyme_center"], "geometry.mesenchyme_center"))
+    mc = np.array(check_vector(o["mesenchyme_center"], "geometry.mesenchyme_center"))
     if not (mc[2] - mr[2] < 0 < mc[2] + mr[2]) or (kind == "ellipsoid" and mc[2] < -0.5 * mr[2]):
         raise CaseError(
             "geometry.mesenchyme_center: the plane z = 0 must cut the mesenchyme"
@@ -487,11 +487,13 @@ def _limb_bud(o: dict[str, Any]):
     """
     from netgen import occ
 
-    a, b, c = (_positive(v, "geometry.bud_radii") for v in _vector(o["bud_radii"], "geometry.bud_radii"))
-    lx, ly, thick = (
-        _positive(v, "geometry.flank_size") for v in _vector(o["flank_size"], "geometry.flank_size")
+    a, b, c = (
+        check_positive(v, "geometry.bud_radii") for v in check_vector(o["bud_radii"], "geometry.bud_radii")
     )
-    fillet = _positive(o["fillet_radius"], "geometry.fillet_radius")
+    lx, ly, thick = (
+        check_positive(v, "geometry.flank_size") for v in check_vector(o["flank_size"], "geometry.flank_size")
+    )
+    fillet = check_positive(o["fillet_radius"], "geometry.fillet_radius")
     t = _nonnegative(o["ectoderm_thickness"], "geometry.ectoderm_thickness")
     surface_maxh = _nonnegative(o["surface_maxh"], "geometry.surface_maxh")
     if fillet >= 0.5 * min(a, b, c):

@@ -84,6 +84,68 @@ def boundary(mesh, folds: bool = True) -> tuple[Triangulation, np.ndarray]:
     return Triangulation(vertices(mesh)[used], local[tris], np.asarray(index), folds=folds), used
 
 
+class Transfer:
+    """Carry a run's fields from its old mesh to a new one (the data of a remesh).
+
+    Built on the old discretization, before the new one exists: it locates the new vertices
+    in the old mesh and carries the material coordinates (:attr:`material`) at once;
+    :meth:`species` then carries every species (and its rate of change, when the scheme
+    keeps one) onto the new discretization. Values are interpolated with recovered
+    gradients (second order; one recovery per tissue a group of species lives in), a
+    species restricted to a tissue only from that tissue's vertices, values that were
+    non-negative stay so, and with ``conservative`` every species keeps its mass on each
+    tissue.
+    """
+
+    def __init__(self, old_mesh, old_disc, x_new: np.ndarray, u: np.ndarray, slope: np.ndarray | None):
+        self.old = old_disc
+        self.u, self.slope = u, slope
+        self.weights = locate(old_mesh, x_new)
+        self.masses = [
+            {d: float(old_disc.domain_mass[d] @ u[i]) for d in old_disc.species_domains(i)}
+            for i in range(len(u))
+        ]
+        self.material = self.weights.apply(
+            old_disc.material.T, recovered_gradients(old_disc.points, old_disc.tets, old_disc.material.T)
+        ).T
+
+    def species(self, disc, t: float, conservative: bool) -> tuple[np.ndarray, np.ndarray | None]:
+        """The species (and rates) on the new discretization ``disc`` at model time ``t``."""
+        old, old_u, old_slope, weights = self.old, self.u, self.slope, self.weights
+        x_old, tets = old.points, old.tets
+        ns = len(old_u)
+        u = np.zeros((ns, disc.nv))
+        slope = None if old_slope is None else np.zeros_like(u)
+        stacked = old_u if old_slope is None else np.concatenate([old_u, old_slope])
+        rows = [[i] if old_slope is None else [i, i + ns] for i in range(ns)]
+        region = [old.regions[i] if len(old.inactive[i]) else None for i in range(ns)]
+        gradients = np.empty((*stacked.shape, 3))
+        for key in set(region):
+            sel = [r for i in range(ns) if region[i] == key for r in rows[i]]
+            elements = None if key is None else old.domain_elements[key][0]
+            gradients[sel] = recovered_gradients(x_old, tets, stacked[sel], elements)
+        for i in range(ns):
+            w = weights
+            if region[i] is not None:
+                active = np.ones(old.nv, bool)
+                active[old.inactive[i]] = False
+                w = weights.restricted(active)
+            carried = w.apply(stacked[rows[i]], gradients[rows[i]])
+            u[i] = carried[0]
+            nonneg = (old_u[i][w.vertex] >= 0).all(axis=1)
+            u[i][nonneg] = np.maximum(u[i][nonneg], 0.0)
+            if slope is not None:
+                slope[i] = carried[1]
+            u[i][disc.inactive[i]] = 0.0
+            if len(disc.dirichlet[i][0]):
+                u[i, disc.dirichlet[i][0]] = disc.dirichlet_values(i, t)
+            if conservative:
+                fixed = np.zeros(disc.nv, bool)
+                fixed[disc.dirichlet[i][0]] = True
+                u[i] = conserve(u[i], self.masses[i], disc.domain_mass, fixed)
+        return u, slope
+
+
 def self_crossing(tri: Triangulation) -> tuple[str, int] | None:
     """Where a boundary triangulation crosses itself (a growth that folds the surface onto
     itself), as ``("(x, y, z)", number of crossing pairs)``, or ``None``. Interfaces between

@@ -453,7 +453,7 @@ class Simulation:
     def _boundary_areas(self, x: np.ndarray) -> np.ndarray:
         d = self.disc
         n = self.mesh.ngmesh.GetNFaceDescriptors()
-        return np.bincount(d._tri_boundary, triangle_areas(x, d.tris), n)
+        return np.bincount(d.tri_boundary, triangle_areas(x, d.tris), n)
 
     def remesh(self) -> None:
         """Rebuild the mesh from the current shape and carry every field over to it.
@@ -485,58 +485,17 @@ class Simulation:
             old_mesh, self._sizes, self._maxh, event=event, vertex_sizes=self._base_sizes, folds=self._folds
         )
         t0 = _clock.perf_counter()
-        x_new = np.array(new_mesh.ngmesh.Coordinates())
-        weights = _remesh.locate(old_mesh, x_new)
-        old_u, old_slope = self.u, self._slope
-        old_masses = [
-            {d: float(old_disc.domain_mass[d] @ old_u[i]) for d in self._domains_of(old_disc, i)}
-            for i in range(len(self.names))
-        ]
-        x_old, tets = old_disc.points, old_disc.tets
-        material = weights.apply(
-            old_disc.material.T, _remesh.recovered_gradients(x_old, tets, old_disc.material.T)
-        ).T
+        carry = _remesh.Transfer(
+            old_mesh, old_disc, np.array(new_mesh.ngmesh.Coordinates()), self.u, self._slope
+        )
         self.mesh = new_mesh
         t1 = _clock.perf_counter()
         self._setup(self.case)
         event.setup_seconds = _clock.perf_counter() - t1
         self.disc.fallbacks = old_disc.fallbacks  # the run's record, across meshes
-        self.disc.material = material
+        self.disc.material = carry.material
         disc = self.disc
-        ns = len(self.names)
-        u = np.zeros((ns, disc.nv))
-        slope = None if old_slope is None else np.zeros_like(u)
-        # every field of a species, and its rate of change, with recovered gradients:
-        # one gradient recovery per tissue a group of species lives in
-        stacked = old_u if old_slope is None else np.concatenate([old_u, old_slope])
-        rows = [[i] if old_slope is None else [i, i + ns] for i in range(ns)]
-        region = [old_disc.regions[i] if len(old_disc.inactive[i]) else None for i in range(ns)]
-        gradients = np.empty((*stacked.shape, 3))
-        for key in set(region):
-            sel = [r for i in range(ns) if region[i] == key for r in rows[i]]
-            elements = None if key is None else old_disc._domain_elements[key][0]
-            gradients[sel] = _remesh.recovered_gradients(x_old, tets, stacked[sel], elements)
-        for i in range(ns):
-            w = weights
-            if region[i] is not None:
-                active = np.ones(old_disc.nv, bool)
-                active[old_disc.inactive[i]] = False
-                w = weights.restricted(active)
-            carried = w.apply(stacked[rows[i]], gradients[rows[i]])
-            u[i] = carried[0]
-            nonneg = (old_u[i][w.vertex] >= 0).all(axis=1)
-            u[i][nonneg] = np.maximum(u[i][nonneg], 0.0)
-            if slope is not None:
-                slope[i] = carried[1]
-            u[i][disc.inactive[i]] = 0.0
-            if len(disc.dirichlet[i][0]):
-                u[i, disc.dirichlet[i][0]] = disc.dirichlet_values(i, self.t)
-            if self.case.remesh.conservative:
-                fixed = np.zeros(disc.nv, bool)
-                fixed[disc.dirichlet[i][0]] = True
-                u[i] = _remesh.conserve(u[i], old_masses[i], disc.domain_mass, fixed)
-        self.u = u
-        self._slope = slope
+        self.u, self._slope = carry.species(disc, self.t, self.case.remesh.conservative)
         self.velocity = self.growth.velocity(self.t, self.u)
         event.transfer_seconds = _clock.perf_counter() - t0 - event.setup_seconds
         self._measure()
@@ -658,10 +617,6 @@ class Simulation:
         self._measure()
         self._due = False
         self._resumed = True
-
-    def _domains_of(self, disc: Discretization, i: int) -> tuple[str, ...]:
-        region = disc.regions[i]
-        return disc.domains if region is None else (region,)
 
 
 def _part(arrays: dict[str, np.ndarray], prefix: str) -> dict[str, np.ndarray]:

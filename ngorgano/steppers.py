@@ -51,7 +51,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .case import _suggest
+from .case import suggest
 from .discretization import Discretization, VertexKinetics, bit_array, vertex_intrules
 from .errors import CaseError
 from .threads import parallel
@@ -75,7 +75,7 @@ def get_scheme(name: str) -> type[Scheme]:
     """The scheme class registered as ``name``; a :class:`CaseError` listing the valid ones otherwise."""
     if name not in SCHEMES:
         raise CaseError(
-            f"solver.scheme: unknown scheme '{name}'{_suggest(name, SCHEMES)} (available: {', '.join(SCHEMES)})"
+            f"solver.scheme: unknown scheme '{name}'{suggest(name, SCHEMES)} (available: {', '.join(SCHEMES)})"
         )
     return SCHEMES[name]
 

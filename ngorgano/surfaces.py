@@ -91,7 +91,7 @@ from typing import Any
 
 import numpy as np
 
-from .case import _number
+from .case import check_number
 from .errors import CaseError, GeometryError
 from .geometry import builder
 
@@ -190,8 +190,8 @@ def _options(o: dict[str, Any]) -> tuple[Path, float, float, bool]:
         raise CaseError(
             "geometry.file: give the path of a closed triangulated surface (STL, OBJ, PLY, OFF, VTK, ...)"
         )
-    scale = _number(o.get("scale", 1.0), "geometry.scale", minimum=0.0, strict=True)
-    tol = _number(o.get("merge_tolerance", 1e-9), "geometry.merge_tolerance", minimum=0.0)
+    scale = check_number(o.get("scale", 1.0), "geometry.scale", minimum=0.0, strict=True)
+    tol = check_number(o.get("merge_tolerance", 1e-9), "geometry.merge_tolerance", minimum=0.0)
     if tol >= 1e-2:
         raise CaseError(
             f"geometry.merge_tolerance: must be < 0.01 (a fraction of the bounding-box diagonal), got {tol:g}"

@@ -265,8 +265,8 @@ class SurfaceIndex:
         self._keys, first, self._count = np.unique(keys[order], return_index=True, return_counts=True)
         self._first = first
         self._facets = facet[order]
-        self._normals = self._corner_normals()
-        self._segments, self._seg_key, self._tangent = self._curves()
+        self.facet_normals = self._corner_normals()
+        self.curve_segments, self._seg_key, self.curve_tangents = self._curves()
         self.sizes = sizes
 
     # --- curved shape
@@ -378,7 +378,7 @@ class SurfaceIndex:
             segs = np.flatnonzero(self._seg_key == k)
             if not len(segs):
                 raise ValueError(f"curve key {k} is not a curve of the old surface")
-            a, b = x[self._segments[segs, 0]], x[self._segments[segs, 1]]
+            a, b = x[self.curve_segments[segs, 0]], x[self.curve_segments[segs, 1]]
             for s in range(0, len(qi), 256):
                 q = qi[s : s + 256]
                 pp = np.repeat(p[q], len(segs), axis=0)
@@ -393,7 +393,7 @@ class SurfaceIndex:
         """Points on the curved (Phong) surface of the given labels and the target size there."""
         q, f, lam = self.closest_facets(p, labels)
         x = self.tri.points[self.tri.tris[f]]  # (n, 3, 3)
-        n = self._normals[f]
+        n = self.facet_normals[f]
         shift = np.einsum("nk,nkc->nc", lam * np.einsum("nkc,nkc->nk", x - q[:, None], n), n)
         size = None if self.sizes is None else np.einsum("nk,nk->n", lam, self.sizes[self.tri.tris[f]])
         return q + alpha * shift, size
@@ -402,10 +402,10 @@ class SurfaceIndex:
         """Points on the curved (tangent-line Phong) feature curves of the given keys."""
         q, seg, s = self.closest_curves(p, keys)
         x = self.tri.points
-        ends = self._segments[seg]
+        ends = self.curve_segments[seg]
         shift = np.zeros_like(q)
         for k, lam in ((0, 1 - s), (1, s)):
-            xi, ti = x[ends[:, k]], self._tangent[seg, k]
+            xi, ti = x[ends[:, k]], self.curve_tangents[seg, k]
             along = np.einsum("ij,ij->i", q - xi, ti)
             shift += lam[:, None] * (xi + along[:, None] * ti - q)
         size = None
@@ -440,16 +440,16 @@ def target_sizes(
     a, b = e.ends[:, 0], e.ends[:, 1]
     dist = np.linalg.norm(x[b] - x[a], axis=1)
     # bending per edge: angle between the normals (same facet) or the tangents (curves)
-    normals = index._normals
+    normals = index.facet_normals
     corner_edge = e.of_corner  # edge (t[k], t[k+1]) at corner k
     ang = np.zeros(len(dist))
     for k in range(3):
         n0, n1 = normals[:, k], normals[:, (k + 1) % 3]
         cosang = np.clip(np.einsum("ij,ij->i", n0, n1), -1, 1)
         np.maximum.at(ang, corner_edge[:, k], np.arccos(cosang))
-    if len(index._segments):
+    if len(index.curve_segments):
         sel = np.flatnonzero(index.feats.sharp)
-        t0, t1 = index._tangent[:, 0], index._tangent[:, 1]
+        t0, t1 = index.curve_tangents[:, 0], index.curve_tangents[:, 1]
         ang[sel] = np.arcsin(np.clip(np.linalg.norm(np.cross(t0, t1), axis=1), 0, 1))
     kappa = np.zeros(n)
     with np.errstate(divide="ignore", invalid="ignore"):

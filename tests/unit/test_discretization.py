@@ -121,7 +121,7 @@ def _assembled(mesh, region=None):
 def test_numpy_matrices_equal_ngsolve_assembly(two_tissues, region):
     mesh, disc = two_tissues
     k_ref, m_ref = _assembled(mesh, region)
-    k, m = disc._region_values(region)
+    k, m = disc.operator_values(region)
     assert np.abs(k - k_ref).max() <= 1e-13 * np.abs(k_ref).max()
     assert np.abs(m - m_ref).max() <= 1e-13 * m_ref.max()
 
@@ -129,12 +129,12 @@ def test_numpy_matrices_equal_ngsolve_assembly(two_tissues, region):
 def test_moved_vertices_give_the_matrices_of_the_moved_mesh(two_tissues):
     """set_points on scaled coordinates: K scales with s (3D), M_L with s³."""
     mesh, disc = two_tissues
-    k0, m0 = (a.copy() for a in disc._region_values(None))
+    k0, m0 = (a.copy() for a in disc.operator_values(None))
     core0 = disc.domain_mass["core"].sum()
     points = disc.points.copy()
     try:
         disc.set_points(points * 1.5)
-        k, m = disc._region_values(None)
+        k, m = disc.operator_values(None)
         assert np.abs(k - 1.5 * k0).max() <= 1e-13 * np.abs(k0).max()
         assert np.abs(m - 1.5**3 * m0).max() <= 1e-13 * m0.max()
         assert disc.domain_mass["core"].sum() == pytest.approx(1.5**3 * core0, rel=1e-13)

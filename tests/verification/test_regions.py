@@ -211,5 +211,5 @@ def test_epithelial_species_on_the_lung_bud_keeps_its_mass_in_the_epithelium():
     outside = sim.disc.inactive[0]
     assert np.all(sim.u[0, outside] == 0.0) and np.isnan(sim.output_field("R")[outside]).all()
     # the epithelium's vertices are the closure of its tetrahedra; the rest is mesenchyme
-    tets = sim.disc.tets[sim.disc._tet_domain_name == sim.disc.domains.index("epithelium")]
+    tets = sim.disc.tets[sim.disc.tet_domain_number == sim.disc.domains.index("epithelium")]
     assert set(np.unique(tets)) == set(range(sim.disc.nv)) - set(outside.tolist())
