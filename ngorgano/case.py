@@ -221,9 +221,6 @@ class RandomSettings:
     seed: int = 0
 
 
-GROWTH_KINDS = ("velocity", "normal")  # or "none" (the default): a fixed domain
-MESH_MOTIONS = ("laplace", "elastic")
-
 SECTION_KEYS = {
     "": (
         "name",
@@ -528,6 +525,9 @@ def _validate(case: Case) -> None:
 
 
 def _validate_growth(case: Case, params: dict[str, float], names: list[str], space: tuple[str, ...]) -> None:
+    from .growth import GROWTH_LAWS, MESH_MOTIONS  # the registries (growth imports this module)
+
+    GROWTH_KINDS = tuple(GROWTH_LAWS)  # noqa: N806 - or "none" (the default): a fixed domain
     g = case.growth
     if g.kind == "none":  # the documented default, spelt out
         object.__setattr__(g, "kind", None)

@@ -79,6 +79,33 @@ class Growth(ABC):
         """Take back what :meth:`state` returned."""
 
 
+#: growth laws by ``[growth] kind`` (a case's keys are checked against them in case.py)
+GROWTH_LAWS: dict[str, type[Growth]] = {}
+#: mesh motions by ``[growth] mesh_motion``
+MESH_MOTIONS: dict[str, type] = {}
+
+
+def register_growth(name: str):
+    """Class decorator: the growth law for ``[growth] kind = name``."""
+
+    def deco(cls):
+        GROWTH_LAWS[name] = cls
+        return cls
+
+    return deco
+
+
+def register_motion(name: str):
+    """Class decorator: the mesh motion for ``[growth] mesh_motion = name``."""
+
+    def deco(cls):
+        MESH_MOTIONS[name] = cls
+        return cls
+
+    return deco
+
+
+@register_growth("velocity")
 class VelocityGrowth(Growth):
     """Every vertex follows the prescribed velocity field."""
 
@@ -103,6 +130,7 @@ class VelocityGrowth(Growth):
         return x + 0.5 * h * (v0 + v1), 0.5 * h * (v1 - v0)
 
 
+@register_growth("normal")
 class NormalGrowth(Growth):
     """One boundary moves along its outward normal; the interior follows."""
 
@@ -205,7 +233,7 @@ def make_growth(case: Case, disc: Discretization) -> Growth | None:
     kind = case.growth.kind
     if kind is None:
         return None
-    return VelocityGrowth(case, disc) if kind == "velocity" else NormalGrowth(case, disc)
+    return GROWTH_LAWS[kind](case, disc)
 
 
 # ----------------------------------------------------------------------------- geometry
@@ -240,6 +268,7 @@ def _outward_signs(disc: Discretization, tris: np.ndarray, region: str) -> np.nd
 # ----------------------------------------------------------------------------- mesh motion
 
 
+@register_motion("laplace")
 class _LaplaceMotion:
     """Harmonic extension of the boundary displacement, per component, on the reference mesh.
 
@@ -300,6 +329,7 @@ class _LaplaceMotion:
         return self._solve(self.inv2, pres2, np.concatenate([vals, ds]))
 
 
+@register_motion("elastic")
 class _ElasticMotion(_LaplaceMotion):
     """Linear elasticity stiffened by 1/|T| on the reference mesh, solved by CG from the last solution."""
 
@@ -402,5 +432,4 @@ class _ElasticMotion(_LaplaceMotion):
 
 
 def _make_motion(kind: str, disc, reference, moving, fixed, sliding):
-    cls = _ElasticMotion if kind == "elastic" else _LaplaceMotion
-    return cls(disc, reference, moving, fixed, sliding)
+    return MESH_MOTIONS[kind](disc, reference, moving, fixed, sliding)
