@@ -446,6 +446,14 @@ def _validate(case: Case) -> None:
     setattr_(case, "flux", flux)
     setattr_(case, "value", value)
 
+    _validate_settings(case, names)
+    _validate_growth(case, params, names, space)
+    _check_unused(case, params, used)
+    _validate_shape(case)
+
+
+def _validate_settings(case: Case, names: list[str]) -> None:
+    """``[time]``, ``[output]`` and ``[solver]``."""
     t = case.time
     t_end = check_number(t.t_end, "time.t_end", minimum=0.0, strict=True)
     for key in ("dt", "dt_min", "dt_max"):
@@ -490,8 +498,10 @@ def _validate(case: Case) -> None:
             f"solver.linear: unknown linear solver {s.linear!r}{suggest(str(s.linear), LINEAR_SOLVERS)} (available: {', '.join(LINEAR_SOLVERS)})"
         )
 
-    _validate_growth(case, params, names, space)
-    exprs = [*initial.values(), *flux.values(), *value.values(), *reactions.values()]
+
+def _check_unused(case: Case, params: dict[str, float], used: set[str]) -> None:
+    """A parameter that no expression uses is a typo until its name says otherwise."""
+    exprs = [*case.initial.values(), *case.flux.values(), *case.value.values(), *case.reactions.values()]
     exprs += [*(case.growth_velocity or ()), *([case.growth_speed] if case.growth_speed else [])]
     for e in exprs:
         used.update(e.names)
@@ -503,6 +513,10 @@ def _validate(case: Case) -> None:
             + (f" (nor {', '.join(repr(u) for u in unused[1:])})" if len(unused) > 1 else "")
             + f"{hint} A parameter whose name starts with '_' may stay unused."
         )
+
+
+def _validate_shape(case: Case) -> None:
+    """``[random]``, ``[remesh]`` and ``[geometry]``."""
     seed = case.random.seed
     if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
         raise CaseError(f"random.seed: expected a whole number >= 0, got {seed!r}")
@@ -525,9 +539,12 @@ def _validate(case: Case) -> None:
 
 
 def _validate_growth(case: Case, params: dict[str, float], names: list[str], space: tuple[str, ...]) -> None:
-    from .growth import GROWTH_LAWS, MESH_MOTIONS  # the registries (growth imports this module)
+    from .growth import GROWTH_LAWS  # the registries (growth imports this module)
+    from .growth import MESH_MOTIONS as MOTIONS
 
+    # names, as tuples: a value of any type may be compared with them, not only hashable ones
     GROWTH_KINDS = tuple(GROWTH_LAWS)  # noqa: N806 - or "none" (the default): a fixed domain
+    MESH_MOTIONS = tuple(MOTIONS)  # noqa: N806
     g = case.growth
     if g.kind == "none":  # the documented default, spelt out
         object.__setattr__(g, "kind", None)
