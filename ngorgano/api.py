@@ -55,6 +55,8 @@ def run(
         Final state, history arrays and paths. A numerical failure raises
         :class:`~ngorgano.errors.NumericalError` after the run directory records it.
     """
+    # Long on purpose: most of it is the docstring; the code is the run's order of events (load,
+    # resume, observers, simulate, result) kept in one place.
     if not isinstance(case, Case):
         case = load_case(case, overrides)
     set_threads(threads)

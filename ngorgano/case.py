@@ -601,6 +601,8 @@ def _validate_growth(case: Case, params: dict[str, float], names: list[str], spa
 
 
 def _from_dict(data: Mapping[str, Any], source: Path | None) -> Case:
+    # Long on purpose: one short block per TOML section, in the file's order, each checking its keys
+    # before building its dataclass.
     data = _table(data, "case")
     check_keys(data, SECTION_KEYS[""], "")
     name = data.get("name", source.stem if source else "case")

@@ -633,6 +633,8 @@ def _compile_numpy(root: _Node) -> _Evaluator:
 
 
 def _compile_cf(root: _Node, env: dict[str, Any], regions: dict[str, Any]) -> Any:
+    # Long on purpose: one small closure per function of the expression language, in NGSolve
+    # coefficient form, kept side by side like the numpy table.
     import ngsolve as ngs
 
     cf_type = ngs.CoefficientFunction

@@ -286,6 +286,8 @@ def _newton(f, jac, u0: np.ndarray, iterations: int = 60) -> np.ndarray | None:
 
 def homogeneous_states(sim, notes: list[str]) -> list[SteadyState]:
     """Homogeneous steady states of the kinetics, one per tissue whose kinetics allow one."""
+    # Long on purpose: the per-tissue steady-state search (multistart Newton, deduplication,
+    # stability and the notes) is one sequence that shares its tables.
     model, disc = sim.model, sim.disc
     names = model.names
     tissues = disc.domains

@@ -244,6 +244,8 @@ def _lung_bud(o: dict[str, Any]):
     0 = a quarter of the smallest half-width); ``surface_maxh`` (epithelium faces,
     0 = maxh/2).
     """
+    # Long on purpose: a sequence of OpenCASCADE constructions (stalk, tip, branches, mesenchyme,
+    # fillets, names) whose intermediate shapes feed each other.
     from netgen import occ
 
     r = check_positive(o["stalk_radius"], "geometry.stalk_radius")

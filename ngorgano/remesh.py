@@ -363,6 +363,8 @@ def rebuild(
     MeshQualityError
         When no attempt gives a valid mesh.
     """
+    # Long on purpose: the attempts loop: remesh the surface, fill it, carry sizes, improve slivers,
+    # each with its timing and retry record.
     old, used = boundary(mesh, folds)
     crossing = self_crossing(old)
     if crossing is not None:

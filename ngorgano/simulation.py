@@ -281,7 +281,8 @@ class Simulation:
             obs.finish(self, "completed", None)
 
     def _loop(self) -> None:
-
+        # Long on purpose: the time loop: step-size control, the growing-mode limit, acceptance and
+        # rejection share their state, and splitting it would pass that state around.
         tt = self.case.time
         every = self.case.output_every
         times = output_times(tt.t_end, every)

@@ -619,6 +619,8 @@ def repair_surface(
     radius", did not match the holes' radius (a hole of radius 1.9 was filled only from a
     size of 5), and the fan keeps the limit exact.
     """
+    # Long on purpose: the repair stages run in this order and each is a few lines; split, the order
+    # would be harder to see.
     import pyvista as pv
 
     changes = []
@@ -708,6 +710,8 @@ def check_surface(soup: np.ndarray, path: Path, merge_tolerance: float = 1e-9, s
     orientation, non-manifold vertices) is reported in one :class:`GeometryError`, each with
     its count and an example location.
     """
+    # Long on purpose: the checks share the merged vertices, the edge tables and the messages'
+    # locations; they are in the order a problem makes the next one meaningless.
     where = f"geometry.file: {path}"
 
     def fmt(p: np.ndarray) -> str:  # a location as the file has it

@@ -135,6 +135,8 @@ def render(
         The path written, the times drawn, the species and its colour range (the same for
         every frame: the range of the species over all of them).
     """
+    # Long on purpose: argument checks, frame selection, the colour range and the drawing loop of
+    # one picture or animation.
     import pyvista as pv
 
     run = Path(run)
