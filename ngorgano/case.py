@@ -24,7 +24,7 @@ import difflib
 import math
 import tomllib
 from collections.abc import Iterable, Mapping
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 from importlib import resources
 from pathlib import Path
 from typing import Any
@@ -208,9 +208,9 @@ class RemeshSettings:
     every species after the transfer so that no mass is created or destroyed."""
 
     min_quality: float = 0.2
+    max_stretch: float = 1.5
     enabled: bool = True
     conservative: bool = True
-    max_stretch: float = 1.5
 
 
 @dataclass(frozen=True)
@@ -221,29 +221,6 @@ class RandomSettings:
     seed: int = 0
 
 
-SECTION_KEYS = {
-    "": (
-        "name",
-        "parameters",
-        "geometry",
-        "species",
-        "reactions",
-        "time",
-        "output",
-        "solver",
-        "growth",
-        "remesh",
-        "random",
-    ),
-    "growth": ("kind", "velocity", "boundary", "speed", "fixed", "mesh_motion", "region"),
-    "remesh": ("min_quality", "max_stretch", "enabled", "conservative"),
-    "random": ("seed",),
-    "species": ("D", "initial", "region", "boundary"),
-    "boundary": ("flux", "value"),
-    "time": ("t_end", "dt", "rtol", "atol", "dt_min", "dt_max", "adaptive", "resolve_instabilities"),
-    "output": ("every", "fields", "checkpoint_every"),
-    "solver": ("scheme", "linear", "positive"),
-}
 LINEAR_SOLVERS = ("direct", "cg")
 
 
@@ -337,28 +314,13 @@ class Case:
                 }
             out["species"][name] = entry
         out["reactions"] = {k: str(v.text) for k, v in self.reactions.items()}
-        t = self.time
-        out["time"] = {
-            "t_end": t.t_end,
-            "dt": t.dt,
-            "rtol": t.rtol,
-            "atol": t.atol,
-            "dt_min": t.dt_min,
-            "dt_max": t.dt_max,
-            "adaptive": t.adaptive,
-            "resolve_instabilities": t.resolve_instabilities,
-        }
-        out["time"] = {k: v for k, v in out["time"].items() if v is not None}
+        out["time"] = {k: v for k, v in _plain(self.time).items() if v is not None}
         out["output"] = {
-            "every": self.output_every,
+            **_plain(self.output),
+            "every": self.output_every,  # the resolved defaults
             "fields": list(self.output_fields),
-            "checkpoint_every": self.output.checkpoint_every,
         }
-        out["solver"] = {
-            "scheme": self.solver.scheme,
-            "linear": self.solver.linear,
-            "positive": self.solver.positive,
-        }
+        out["solver"] = _plain(self.solver)
         g = self.growth
         if g.kind is not None:
             growth = {"kind": g.kind}
@@ -370,14 +332,32 @@ class Case:
                 if g.region is not None:
                     growth["region"] = g.region
             out["growth"] = growth
-        out["remesh"] = {
-            "min_quality": self.remesh.min_quality,
-            "enabled": self.remesh.enabled,
-            "conservative": self.remesh.conservative,
-            "max_stretch": self.remesh.max_stretch,
-        }
-        out["random"] = {"seed": self.random.seed}
+        out["remesh"] = _plain(self.remesh)
+        out["random"] = _plain(self.random)
         return out
+
+
+def _keys(cls) -> tuple[str, ...]:
+    return tuple(f.name for f in fields(cls) if f.init)
+
+
+def _plain(section) -> dict[str, Any]:
+    """A settings section as the dictionary of its keys (the order of SECTION_KEYS)."""
+    return {k: getattr(section, k) for k in _keys(type(section))}
+
+
+#: the keys of each section of a case file: the fields of its dataclass (one list to keep)
+SECTION_KEYS = {
+    "": tuple(k for k in _keys(Case) if k != "source"),
+    "growth": _keys(GrowthSettings),
+    "remesh": _keys(RemeshSettings),
+    "random": _keys(RandomSettings),
+    "species": _keys(Species),
+    "boundary": _keys(BoundaryCondition),
+    "time": _keys(TimeSettings),
+    "output": _keys(OutputSettings),
+    "solver": _keys(SolverSettings),
+}
 
 
 # --------------------------------------------------------------------------- validation
