@@ -298,12 +298,17 @@ def vertices(mesh) -> np.ndarray:
     return np.asarray(mesh.ngmesh.Coordinates())
 
 
+def tet_determinants(points: np.ndarray, tets: np.ndarray) -> np.ndarray:
+    r"""Six times the signed volume of each tetrahedron,
+    :math:`(x_1 - x_0)\cdot\big((x_2 - x_0)\times(x_3 - x_0)\big)` (the one formula the package
+    uses; :class:`~ngorgano.discretization.Discretization` computes the same with its gradients)."""
+    p = np.asarray(points, float)[tets]
+    return np.einsum("ij,ij->i", p[:, 1] - p[:, 0], np.cross(p[:, 2] - p[:, 0], p[:, 3] - p[:, 0]))
+
+
 def tet_volumes(points: np.ndarray, tets: np.ndarray) -> np.ndarray:
     """Unsigned volume of each tetrahedron."""
-    p = points[tets]
-    return (
-        np.abs(np.einsum("ij,ij->i", p[:, 1] - p[:, 0], np.cross(p[:, 2] - p[:, 0], p[:, 3] - p[:, 0]))) / 6.0
-    )
+    return np.abs(tet_determinants(points, tets)) / 6.0
 
 
 def vertex_normals(x: np.ndarray, tris: np.ndarray, nv: int, sign: np.ndarray | None = None) -> np.ndarray:

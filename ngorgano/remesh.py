@@ -33,7 +33,14 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .errors import MeshQualityError
-from .geometry import element_quality, surface_triangles, tetrahedra, vertex_normals, vertices
+from .geometry import (
+    element_quality,
+    surface_triangles,
+    tet_determinants,
+    tetrahedra,
+    vertex_normals,
+    vertices,
+)
 from .triangulation import Remesher, SurfaceIndex, Triangulation, features
 
 #: fresh elements below this quality have their free vertices moved to improve them
@@ -217,9 +224,7 @@ def volume_mesh(mesh, surface: Triangulation, maxh: float):
 
 def _signed_quality(points: np.ndarray, tets: np.ndarray, orientation: np.ndarray) -> np.ndarray:
     """Element quality, negative for an element turned inside out."""
-    p = points[tets]
-    det = np.einsum("ij,ij->i", p[:, 1] - p[:, 0], np.cross(p[:, 2] - p[:, 0], p[:, 3] - p[:, 0]))
-    return element_quality(points, tets) * np.sign(det) * orientation
+    return element_quality(points, tets) * np.sign(tet_determinants(points, tets)) * orientation
 
 
 def improve_slivers(

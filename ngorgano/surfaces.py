@@ -93,7 +93,7 @@ import numpy as np
 
 from .case import check_number
 from .errors import CaseError, GeometryError
-from .geometry import builder
+from .geometry import builder, tet_volumes
 
 DEFAULTS = {"file": "", "scale": 1.0, "merge_tolerance": 1e-9, "repair": False}
 #: repair closes holes up to this radius (of the hole's bounding sphere), a fraction of the
@@ -157,13 +157,7 @@ class SurfaceGeometry:
             raise GeometryError(f"{where}: Netgen produced no tetrahedra with maxh = {maxh:g}")
         x = np.asarray(ngmesh.Coordinates()) * unit
         tets = ngmesh.Elements3D().NumPy()["nodes"][:, :4].astype(np.int64) - 1
-        p = x[tets]
-        volume = float(
-            np.abs(
-                np.einsum("ij,ij->i", p[:, 1] - p[:, 0], np.cross(p[:, 2] - p[:, 0], p[:, 3] - p[:, 0]))
-            ).sum()
-            / 6.0
-        )
+        volume = float(tet_volumes(x, tets).sum())
         if not abs(volume - s.volume) <= 0.5 * s.volume:
             raise GeometryError(
                 f"{where}: Netgen's volume mesh is wrong: its volume is {volume:.6g} but the surface "

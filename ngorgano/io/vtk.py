@@ -26,12 +26,13 @@ def positive_tets(points: np.ndarray, tets: np.ndarray) -> np.ndarray:
     r"""``tets`` with every tetrahedron ordered to positive volume in VTK's convention.
 
     VTK's tetrahedron (0, 1, 2, 3) is positive when
-    :math:`(x_1 - x_0)\times(x_2 - x_0)\cdot(x_3 - x_0) > 0`; Netgen orders its elements the
+    :math:`(x_1 - x_0)\cdot((x_2 - x_0)\times(x_3 - x_0)) > 0`; Netgen orders its elements the
     other way. Swapping vertices 1 and 2 of a negative one flips its sign.
     """
+    from ..geometry import tet_determinants
+
     tets = np.asarray(tets, np.int64)
-    p = np.asarray(points, float)[tets]
-    det = np.einsum("ij,ij->i", np.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0]), p[:, 3] - p[:, 0])
+    det = tet_determinants(points, tets)
     out = tets.copy()
     neg = det < 0
     out[neg, 1], out[neg, 2] = tets[neg, 2], tets[neg, 1]
