@@ -138,17 +138,15 @@ class RunDirectory(Observer):
         self.record: dict = {}
         self._mesh_saved: object | None = None
         self._checkpointed = _clock.monotonic()
-        # before any meshing: a directory that cannot be written is reported now
-        probe = self.directory / ".ngorgano-write-test"
+        # before any meshing: a directory that cannot be written (the lock file is the first
+        # write) or that another run holds is reported now
         try:
             self.directory.mkdir(parents=True, exist_ok=True)
-            probe.write_bytes(b"")
-            probe.unlink()
+            self._lock = _lock(self.directory)
         except OSError as exc:
             raise CaseError(
                 f"out: cannot write the run directory '{self.directory}': {exc.strerror or exc}"
             ) from None
-        self._lock = _lock(self.directory)
 
     def close(self) -> None:
         """Let other runs use the directory (at the end of a run, or when it could not start)."""

@@ -294,6 +294,17 @@ def improve_slivers(
     return moves
 
 
+def sliding(tri: Triangulation, index: SurfaceIndex, numbers: np.ndarray) -> tuple:
+    """The boundary vertices of ``tri`` off its features that may slide on the shape, as
+    :func:`improve_slivers` takes them: (mesh vertex numbers, labels, ``index``, unit
+    normals); ``numbers`` are the mesh vertex numbers of ``tri``'s points."""
+    smooth = np.flatnonzero(features(tri).kind == 0)
+    labels = np.empty(len(tri.points), np.int64)
+    labels[tri.tris.ravel()] = np.repeat(tri.labels, 3)
+    normals = vertex_normals(tri.points, tri.tris, len(tri.points))[smooth]
+    return numbers[smooth], labels[smooth], index, normals
+
+
 def improve_mesh(mesh) -> int:
     """The sliver improvement of a remesh (:func:`improve_slivers` to :data:`SLIVER_TARGET`)
     applied to a freshly generated mesh: interior vertices move freely, boundary vertices off
@@ -306,12 +317,7 @@ def improve_mesh(mesh) -> int:
     tri, used = boundary(mesh, has_folds(mesh))
     on_boundary = np.zeros(len(x), bool)
     on_boundary[used] = True
-    smooth = np.flatnonzero(features(tri).kind == 0)
-    labels = np.empty(len(tri.points), np.int64)
-    labels[tri.tris.ravel()] = np.repeat(tri.labels, 3)
-    normals = vertex_normals(tri.points, tri.tris, len(tri.points))[smooth]
-    slide = (used[smooth], labels[smooth], SurfaceIndex(tri), normals)
-    moves = improve_slivers(x, tets, on_boundary, SLIVER_TARGET, slide)
+    moves = improve_slivers(x, tets, on_boundary, SLIVER_TARGET, sliding(tri, SurfaceIndex(tri), used))
     if moves:
         mesh.ngmesh.Coordinates()[:] = x
         mesh.ngmesh.Update()
@@ -411,15 +417,7 @@ def rebuild(
             carried[:n] = remesher.carry(surface, local)
         on_boundary = np.zeros(len(x), bool)
         on_boundary[:n] = True
-        smooth = np.flatnonzero(features(surface).kind == 0)
-        labels = np.empty(n, np.int64)
-        labels[surface.tris.ravel()] = np.repeat(surface.labels, 3)
-        slide = (
-            smooth,
-            labels[smooth],
-            remesher.index,
-            vertex_normals(surface.points, surface.tris, n)[smooth],
-        )
+        slide = sliding(surface, remesher.index, np.arange(n))
         if improve_slivers(x, tets, on_boundary, SLIVER_TARGET, slide):
             new.ngmesh.Coordinates()[:] = x
             new.ngmesh.Update()

@@ -231,7 +231,7 @@ def _load_cached(
     soup = read_triangles(path) * scale
     changes: tuple[str, ...] = ()
     if repair:
-        soup, changes = repair_surface(soup, tol, scale)
+        soup, changes = repair_surface(soup, tol)
     surface = check_surface(soup, path, merge_tolerance=tol, scale=scale)
     return dataclasses.replace(surface, repairs=changes) if repair else surface
 
@@ -566,16 +566,6 @@ def _fill_small_holes(
     return points, tris, closed, len(new_tris), left
 
 
-def _holes(tris: np.ndarray) -> int:
-    """How many loops of open edges (edges of one triangle) a triangulation has."""
-    tris = np.asarray(tris, np.int64)
-    start, end = tris.reshape(-1), tris[:, [1, 2, 0]].reshape(-1)
-    key = np.minimum(start, end) * (int(tris.max()) + 1) + np.maximum(start, end)
-    _, first, counts = np.unique(key, return_index=True, return_counts=True)
-    open_ = first[counts == 1]
-    return _boundary_loops(start[open_], end[open_]) if len(open_) else 0
-
-
 def _boundary_loops(start: np.ndarray, end: np.ndarray) -> int:
     """How many loops the open edges (start -> end) form (connected groups of vertices)."""
     nodes, idx = np.unique(np.concatenate([start, end]), return_inverse=True)
@@ -595,9 +585,7 @@ def _parity(tris: np.ndarray) -> np.ndarray:
     return np.where(((a < b) & (b < c)) | ((b < c) & (c < a)) | ((c < a) & (a < b)), 1, -1)
 
 
-def repair_surface(
-    soup: np.ndarray, merge_tolerance: float, scale: float = 1.0
-) -> tuple[np.ndarray, tuple[str, ...]]:
+def repair_surface(soup: np.ndarray, merge_tolerance: float) -> tuple[np.ndarray, tuple[str, ...]]:
     """Fix what scans and exports routinely get wrong; return the new soup and what changed.
 
     In order: vertices closer than ``merge_tolerance`` of the diagonal are merged (numpy);
@@ -655,13 +643,13 @@ def repair_surface(
     _, inverse, counts = np.unique(key, axis=0, return_inverse=True, return_counts=True)
     inverse = inverse.reshape(-1)
     if (counts > 1).any():
-        net = np.bincount(inverse, weights=_parity(tris), minlength=len(counts))
+        parity = _parity(tris)
+        net = np.bincount(inverse, weights=parity, minlength=len(counts))
+        # per set of copies, the first facing the way most of them do; none if they cancel
+        candidate = np.flatnonzero((net[inverse] != 0) & (parity == np.sign(net[inverse])))
+        _, first = np.unique(inverse[candidate], return_index=True)
         keep = np.zeros(len(tris), bool)
-        seen = np.zeros(len(counts), bool)
-        for i in np.argsort(inverse, kind="stable"):
-            g = inverse[i]
-            if not seen[g] and net[g] != 0 and np.sign(net[g]) == _parity(tris[i : i + 1])[0]:
-                keep[i], seen[g] = True, True
+        keep[candidate[first]] = True
         removed = len(tris) - int(keep.sum())
         tris = tris[keep]
         changes.append(f"removed {removed} duplicate triangles")
@@ -671,7 +659,6 @@ def repair_surface(
         changes.append(f"closed {closed} hole{'s' if closed != 1 else ''} with {added} triangles{more}")
     faces = np.hstack([np.full((len(tris), 1), 3), tris]).ravel()
     mesh = pv.PolyData(points, faces)
-    mesh = mesh.triangulate()
     before = mesh.faces.reshape(-1, 4)[:, 1:].copy()
     oriented = mesh.compute_normals(
         cell_normals=False,
