@@ -43,16 +43,26 @@ class Builder:
     build: Callable[[dict[str, Any]], Any]  # options -> netgen.occ shape, or a geometry with GenerateMesh
     default_maxh: Callable[[dict[str, Any]], float]
     doc: str
+    #: move the first mesh's vertices to raise its worst elements, as after a remesh
+    #: (:func:`ngorgano.remesh.improve_mesh`): for shapes Netgen meshes with slivers
+    improve: bool = False
 
 
 BUILDERS: dict[str, Builder] = {}
 
 
-def builder(kind: str, defaults: Mapping[str, Any], default_maxh: Callable[[dict[str, Any]], float]):
-    """Register ``func(options) -> occ shape`` as the builder of geometry ``kind``."""
+def builder(
+    kind: str,
+    defaults: Mapping[str, Any],
+    default_maxh: Callable[[dict[str, Any]], float],
+    improve: bool = False,
+):
+    """Register ``func(options) -> occ shape`` as the builder of geometry ``kind``; ``improve``:
+    see :attr:`Builder.improve`."""
 
     def register(func):
-        BUILDERS[kind] = Builder(kind, dict(defaults), func, default_maxh, (func.__doc__ or "").strip())
+        doc = (func.__doc__ or "").strip()
+        BUILDERS[kind] = Builder(kind, dict(defaults), func, default_maxh, doc, improve)
         return func
 
     return register
@@ -271,7 +281,7 @@ def _generate(b: Builder, options: dict[str, Any], maxh: float):
     mesh = ngs.Mesh(ngmesh)
     if mesh.ne == 0:
         raise GeometryError(f"geometry: meshing kind '{b.kind}' with maxh = {maxh:g} produced no elements")
-    if b.kind == "surface":  # Netgen leaves slivers in meshes of scanned surfaces
+    if b.improve:
         from .remesh import improve_mesh
 
         improve_mesh(mesh)

@@ -254,7 +254,7 @@ def _default_maxh(o: dict[str, Any]) -> float:
     return load_surface(path, scale, tol, repair).diagonal / MAXH_DIVISOR
 
 
-@builder("surface", DEFAULTS, _default_maxh)
+@builder("surface", DEFAULTS, _default_maxh, improve=True)  # Netgen leaves slivers in scans
 def _surface(o: dict[str, Any]):
     """Closed triangulated surface read from ``file`` (STL, OBJ, PLY, ...): domain ``tissue``, boundary ``surface``."""
     path, scale, tol, repair = _options(o)

@@ -69,12 +69,12 @@ class Cut:
 
 def _frames(run: Path) -> list[tuple[float, Path]]:
     """(time, file) of every frame that ``result.pvd`` lists."""
-    import xml.etree.ElementTree as ET
+    from .io import read_pvd
 
     pvd = run / "result.pvd"
     if not pvd.is_file():
         raise CaseError(f"{run}: not a run directory (no result.pvd)")
-    entries = [(float(d.get("timestep")), run / d.get("file")) for d in ET.parse(pvd).iter("DataSet")]
+    entries = [(t, run / f) for t, f in read_pvd(pvd)]
     if not entries:
         raise CaseError(f"{pvd}: lists no frames")
     return entries

@@ -100,6 +100,13 @@ def write_pvd(path: Path, entries: Sequence[tuple[float, str]]) -> None:
     atomic_write_text(path, "\n".join(lines))
 
 
+def read_pvd(path: Path) -> list[tuple[float, str]]:
+    """The ``(time, relative file)`` entries of a collection written by :func:`write_pvd`."""
+    import xml.etree.ElementTree as ET
+
+    return [(float(d.get("timestep")), d.get("file")) for d in ET.parse(path).iter("DataSet")]
+
+
 def field_strings(field_data: Mapping, name: str = "region_names") -> list[str]:
     """The strings stored by :func:`write_vtu` under ``name`` in a grid's field data.
 
