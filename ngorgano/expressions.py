@@ -62,6 +62,7 @@ import keyword
 import math
 import operator
 from collections.abc import Callable, Iterable
+from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
@@ -72,23 +73,6 @@ if TYPE_CHECKING:  # pragma: no cover
     import ngsolve
 
 __all__ = ["FUNCTIONS", "Expression", "parse"]
-
-#: Functions users may call, with their number of arguments (``None``: two or more).
-FUNCTIONS: dict[str, int | None] = {
-    "exp": 1,
-    "log": 1,
-    "sqrt": 1,
-    "abs": 1,
-    "sin": 1,
-    "cos": 1,
-    "tanh": 1,
-    "min": None,
-    "max": None,
-    "hill": 3,
-    "hill_inh": 3,
-    "smoothstep": 3,
-    "noise": 1,  # or 2: noise(length, stream)
-}
 
 _MAX_DEPTH = 200  # deepest tree accepted from the parser (keeps recursion safe)
 
@@ -175,6 +159,18 @@ def _where(cond: Any, a: Any, b: Any) -> Any:
     return out[()] if out.ndim == 0 else out
 
 
+def _np_min(*a: Any) -> Any:
+    return functools.reduce(np.minimum, a)
+
+
+def _np_max(*a: Any) -> Any:
+    return functools.reduce(np.maximum, a)
+
+
+def _np_ifpos(c: Any, a: Any, b: Any) -> Any:
+    return _where(c > 0.0, a, b)
+
+
 def _np_hill_parts(x: Any, k: Any, n: Any) -> tuple[Any, Any]:
     return np.maximum(x, 0.0) ** n, k**n
 
@@ -241,34 +237,90 @@ def _np_noise(length: Any, stream: Any, x: Any, y: Any, z: Any, seed: Any) -> An
     return _erf_like(g, np.tanh)
 
 
-_NP_FUNCS: dict[str, Callable[..., Any]] = {
-    "neg": operator.neg,
-    "add": operator.add,
-    "sub": operator.sub,
-    "mul": operator.mul,
-    "div": operator.truediv,
-    "pow": operator.pow,
-    "exp": np.exp,
-    "log": np.log,
-    "sqrt": np.sqrt,
-    "abs": np.abs,
-    "sin": np.sin,
-    "cos": np.cos,
-    "tanh": np.tanh,
-    "sign": np.sign,
-    "min": lambda *a: functools.reduce(np.minimum, a),
-    "max": lambda *a: functools.reduce(np.maximum, a),
-    "hill": _np_hill,
-    "hill_inh": _np_hill_inh,
-    "smoothstep": _np_smoothstep,
-    "ifpos": lambda c, a, b: _where(c > 0.0, a, b),
-    "noise": _np_noise,
-}
+# ---------------------------------------------------------------------------
+# NGSolve kernels (coefficient functions; arguments may be plain floats)
+# ---------------------------------------------------------------------------
+
+
+def _as_cf(v: Any) -> Any:
+    import ngsolve as ngs
+
+    cf_type = ngs.CoefficientFunction
+    return v if isinstance(v, cf_type) else cf_type(float(v))
+
+
+def _cf_if_pos(c: Any, a: Any, b: Any) -> Any:
+    import ngsolve as ngs
+
+    return ngs.IfPos(_as_cf(c), _as_cf(a), _as_cf(b))
+
+
+def _cf_elementwise(name: str) -> Callable[[Any], Any]:
+    """The NGSolve function ``ngsolve.<name>`` of one coefficient function."""
+
+    def apply(a: Any) -> Any:
+        import ngsolve as ngs
+
+        return getattr(ngs, name)(_as_cf(a))
+
+    return apply
+
+
+def _cf_abs(a: Any) -> Any:
+    return _cf_if_pos(a, a, -_as_cf(a))
+
+
+def _cf_sign(a: Any) -> Any:
+    return _cf_if_pos(a, 1.0, _cf_if_pos(-_as_cf(a), -1.0, 0.0))
+
+
+def _cf_hill_parts(x: Any, k: Any, n: Any) -> tuple[Any, Any]:
+    x, k, n = _as_cf(x), _as_cf(k), _as_cf(n)
+    return _cf_if_pos(x, x, 0.0) ** n, k**n
+
+
+def _cf_hill(x: Any, k: Any, n: Any) -> Any:
+    p, q = _cf_hill_parts(x, k, n)
+    return p / (p + q)
+
+
+def _cf_hill_inh(x: Any, k: Any, n: Any) -> Any:
+    p, q = _cf_hill_parts(x, k, n)
+    return q / (p + q)
+
+
+def _cf_smoothstep(s: Any, e0: Any, e1: Any) -> Any:
+    s, e0, e1 = _as_cf(s), _as_cf(e0), _as_cf(e1)
+    u = (s - e0) / (e1 - e0)
+    return _cf_if_pos(e0 - s, 0.0, _cf_if_pos(s - e1, 1.0, u * u * (3.0 - 2.0 * u)))
+
+
+def _cf_tanh(a: Any) -> Any:
+    r"""Overflow-safe :math:`\tanh a = 1 - 2/(e^{2a} + 1)`: :math:`e^{2a}` -> inf gives 1, -> 0 gives -1."""
+    import ngsolve as ngs
+
+    return 1.0 - 2.0 / (ngs.exp(2.0 * _as_cf(a)) + 1.0)
+
+
+def _cf_max(*a: Any) -> Any:
+    return functools.reduce(lambda x, y: _cf_if_pos(x - y, x, y), a)
+
+
+def _cf_min(*a: Any) -> Any:
+    return functools.reduce(lambda x, y: _cf_if_pos(x - y, y, x), a)
+
+
+def _cf_noise(length: Any, stream: Any, x: Any, y: Any, z: Any, seed: Any) -> Any:
+    import ngsolve as ngs
+
+    k, phase = noise_modes(*_noise_args(length, stream, seed))
+    g = sum(ngs.cos(kk[0] * x + kk[1] * y + kk[2] * z + p) for kk, p in zip(k, phase, strict=True))
+    return _erf_like(math.sqrt(2.0 / NOISE_MODES) * g, _cf_tanh)
 
 
 def _fold(kind: str, args: tuple[_Node, ...]) -> _Node:
     with np.errstate(all="ignore"):
-        value = _NP_FUNCS[kind](*(np.float64(a.data) for a in args))
+        value = _TABLE[kind].numpy(*(np.float64(a.data) for a in args))
     return _num(float(value))
 
 
@@ -434,6 +486,160 @@ def _pow_derivative(a: _Node, b: _Node, da: _Node, db: _Node) -> _Node:
     return _mul(_pow(a, b), _add(_mul(db, _call("log", a)), _div(_mul(b, da), a)))
 
 
+_Differentiate = Callable[[_Node], _Node]
+_Rule = Callable[[_Node, _Differentiate], _Node]
+
+
+def _chain(outer: Callable[[_Node, _Node], _Node]) -> _Rule:
+    r"""The chain rule :math:`f(a)' = f'(a)\,a'` of a one-argument function.
+
+    ``outer(n, a)`` builds :math:`f'(a)` from the node ``n = f(a)`` and its argument ``a``.
+    """
+
+    def rule(n: _Node, d: _Differentiate) -> _Node:
+        (a,) = n.args
+        da = d(a)
+        return _mul(outer(n, a), da)
+
+    return rule
+
+
+def _d_mul(n: _Node, d: _Differentiate) -> _Node:
+    r""":math:`(ab)' = a'b + ab'`."""
+    a, b = n.args
+    return _add(_mul(d(a), b), _mul(a, d(b)))
+
+
+def _d_div(n: _Node, d: _Differentiate) -> _Node:
+    r""":math:`(a/b)' = a'/b - ab'/b^2`."""
+    a, b = n.args
+    da, db = d(a), d(b)
+    return _sub(_div(da, b), _div(_mul(a, db), _pow(b, _num(2.0))))
+
+
+def _d_pow(n: _Node, d: _Differentiate) -> _Node:
+    a, b = n.args
+    return _pow_derivative(a, b, d(a), d(b))
+
+
+def _d_ifpos(n: _Node, d: _Differentiate) -> _Node:
+    c, a, b = n.args
+    return _ifpos(c, d(a), d(b))
+
+
+def _d_extremum(n: _Node, d: _Differentiate, larger: bool) -> _Node:
+    r"""The derivative of ``max(a, ...)`` (``larger``) or ``min(a, ...)``, piecewise.
+
+    :math:`\max(a, r)' = a'` where :math:`a > r`, else :math:`r'` (ties take :math:`r'`);
+    :math:`\min(a, r)' = a'` where :math:`r > a`, else :math:`r'`. Here :math:`r` is the
+    second argument, or the ``max``/``min`` of all arguments but the first.
+    """
+    args = n.args
+    first = args[0]
+    rest = args[1] if len(args) == 2 else _Node(n.kind, args[1:])
+    diff = _sub(first, rest) if larger else _sub(rest, first)
+    return _ifpos(diff, d(first), d(rest))
+
+
+def _d_hill(n: _Node, d: _Differentiate, inhibiting: bool) -> _Node:
+    r"""The quotient rule for ``hill`` and ``hill_inh``.
+
+    With :math:`p = \max(X, 0)^n` and :math:`q = K^n`:
+    :math:`(p/(p + q))' = (qp' - pq')/(p + q)^2 = -(q/(p + q))'`, where :math:`p' = 0`
+    for :math:`X \le 0`.
+    """
+    x, kk, nn = n.args
+    p = _pow(_call("max", x, _ZERO), nn)
+    q = _pow(kk, nn)
+    dp = _ifpos(x, _pow_derivative(x, nn, d(x), d(nn)), _ZERO)
+    dq = _pow_derivative(kk, nn, d(kk), d(nn))
+    num = _sub(_mul(q, dp), _mul(p, dq))
+    if inhibiting:
+        num = _neg(num)
+    return _div(num, _pow(_add(p, q), _num(2.0)))
+
+
+def _d_smoothstep(n: _Node, d: _Differentiate) -> _Node:
+    r""":math:`6u(1 - u)\,u'` with :math:`u = (s - e_0)/(e_1 - e_0)` between the edges, else 0."""
+    s, e0, e1 = n.args
+    u = _div(_sub(s, e0), _sub(e1, e0))
+    inner = _mul(_mul(_num(6.0), _mul(u, _sub(_ONE, u))), d(u))
+    return _ifpos(_sub(e0, s), _ZERO, _ifpos(_sub(s, e1), _ZERO, inner))
+
+
+# ---------------------------------------------------------------------------
+# The table of operations: one entry per operator and function
+# ---------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class _Function:
+    """One operation of the expression language, described in one place.
+
+    Attributes
+    ----------
+    name : str
+        The node kind; for a public function also the name users call.
+    arity : int or None
+        The number of arguments (``None``: two or more). For ``noise`` the number
+        users pass (1; or 2 with a stream): its node also holds the coordinates and seed.
+    numpy : callable
+        The numpy kernel on float64 scalars or arrays (evaluation and constant folding).
+    ngsolve : callable
+        The NGSolve form on coefficient functions (or floats).
+    derivative : callable
+        ``derivative(n, d)``: the derivative of a node ``n`` of this kind, built with the
+        smart constructors, where ``d`` differentiates any node.
+    public : bool
+        Whether users may call it by name (not the operators, ``sign`` and ``ifpos``).
+    """
+
+    name: str
+    arity: int | None
+    numpy: Callable[..., Any]
+    ngsolve: Callable[..., Any]
+    derivative: _Rule
+    public: bool = True
+
+
+_TABLE: dict[str, _Function] = {
+    f.name: f
+    for f in (
+        # operators
+        _Function("neg", 1, operator.neg, operator.neg, lambda n, d: _neg(d(n.args[0])), public=False),
+        _Function("add", 2, operator.add, operator.add, lambda n, d: _add(*map(d, n.args)), public=False),
+        _Function("sub", 2, operator.sub, operator.sub, lambda n, d: _sub(*map(d, n.args)), public=False),
+        _Function("mul", 2, operator.mul, operator.mul, _d_mul, public=False),
+        _Function("div", 2, operator.truediv, operator.truediv, _d_div, public=False),
+        _Function("pow", 2, operator.pow, operator.pow, _d_pow, public=False),
+        # functions users may call
+        _Function("exp", 1, np.exp, _cf_elementwise("exp"), _chain(lambda n, a: n)),
+        _Function("log", 1, np.log, _cf_elementwise("log"), lambda n, d: _div(d(n.args[0]), n.args[0])),
+        _Function(
+            "sqrt", 1, np.sqrt, _cf_elementwise("sqrt"), lambda n, d: _div(d(n.args[0]), _mul(_num(2.0), n))
+        ),
+        _Function("abs", 1, np.abs, _cf_abs, _chain(lambda n, a: _call("sign", a))),
+        _Function("sin", 1, np.sin, _cf_elementwise("sin"), _chain(lambda n, a: _call("cos", a))),
+        _Function("cos", 1, np.cos, _cf_elementwise("cos"), _chain(lambda n, a: _neg(_call("sin", a)))),
+        _Function("tanh", 1, np.tanh, _cf_tanh, _chain(lambda n, a: _sub(_ONE, _pow(n, _num(2.0))))),
+        _Function("min", None, _np_min, _cf_min, functools.partial(_d_extremum, larger=False)),
+        _Function("max", None, _np_max, _cf_max, functools.partial(_d_extremum, larger=True)),
+        _Function("hill", 3, _np_hill, _cf_hill, functools.partial(_d_hill, inhibiting=False)),
+        _Function("hill_inh", 3, _np_hill_inh, _cf_hill_inh, functools.partial(_d_hill, inhibiting=True)),
+        _Function("smoothstep", 3, _np_smoothstep, _cf_smoothstep, _d_smoothstep),
+        # a fixed field of the material coordinates: derivative 0
+        _Function("noise", 1, _np_noise, _cf_noise, lambda n, d: _ZERO),
+        # internal functions of derivatives
+        _Function("sign", 1, np.sign, _cf_sign, lambda n, d: _ZERO, public=False),
+        _Function("ifpos", 3, _np_ifpos, _cf_if_pos, _d_ifpos, public=False),
+    )
+}
+
+#: Functions users may call, with their number of arguments (``None``: two or more;
+#: ``noise`` takes 1 or 2: ``noise(length, stream)``).
+FUNCTIONS: dict[str, int | None] = {f.name: f.arity for f in _TABLE.values() if f.public}
+
+
 def _derivative(root: _Node, name: str) -> _Node:
     memo: dict[int, _Node] = {}
 
@@ -442,74 +648,8 @@ def _derivative(root: _Node, name: str) -> _Node:
             return _ZERO
         hit = memo.get(id(n))
         if hit is None:
-            hit = memo[id(n)] = rule(n)
+            hit = memo[id(n)] = _ONE if n.kind == "name" else _TABLE[n.kind].derivative(n, d)
         return hit
-
-    def rule(n: _Node) -> _Node:
-        k, args = n.kind, n.args
-        if k == "name":
-            return _ONE
-        if k == "neg":
-            return _neg(d(args[0]))
-        if k in ("add", "sub"):
-            return _make(k, (d(args[0]), d(args[1])))
-        if k == "mul":
-            a, b = args
-            return _add(_mul(d(a), b), _mul(a, d(b)))
-        if k == "div":
-            a, b = args
-            da, db = d(a), d(b)
-            return _sub(_div(da, b), _div(_mul(a, db), _pow(b, _num(2.0))))
-        if k == "pow":
-            a, b = args
-            return _pow_derivative(a, b, d(a), d(b))
-        if k == "ifpos":
-            c, a, b = args
-            return _ifpos(c, d(a), d(b))
-        if k in ("min", "max"):
-            first = args[0]
-            rest = args[1] if len(args) == 2 else _Node(k, args[1:])
-            diff = _sub(first, rest) if k == "max" else _sub(rest, first)
-            return _ifpos(diff, d(first), d(rest))
-        if k in ("hill", "hill_inh"):
-            x, kk, nn = args
-            p = _pow(_call("max", x, _ZERO), nn)
-            q = _pow(kk, nn)
-            dp = _ifpos(x, _pow_derivative(x, nn, d(x), d(nn)), _ZERO)
-            dq = _pow_derivative(kk, nn, d(kk), d(nn))
-            num = _sub(_mul(q, dp), _mul(p, dq))
-            if k == "hill_inh":
-                num = _neg(num)
-            return _div(num, _pow(_add(p, q), _num(2.0)))
-        if k == "noise":  # a fixed field of the material coordinates
-            return _ZERO
-        if k == "smoothstep":
-            s, e0, e1 = args
-            u = _div(_sub(s, e0), _sub(e1, e0))
-            inner = _mul(_mul(_num(6.0), _mul(u, _sub(_ONE, u))), d(u))
-            return _ifpos(_sub(e0, s), _ZERO, _ifpos(_sub(s, e1), _ZERO, inner))
-        # one-argument functions: chain rule
-        (a,) = args
-        da = d(a)
-        if k == "exp":
-            outer = n
-        elif k == "log":
-            return _div(da, a)
-        elif k == "sqrt":
-            return _div(da, _mul(_num(2.0), n))
-        elif k == "abs":
-            outer = _call("sign", a)
-        elif k == "sin":
-            outer = _call("cos", a)
-        elif k == "cos":
-            outer = _neg(_call("sin", a))
-        elif k == "tanh":
-            outer = _sub(_ONE, _pow(n, _num(2.0)))
-        elif k == "sign":
-            return _ZERO
-        else:  # pragma: no cover - every kind is handled above
-            raise AssertionError(k)
-        return _mul(outer, da)
 
     return d(root)
 
@@ -617,7 +757,7 @@ def _compile_numpy(root: _Node) -> _Evaluator:
                 return lambda env, reg: fa(env, reg) / fb(env, reg)
             if k == "pow":
                 return lambda env, reg: fa(env, reg) ** fb(env, reg)
-        fn = _NP_FUNCS[k]
+        fn = _TABLE[k].numpy
         if len(fs) == 1:
             (fa,) = fs
             return lambda env, reg: fn(fa(env, reg))
@@ -633,72 +773,6 @@ def _compile_numpy(root: _Node) -> _Evaluator:
 
 
 def _compile_cf(root: _Node, env: dict[str, Any], regions: dict[str, Any]) -> Any:
-    # Long on purpose: one small closure per function of the expression language, in NGSolve
-    # coefficient form, kept side by side like the numpy table.
-    import ngsolve as ngs
-
-    cf_type = ngs.CoefficientFunction
-
-    def as_cf(v: Any) -> Any:
-        return v if isinstance(v, cf_type) else cf_type(float(v))
-
-    def if_pos(c: Any, a: Any, b: Any) -> Any:
-        return ngs.IfPos(as_cf(c), as_cf(a), as_cf(b))
-
-    def hill_parts(x: Any, k: Any, n: Any) -> tuple[Any, Any]:
-        x, k, n = as_cf(x), as_cf(k), as_cf(n)
-        return if_pos(x, x, 0.0) ** n, k**n
-
-    def hill(x: Any, k: Any, n: Any) -> Any:
-        p, q = hill_parts(x, k, n)
-        return p / (p + q)
-
-    def hill_inh(x: Any, k: Any, n: Any) -> Any:
-        p, q = hill_parts(x, k, n)
-        return q / (p + q)
-
-    def smoothstep(s: Any, e0: Any, e1: Any) -> Any:
-        s, e0, e1 = as_cf(s), as_cf(e0), as_cf(e1)
-        u = (s - e0) / (e1 - e0)
-        return if_pos(e0 - s, 0.0, if_pos(s - e1, 1.0, u * u * (3.0 - 2.0 * u)))
-
-    def tanh(a: Any) -> Any:  # overflow-safe: exp(2a) -> inf gives 1, -> 0 gives -1
-        return 1.0 - 2.0 / (ngs.exp(2.0 * as_cf(a)) + 1.0)
-
-    def maximum(*a: Any) -> Any:
-        return functools.reduce(lambda x, y: if_pos(x - y, x, y), a)
-
-    def noise(length: Any, stream: Any, x: Any, y: Any, z: Any, seed: Any) -> Any:
-        k, phase = noise_modes(*_noise_args(length, stream, seed))
-        g = sum(ngs.cos(kk[0] * x + kk[1] * y + kk[2] * z + p) for kk, p in zip(k, phase, strict=True))
-        return _erf_like(math.sqrt(2.0 / NOISE_MODES) * g, tanh)
-
-    def minimum(*a: Any) -> Any:
-        return functools.reduce(lambda x, y: if_pos(x - y, y, x), a)
-
-    funcs: dict[str, Callable[..., Any]] = {
-        "neg": operator.neg,
-        "add": operator.add,
-        "sub": operator.sub,
-        "mul": operator.mul,
-        "div": operator.truediv,
-        "pow": operator.pow,
-        "exp": lambda a: ngs.exp(as_cf(a)),
-        "log": lambda a: ngs.log(as_cf(a)),
-        "sqrt": lambda a: ngs.sqrt(as_cf(a)),
-        "sin": lambda a: ngs.sin(as_cf(a)),
-        "cos": lambda a: ngs.cos(as_cf(a)),
-        "abs": lambda a: if_pos(a, a, -as_cf(a)),
-        "sign": lambda a: if_pos(a, 1.0, if_pos(-as_cf(a), -1.0, 0.0)),
-        "tanh": tanh,
-        "min": minimum,
-        "max": maximum,
-        "hill": hill,
-        "hill_inh": hill_inh,
-        "smoothstep": smoothstep,
-        "ifpos": if_pos,
-        "noise": noise,
-    }
     memo: dict[int, Any] = {}
 
     def comp(n: _Node) -> Any:
@@ -712,11 +786,11 @@ def _compile_cf(root: _Node, env: dict[str, Any], regions: dict[str, Any]) -> An
         elif n.kind == "region":
             out = regions[n.data]
         else:
-            out = funcs[n.kind](*(comp(a) for a in n.args))
+            out = _TABLE[n.kind].ngsolve(*(comp(a) for a in n.args))
         memo[id(n)] = out
         return out
 
-    return as_cf(comp(root))
+    return _as_cf(comp(root))
 
 
 # ---------------------------------------------------------------------------
