@@ -9,7 +9,7 @@ The Python API and the ``ngorgano`` command are two doors into the same objects:
 
 # the organ shapes and surface files register their geometry kinds on import
 from . import organs, surfaces  # noqa: F401, I001 - before anything looks a kind up
-from .api import run
+from .api import Result, run
 from .case import (
     BoundaryCondition,
     Case,
@@ -33,7 +33,7 @@ from .errors import (
 from .geometry import build_mesh
 from .linearization import TuringReport, turing
 from .observers import Snapshots
-from .simulation import Observer, Result, Simulation
+from .simulation import Observer, Simulation
 from .views import plot_history, render
 
 __version__ = "0.1.0"

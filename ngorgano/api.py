@@ -4,14 +4,41 @@ from __future__ import annotations
 
 import time as _clock
 from collections.abc import Callable, Iterable
+from dataclasses import dataclass
 from pathlib import Path
+
+import numpy as np
 
 from . import checkpoint
 from .case import Case, load_case
 from .errors import CaseError, NgorganoError
 from .observers import History, Progress, ProgressInfo, RunDirectory
-from .simulation import Observer, Result, Simulation, located
+from .simulation import Observer, Simulation, located
 from .threads import set_threads
+
+
+@dataclass
+class Result:
+    """What a run produced: the final state, the history and the files written."""
+
+    case: Case
+    status: str
+    message: str | None
+    t: float
+    names: tuple[str, ...]
+    u: np.ndarray
+    history: dict[str, np.ndarray]
+    directory: Path | None
+    steps_accepted: int
+    steps_rejected: int
+    wall_time: float
+    simulation: Simulation | None = None
+    remesh_events: tuple = ()  # one RemeshEvent per remesh, in order
+    resumed_from: float | None = None  # the checkpoint's model time, if the run was resumed
+
+    def field(self, name: str) -> np.ndarray:
+        """Final vertex values of a species."""
+        return self.u[self.names.index(name)]
 
 
 def run(
@@ -24,6 +51,7 @@ def run(
     threads: int | None = None,
     mesh=None,
     resume: bool = False,
+    raise_errors: bool = True,
 ) -> Result:
     """Run a case to its ``t_end``.
 
@@ -48,12 +76,17 @@ def run(
         instead of starting afresh; the result is that of an uninterrupted run. ``case``
         must be the checkpointed case, except for the keys in
         :data:`ngorgano.checkpoint.RESUMABLE` (a later ``time.t_end`` extends the run).
+    raise_errors
+        With the default ``True`` a run that fails raises its error (after the run
+        directory records it); with ``False`` it returns its :class:`Result` with
+        ``status = "failed"``, the error's ``message`` and the state where it stopped (a
+        sweep keeps going). Errors of the case itself raise either way.
 
     Returns
     -------
     Result
-        Final state, history arrays and paths. A numerical failure raises
-        :class:`~ngorgano.errors.NumericalError` after the run directory records it.
+        Final state, history arrays and paths; ``status`` is ``"completed"``, or
+        ``"failed"`` with ``raise_errors=False``.
     """
     # Long on purpose: most of it is the docstring; the code is the run's order of events (load,
     # resume, observers, simulate, result) kept in one place.
@@ -88,7 +121,8 @@ def run(
         sim.run()
     except NgorganoError as exc:
         status, message = "failed", str(exc)
-        raise
+        if raise_errors:
+            raise
     finally:
         result = Result(
             case=case,

@@ -30,7 +30,8 @@ import numpy as np
 
 from .case import Case
 from .errors import CaseError
-from .simulation import Observer, Simulation
+from .remesh import RemeshEvent
+from .simulation import Observer, Simulation, Stats
 
 FORMAT = 1
 STATE = "state.npz"
@@ -61,7 +62,7 @@ def save(directory: Path, sim: Simulation, run: dict[str, Any], mesh_saved: obje
         tmp = directory / f".{mesh_name}.part.vol"
         sim.mesh.ngmesh.Save(str(tmp))
         os.replace(tmp, directory / mesh_name)
-    meta, arrays = sim.state()
+    meta, arrays = state(sim)
     meta.update(format=FORMAT, mesh=mesh_name, names=list(sim.names), case=sim.case.to_dict(), run=run)
     buf = io.BytesIO()
     np.savez(buf, meta=np.array(json.dumps(meta)), **arrays)
@@ -72,6 +73,84 @@ def save(directory: Path, sim: Simulation, run: dict[str, Any], mesh_saved: obje
         if old.name != mesh_name:
             old.unlink()
     return sim.mesh
+
+
+def state(sim: Simulation) -> tuple[dict, dict[str, np.ndarray]]:
+    """Everything the rest of a run depends on, as plain data and arrays.
+
+    With the mesh's topology and labels (:func:`save` stores both) this is what
+    :func:`restore` needs to continue as if the run had not stopped: the species, the
+    vertex positions now and as the mesh was made, the material coordinates, the step-size
+    controller, the scheme's and the mesh motion's memory, the remesh trigger and sizes,
+    and the counters.
+    """
+    meta = {
+        "t": sim.t,
+        "dt": sim.dt,
+        **sim.steps.state(),
+        "stats": sim.stats.as_dict(),
+        "remesh_events": [e.as_dict() for e in sim.remesh_events],
+        "factorizations": sim.disc.factorizations,
+    }
+    reference = sim.disc.points if sim.growth is None else sim.growth.reference
+    arrays = {
+        "u": sim.u,
+        "points": sim.disc.points,
+        "reference": reference,
+        "material": sim.disc.material,
+        "velocity": sim.velocity,
+    }
+    if sim.slope is not None:
+        arrays["slope"] = sim.slope
+    if sim.remeshing is not None:
+        trigger, sizes = sim.remeshing.state()
+        meta.update(trigger)
+        arrays.update(sizes)
+        arrays.update({f"growth.{k}": v for k, v in sim.growth.state().items()})
+    arrays.update({f"scheme.{k}": v for k, v in sim.scheme.state().items()})
+    if sim.limiter is not None:
+        arrays.update({f"limiter.{k}": v for k, v in sim.limiter.state().items()})
+    arrays.update({f"disc.{k}": v for k, v in sim.disc.state().items()})
+    return meta, arrays
+
+
+def restore(sim: Simulation, meta: dict, arrays: dict[str, np.ndarray]) -> None:
+    """Continue ``sim`` from what :func:`state` returned. It must have been built on the
+    same mesh, with its vertices where they were when that mesh was made."""
+    expected = (len(sim.names), sim.disc.nv)
+    if arrays["u"].shape != expected or not np.array_equal(arrays["reference"], sim.disc.points):
+        raise CaseError(
+            f"checkpoint: expected the state of {expected[0]} species on the checkpoint's mesh "
+            f"of {expected[1]} vertices, found {arrays['u'].shape[0]} × {arrays['u'].shape[1]} values "
+            "or other vertex positions"
+        )
+    sim.t, sim.dt = float(meta["t"]), float(meta["dt"])
+    if meta["h_target"] is not None:  # None: saved before the first step
+        sim.steps.restore(meta)
+    sim.stats = Stats.from_dict(meta["stats"])
+    sim.remesh_events = [RemeshEvent(**e) for e in meta["remesh_events"]]
+    if sim.remeshing is not None:
+        last = sim.remesh_events[-1] if sim.remesh_events else None
+        sim.remeshing.restore(meta, arrays, last)
+        sim.move_to(np.array(arrays["points"]))
+        sim.disc.commit_points()
+        sim.growth.restore(_part(arrays, "growth."))
+    sim.scheme.restore(_part(arrays, "scheme."))
+    if sim.limiter is not None:
+        sim.limiter.restore(_part(arrays, "limiter."))
+    sim.disc.restore(_part(arrays, "disc."))
+    sim.disc.factorizations = int(meta["factorizations"])
+    sim.disc.material = np.array(arrays["material"])
+    sim.u = np.array(arrays["u"])
+    sim.slope = np.array(arrays["slope"]) if "slope" in arrays else None
+    sim.velocity = np.array(arrays["velocity"])
+    sim.measure()
+    sim.resumed = True
+
+
+def _part(arrays: dict[str, np.ndarray], prefix: str) -> dict[str, np.ndarray]:
+    """The arrays whose names start with ``prefix``, without it."""
+    return {k[len(prefix) :]: v for k, v in arrays.items() if k.startswith(prefix)}
 
 
 def clear(directory: Path) -> None:
@@ -146,7 +225,7 @@ class Checkpoint:
         """The run continued: a :class:`Simulation` of ``case`` (see :meth:`adopt`) in
         this checkpoint's state."""
         sim = Simulation(case, mesh=self.mesh(), observers=observers)
-        sim.restore(self.meta, self.arrays)
+        restore(sim, self.meta, self.arrays)
         return sim
 
 

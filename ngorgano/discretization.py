@@ -177,6 +177,14 @@ class Discretization:
         self._cache.clear()
         self._restored_uses = {}
 
+    def commit_points(self) -> None:
+        """Write :attr:`points` into the NGSolve mesh. The positions of a run live in
+        :attr:`points`; trial steps move only them, and an accepted step (or a resumed
+        checkpoint) copies them into the mesh here, the one place a run moves it."""
+        ngmesh = self.mesh.ngmesh
+        ngmesh.Coordinates()[:] = self.points
+        ngmesh.Update()
+
     def _face_domains(self) -> list[tuple[str | None, str | None]]:
         """The two domain names (None: outside) on either side of each face descriptor."""
         ngmesh, materials = self.mesh.ngmesh, self.mesh.GetMaterials()

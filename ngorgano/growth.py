@@ -35,10 +35,10 @@ from abc import ABC, abstractmethod
 
 import numpy as np
 
-from .case import Case, suggest
 from .discretization import Discretization, bit_array, cg_converged, cg_residual
 from .errors import CaseError
 from .geometry import vertex_normals
+from .model import GrowthModel, Model
 
 #: up to this many unknowns the elastic mesh-motion matrix (constant: it lives on the
 #: reference mesh) is factorized once; beyond, CG from the previous solution is cheaper
@@ -49,11 +49,10 @@ MOTION_MAXITER = 10_000  # CG iterations of the elastic mesh motion before a dir
 class Growth(ABC):
     """Base class: ``advance`` proposes the vertex positions at the end of a step."""
 
-    def __init__(self, case: Case, disc: Discretization):
-        self.case = case
+    def __init__(self, law: GrowthModel, disc: Discretization):
+        self.law = law
         self.disc = disc
         self.reference = disc.points.copy()  # the mesh as made (at t = 0 or at the last remesh)
-        self.parameters = dict(case.parameters)
         extent = self.reference.max(axis=0) - self.reference.min(axis=0)
         self.length = float(np.linalg.norm(extent))  # scale of the position error
 
@@ -109,11 +108,9 @@ def register_motion(name: str):
 class VelocityGrowth(Growth):
     """Every vertex follows the prescribed velocity field."""
 
-    def __init__(self, case: Case, disc: Discretization):
-        super().__init__(case, disc)
-        self.components = [
-            e.substitute(self.parameters).seeded(case.random.seed) for e in case.growth_velocity
-        ]
+    def __init__(self, law: GrowthModel, disc: Discretization):
+        super().__init__(law, disc)
+        self.components = list(law.velocity)
 
     def field(self, x: np.ndarray, t: float, u: np.ndarray) -> np.ndarray:
         env = self.env(x, t, u)
@@ -134,17 +131,10 @@ class VelocityGrowth(Growth):
 class NormalGrowth(Growth):
     """One boundary moves along its outward normal; the interior follows."""
 
-    def __init__(self, case: Case, disc: Discretization):
-        super().__init__(case, disc)
-        g = case.growth
-        names = list(dict.fromkeys(disc.mesh.GetBoundaries()))
-        for b in (g.boundary, *g.fixed):
-            if b not in names:
-                key = "growth.boundary" if b == g.boundary else "growth.fixed"
-                raise CaseError(
-                    f"{key}: unknown boundary '{b}'{suggest(b, names)} (boundaries of this geometry: {', '.join(names)})"
-                )
-        self.speed = case.growth_speed.substitute(self.parameters).seeded(case.random.seed)
+    def __init__(self, law: GrowthModel, disc: Discretization):
+        super().__init__(law, disc)
+        g = law  # the boundary names are checked by the model
+        self.speed = law.speed
         faces = disc.face_sides  # (side 1, side 2) domain names per face descriptor
         ids = [i for i, n in enumerate(disc.mesh.GetBoundaries()) if n == g.boundary]
         sides = {s for i in ids for s in faces[i]} - {None}
@@ -183,9 +173,7 @@ class NormalGrowth(Growth):
         # constraints of every vertex on a sliding face (including moving ones on the rim):
         # the unit normals of its sliding faces, computed on the reference mesh
         self._slide_normals = [vertex_normals(self.reference, t, disc.nv) for t in self.sliding_tris]
-        self.motion = _make_motion(
-            case.growth.mesh_motion, disc, self.reference, self.moving, fixed, self.sliding
-        )
+        self.motion = _make_motion(law.mesh_motion, disc, self.reference, self.moving, fixed, self.sliding)
 
     def boundary_velocity(self, x: np.ndarray, t: float, u: np.ndarray) -> np.ndarray:
         """Velocity of the moving vertices, (len(moving), 3), with the rim constraints applied."""
@@ -228,12 +216,11 @@ class NormalGrowth(Growth):
         return self.reference + disp, err
 
 
-def make_growth(case: Case, disc: Discretization) -> Growth | None:
-    """The growth law of a case, or None for a fixed domain."""
-    kind = case.growth.kind
-    if kind is None:
+def make_growth(model: Model, disc: Discretization) -> Growth | None:
+    """The growth law of a bound model on its discretization, or None for a fixed domain."""
+    if model.growth is None:
         return None
-    return GROWTH_LAWS[kind](case, disc)
+    return GROWTH_LAWS[model.growth.kind](model.growth, disc)
 
 
 # ----------------------------------------------------------------------------- geometry

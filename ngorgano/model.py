@@ -36,13 +36,30 @@ class SpeciesModel:
 
 
 @dataclass(frozen=True)
+class GrowthModel:
+    """The growth law bound to the mesh (see :mod:`ngorgano.growth`): its registered
+    ``kind``, its expressions with the parameters substituted, and its boundaries, checked
+    against the mesh's names."""
+
+    kind: str
+    velocity: tuple[Expression, ...] | None  # kind "velocity": the three components
+    speed: Expression | None  # kind "normal": the normal speed of ``boundary``
+    boundary: str | None
+    fixed: tuple[str, ...]
+    region: str | None
+    mesh_motion: str
+
+
+@dataclass(frozen=True)
 class Model:
-    """All species of a case, with parameters substituted, checked against a mesh."""
+    """All species of a case, with parameters substituted, checked against a mesh, and
+    its growth law (None: a fixed domain)."""
 
     species: tuple[SpeciesModel, ...]
     parameters: dict[str, float]
     boundaries: tuple[str, ...]
     domains: tuple[str, ...]
+    growth: GrowthModel | None = None
 
     @property
     def names(self) -> tuple[str, ...]:
@@ -104,7 +121,35 @@ def build_model(case: Case, boundaries: tuple[str, ...], domains: tuple[str, ...
                 value={b: bind(e) for (s, b), e in case.value.items() if s == name},
             )
         )
-    return Model(species=tuple(species), parameters=dict(p), boundaries=unique_bnd, domains=unique_dom)
+    return Model(
+        species=tuple(species),
+        parameters=dict(p),
+        boundaries=unique_bnd,
+        domains=unique_dom,
+        growth=_bind_growth(case, bind, unique_bnd),
+    )
+
+
+def _bind_growth(case: Case, bind, boundaries: tuple[str, ...]) -> GrowthModel | None:
+    g = case.growth
+    if g.kind is None:
+        return None
+    for b in (g.boundary, *g.fixed) if g.boundary is not None else ():
+        if b not in boundaries:
+            key = "growth.boundary" if b == g.boundary else "growth.fixed"
+            raise CaseError(
+                f"{key}: unknown boundary '{b}'{suggest(b, boundaries)} "
+                f"(boundaries of this geometry: {', '.join(boundaries)})"
+            )
+    return GrowthModel(
+        kind=g.kind,
+        velocity=None if case.growth_velocity is None else tuple(bind(e) for e in case.growth_velocity),
+        speed=None if case.growth_speed is None else bind(case.growth_speed),
+        boundary=g.boundary,
+        fixed=tuple(g.fixed),
+        region=g.region,
+        mesh_motion=g.mesh_motion,
+    )
 
 
 def _check_regions(where: str, expr: Expression, domains: tuple[str, ...]) -> None:

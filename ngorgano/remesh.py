@@ -32,12 +32,14 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from .case import RemeshSettings
 from .errors import MeshQualityError
 from .geometry import (
     element_quality,
     surface_triangles,
     tet_determinants,
     tetrahedra,
+    triangle_areas,
     vertex_normals,
     vertices,
 )
@@ -47,6 +49,9 @@ from .triangulation import Remesher, SurfaceIndex, Triangulation, features
 SLIVER_TARGET = 0.4
 #: size factor of each retry of a failed volume meshing, near the worst old elements
 RETRY_FACTORS = (0.7, 0.5)
+#: a fresh mesh whose worst element is already below ``remesh.min_quality`` is remeshed
+#: again only when it falls below this fraction of its quality at creation
+FRESH_MARGIN = 0.8
 
 
 @dataclass
@@ -151,6 +156,155 @@ class Transfer:
                 fixed[disc.dirichlet[i][0]] = True
                 u[i] = conserve(u[i], self.masses[i], disc.domain_mass, fixed)
         return u, slope
+
+
+def carry_over(
+    old, new, u: np.ndarray, slope: np.ndarray | None, t: float, conservative: bool, event: RemeshEvent
+) -> tuple[np.ndarray, np.ndarray | None]:
+    """Carry a run from its old discretization ``old`` to the new one ``new`` at model
+    time ``t`` (see :class:`Transfer`): returns the species and their rates on ``new``,
+    gives ``new`` the carried material coordinates and the run's record of linear-solver
+    fallbacks, and books the sizes, volumes, masses and transfer time in ``event``."""
+    start = _clock.perf_counter()
+    names = old.model.names
+    event.elements_before, event.vertices_before = len(old.tets), old.nv
+    event.volume_before = float(old.mass.sum())
+    event.mass_before = dict(zip(names, (float(m) for m in old.integrate(u)), strict=True))
+    carry = Transfer(old.mesh, old, new.points, u, slope)
+    new.fallbacks = old.fallbacks  # the run's record, across meshes
+    new.material = carry.material
+    u, slope = carry.species(new, t, conservative)
+    event.elements_after, event.vertices_after = len(new.tets), new.nv
+    event.volume_after = float(new.mass.sum())
+    event.mass_after = dict(zip(names, (float(m) for m in new.integrate(u)), strict=True))
+    event.transfer_seconds = _clock.perf_counter() - start
+    return u, slope
+
+
+class RemeshControl:
+    """When a growing run remeshes, and the resolution each remesh restores.
+
+    A remesh is due when the worst element quality falls below :attr:`threshold`
+    (``remesh.min_quality``; after a remesh, at most :data:`FRESH_MARGIN` times the fresh
+    mesh's own worst quality, so that a sliver Netgen could not remove never triggers
+    another remesh straight away) or when a boundary's area has grown beyond
+    ``remesh.max_stretch``² times its area when the mesh was made.
+
+    Parameters
+    ----------
+    settings
+        The case's ``[remesh]`` section.
+    mesh, disc
+        The first mesh and its discretization.
+    maxh
+        The size cap of every remesh.
+    """
+
+    def __init__(self, settings: RemeshSettings, mesh, disc, maxh: float):
+        self.settings = settings
+        self.threshold = settings.min_quality
+        self.maxh = maxh
+        #: per face descriptor, the boundary size each remesh asks for
+        self.sizes = np.full(mesh.ngmesh.GetNFaceDescriptors(), maxh)
+        #: per vertex, the boundary resolution as first made (see :func:`made_sizes`)
+        self.base_sizes = made_sizes(disc)
+        self.folds = has_folds(mesh)
+        self.due = False
+        self.renew(disc)
+
+    def renew(self, disc) -> None:
+        """Take ``disc`` (a new mesh's) as made: the reference of the stretch test."""
+        self._disc = disc
+        self._areas_made = self.boundary_areas(disc.points)
+
+    def boundary_areas(self, x: np.ndarray) -> np.ndarray:
+        """The area of each face descriptor's triangles at the vertex positions ``x``."""
+        d = self._disc
+        return np.bincount(d.tri_boundary, triangle_areas(x, d.tris), len(self.sizes))
+
+    def stretched(self, x: np.ndarray) -> bool:
+        """Has some boundary's area grown beyond ``remesh.max_stretch``² times its area
+        when the mesh was made (its edges, on average, beyond ``max_stretch`` times)?"""
+        limit = self.settings.max_stretch
+        if not limit:
+            return False
+        return bool((self.boundary_areas(x) > limit**2 * self._areas_made).any())
+
+    def judge(self, quality: np.ndarray, x: np.ndarray, t: float) -> None:
+        """Set :attr:`due` for an accepted step that left the element ``quality`` and the
+        vertex positions ``x`` at model time ``t``.
+
+        Raises
+        ------
+        MeshQualityError
+            When an element fell below the threshold and ``remesh.enabled`` is false.
+        """
+        worst = float(quality.min())
+        if worst < self.threshold and not self.settings.enabled:
+            raise MeshQualityError(
+                f"t = {t:.6g}: the worst element quality fell to {worst:.3g}, below "
+                f"remesh.min_quality = {self.threshold:g} (element {int(quality.argmin())}) and "
+                "remesh.enabled = false: enable remeshing, stop earlier (time.t_end) or grow more slowly",
+                t=t,
+                species=None,
+            )
+        self.due = self.settings.enabled and (worst < self.threshold or self.stretched(x))
+
+    def rebuild(self, mesh, t: float, min_quality: float) -> tuple[object, float, RemeshEvent]:
+        """A new mesh of the current shape of ``mesh`` at model time ``t`` (:func:`rebuild`),
+        its worst element quality and the event that records it; ``min_quality`` is the
+        old mesh's worst quality (the event's reason)."""
+        reason = (
+            "quality"
+            if min_quality < self.threshold
+            else "stretch"
+            if self.stretched(self._disc.points)
+            else "requested"
+        )
+        event = RemeshEvent(t=t, reason=reason, quality_before=min_quality)
+        new, fresh, self.base_sizes = rebuild(
+            mesh, self.sizes, self.maxh, event=event, vertex_sizes=self.base_sizes, folds=self.folds
+        )
+        return new, fresh, event
+
+    def remeshed(self, disc, fresh: float) -> None:
+        """The run goes on on ``disc``, a fresh mesh whose worst quality is ``fresh``."""
+        self.renew(disc)
+        self.threshold = min(self.settings.min_quality, FRESH_MARGIN * fresh)
+        self.due = False
+
+    def state(self) -> tuple[dict, dict[str, np.ndarray]]:
+        """The trigger's and the sizes' memory (for checkpoints): plain data and arrays."""
+        meta = {"threshold": self.threshold, "min_quality": self.settings.min_quality}
+        meta.update(maxh=self.maxh, folds=self.folds)
+        return meta, {"sizes": self.sizes, "base_sizes": self.base_sizes}
+
+    def restore(self, meta: dict, arrays: dict[str, np.ndarray], last: RemeshEvent | None) -> None:
+        """Continue from :meth:`state`; ``last`` is the run's last remesh, if any (a resumed
+        run may set another ``remesh.min_quality``)."""
+        self.threshold = float(meta["threshold"])
+        min_quality = self.settings.min_quality
+        if min_quality != meta["min_quality"]:
+            self.threshold = (
+                min_quality if last is None else min(min_quality, FRESH_MARGIN * last.quality_after)
+            )
+        self.maxh, self.folds = float(meta["maxh"]), bool(meta["folds"])
+        self.sizes, self.base_sizes = np.array(arrays["sizes"]), np.array(arrays["base_sizes"])
+        self.due = False
+
+
+def made_sizes(disc) -> np.ndarray:
+    """Per vertex, the mean length of its boundary edges (inf off the boundary). Taken
+    from the first mesh and carried with the tissue's surface through every remesh, it
+    is the resolution each remesh restores."""
+    nv, tris, x = disc.nv, disc.tris, disc.points
+    edges = np.unique(np.sort(np.concatenate([tris[:, :2], tris[:, 1:], tris[:, ::2]]), axis=1), axis=0)
+    lengths = np.linalg.norm(x[edges[:, 0]] - x[edges[:, 1]], axis=1)
+    ends = edges.ravel()
+    total = np.bincount(ends, np.repeat(lengths, 2), nv)
+    count = np.bincount(ends, minlength=nv)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.where(count > 0, total / count, np.inf)
 
 
 def self_crossing(tri: Triangulation) -> tuple[str, int] | None:

@@ -1,18 +1,8 @@
-"""The time loop: scheduling, step-size control, failures; observers do all output.
+"""The time loop: steps, their acceptance, failures and remeshes; observers do all output.
 
-Step-size control
------------------
-A scheme returns a local error estimate :math:`e`; the step is accepted when
-
-.. math:: \\|e\\| = \\Big(\\frac{1}{N}\\sum_{i,v}
-          \\Big(\\frac{e_{i,v}}{\\mathrm{atol} + \\mathrm{rtol}\\,\\max(|u_{i,v}|, |\\hat u_{i,v}|)}\\Big)^2\\Big)^{1/2} \\le 1
-
-and the next step is :math:`h\\,\\min(5, \\max(0.2, 0.9\\|e\\|^{-1/2}))`. Step sizes are
-kept on a geometric ladder (ratio :math:`2^{1/4}`) and grow only by at least 25%, and each
-output interval is split into equal steps, so the step lands exactly on every output
-time and the same few step sizes recur: factorized matrices are reused instead of
-rebuilt after every small change. Model time is computed as ``t_start + j*h`` inside an
-interval, never accumulated over the whole run.
+The step-size controller is :mod:`ngorgano.stepcontrol`; the remesh trigger and the field
+transfer are :class:`~ngorgano.remesh.RemeshControl` and :func:`~ngorgano.remesh.carry_over`;
+a checkpoint's state is read and written by :mod:`ngorgano.checkpoint`.
 """
 
 from __future__ import annotations
@@ -21,9 +11,7 @@ import math
 import time as _clock
 from collections.abc import Iterable
 from contextlib import contextmanager
-from dataclasses import dataclass, field
-from fractions import Fraction
-from pathlib import Path
+from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
@@ -31,36 +19,14 @@ from . import remesh as _remesh
 from .case import Case
 from .discretization import Discretization
 from .errors import CaseError, GeometryError, MeshQualityError, NgorganoError, NumericalError
-from .geometry import build_mesh, build_mesh_timed, element_quality, mesh_size, summarize, triangle_areas
+from .geometry import build_mesh, build_mesh_timed, element_quality, mesh_size, summarize
 from .growth import Growth, make_growth
 from .meshcache import MeshSource
 from .model import Model, build_model
 from .stability import ModeLimiter
+from .stepcontrol import LADDER, StepControl, output_times
 from .steppers import Scheme, StepResult, get_scheme
 from .threads import parallel
-
-LADDER = 2.0**0.25
-
-
-#: a fresh mesh whose worst element is already below ``remesh.min_quality`` is remeshed
-#: again only when it falls below this fraction of its quality at creation
-FRESH_MARGIN = 0.8
-
-
-def _ladder_floor(h: float) -> float:
-    return LADDER ** math.floor(math.log(h, LADDER) + 1e-9)
-
-
-def output_times(t_end: float, every: float) -> list[float]:
-    """0, every, 2*every, ... and t_end, each the decimal k*every (3*0.025 is 0.075)."""
-    n = int(math.floor(t_end / every * (1 + 1e-12)))
-    step = Fraction(repr(every))
-    times = [float(k * step) for k in range(n + 1)]
-    if t_end - times[-1] > 1e-9 * every:
-        times.append(t_end)
-    else:
-        times[-1] = t_end
-    return times
 
 
 @dataclass
@@ -74,6 +40,25 @@ class Stats:
     clipped: float = 0.0  # largest negative value clipped
     mode_limited: int = 0  # accepted steps shortened to resolve growing modes
     wall_start: float = field(default_factory=_clock.time)
+
+    def as_dict(self) -> dict:
+        """The counters and the wall time so far (``elapsed``), as plain data."""
+        out = asdict(self)
+        out["elapsed"] = _clock.time() - out.pop("wall_start")
+        return out
+
+    @classmethod
+    def from_dict(cls, d: dict) -> Stats:
+        """The counters of :meth:`as_dict`, the wall clock going on from ``elapsed``."""
+        return cls(
+            accepted=d["accepted"],
+            rejected=d["rejected"],
+            remeshes=d["remeshes"],
+            clips=d["clips"],
+            clipped=d["clipped"],
+            mode_limited=d.get("mode_limited", 0),
+            wall_start=_clock.time() - d["elapsed"],
+        )
 
 
 class Observer:
@@ -138,31 +123,25 @@ class Simulation:
         self.velocity = (
             np.zeros((self.disc.nv, 3)) if self.growth is None else self.growth.velocity(0.0, self.u)
         )
-        self._segment = (0.0, 0.0, 0)  # (start, h, steps) of the current run of equal steps
-        self._h_target: float | None = None  # the step-size controller's next step
-        self._resumed = False  # continues from a checkpoint: its frame is already written
-        self._measure()
-        r = case.remesh
-        # remeshing: the size cap, the boundary resolution to restore (each mesh's own
-        # edges as made), the quality that triggers it
-        self._remesh_on = self.growth is not None and r.enabled
-        self.threshold = r.min_quality
+        self.steps = StepControl(case.time, case.output_every)
+        #: continues from a checkpoint, whose frame is already written
+        self.resumed = False
+        self.measure()
+        #: when the growing mesh is rebuilt (None on a fixed domain)
+        self.remeshing: _remesh.RemeshControl | None = None
         if self.growth is not None:
             if case.geometry.maxh is not None or supplied is None:
-                self._maxh = mesh_size(case.geometry)
+                maxh = mesh_size(case.geometry)
             else:  # a mesh from the caller: its own boundary sizes
-                self._maxh = float(_remesh.boundary_sizes(self.mesh, np.inf).max())
-            self._sizes = np.full(self.mesh.ngmesh.GetNFaceDescriptors(), self._maxh)
-            self._base_sizes = self._made_sizes()
-            self._folds = _remesh.has_folds(self.mesh)
-        self._due = False
+                maxh = float(_remesh.boundary_sizes(self.mesh, np.inf).max())
+            self.remeshing = _remesh.RemeshControl(case.remesh, self.mesh, self.disc, maxh)
 
     def _setup(self, case: Case) -> None:
         """Discretization, scheme and growth law on the current mesh."""
         scheme_cls = get_scheme(case.solver.scheme)
         self.disc = Discretization(self.mesh, self.model, linear=case.solver.linear)
         self.scheme: Scheme = scheme_cls(self.disc)
-        self.growth: Growth | None = make_growth(case, self.disc)
+        self.growth: Growth | None = make_growth(self.model, self.disc)
         tt = case.time
         resolve = tt.adaptive and tt.resolve_instabilities
         self.limiter = ModeLimiter(self.scheme, tt) if resolve else None
@@ -171,13 +150,12 @@ class Simulation:
                 f"solver.scheme: '{case.solver.scheme}' cannot run on a growing domain "
                 f"(growth.kind = '{case.growth.kind}'); use ros2 or imex"
             )
-        self._slope: np.ndarray | None = None  # du/dt of the last step, to extrapolate the species
+        #: du/dt of the last step, to extrapolate the species while the mesh moves
+        self.slope: np.ndarray | None = None
         self._orientation = np.sign(self.disc.signed_volumes)
-        # each boundary's area as made (for remesh.max_stretch)
-        self._areas_made = self._boundary_areas(self.disc.points)
         self._active_count = np.array([self.disc.nv - len(x) for x in self.disc.inactive], float)
 
-    def _measure(self, quality: np.ndarray | None = None) -> None:
+    def measure(self, quality: np.ndarray | None = None) -> None:
         """Volume, boundary area and worst element quality of the current mesh."""
         self.volume = float(self.disc.mass.sum())
         self.area = float(sum(summarize_boundary_area(self.disc).values()))
@@ -224,44 +202,6 @@ class Simulation:
 
     # ------------------------------------------------------------------ loop
 
-    def _error_norm(self, err: np.ndarray, u: np.ndarray, u_new: np.ndarray) -> tuple[float, int]:
-        tt = self.case.time
-        scale = tt.atol + tt.rtol * np.maximum(np.abs(u), np.abs(u_new))
-        ratio2 = (err / scale) ** 2
-        # mean over the vertices where each species lives
-        per_species = ratio2.sum(axis=1) / self._active_count
-        return float(math.sqrt(per_species.mean())), int(np.argmax(per_species))
-
-    def _clip_negative(self, u: np.ndarray) -> None:
-        r"""Set negative values to 0 and rescale the species to its mass before the clip.
-
-        Neither the schemes nor P1 diffusion on meshes with obtuse dihedral angles are
-        positivity preserving for nonlinear stiff kinetics: with binding at k⁺ = 2·10⁴ and
-        dt = 0.01 a ROS2 step can undershoot zero by a few percent of the complex's range
-        (P1 diffusion alone, by about 10⁻⁵). The fix keeps :math:`\int X_i\,dx` of every
-        species, hence every conserved linear combination, exactly; it changes nothing
-        while the solution is non-negative. A species whose mass is not positive is left
-        alone (it is not a concentration: set ``[solver] positive = false`` for signed
-        fields).
-        """
-        for i in np.flatnonzero((u < 0).any(axis=1)):
-            fixed = self.disc.dirichlet[i][0]
-            row = u[i]
-            neg = row < 0
-            neg[fixed] = False
-            if not neg.any():
-                continue
-            m = self.disc.species_mass[i]
-            free = np.ones(len(row), bool)
-            free[fixed] = False
-            before = float(m[free] @ row[free])
-            if before <= 0:
-                continue
-            self.stats.clipped = max(self.stats.clipped, float(-row[neg].min()))
-            row[neg] = 0.0
-            row[free] *= before / float(m[free] @ row[free])
-            self.stats.clips += 1
-
     def run(self) -> None:
         """Advance to ``t_end``, calling the observers; raise :class:`NumericalError` on failure."""
         for obs in self.observers:
@@ -281,29 +221,18 @@ class Simulation:
             obs.finish(self, "completed", None)
 
     def _loop(self) -> None:
-        # Long on purpose: the time loop: step-size control, the growing-mode limit, acceptance and
+        # Long on purpose: the time loop: the growing-mode limit, the attempt, acceptance and
         # rejection share their state, and splitting it would pass that state around.
-        tt = self.case.time
-        every = self.case.output_every
-        times = output_times(tt.t_end, every)
-        dt_max = tt.dt_max if tt.dt_max is not None else every
-        dt_min = tt.dt_min if tt.dt_min is not None else 1e-10 * tt.t_end
-        h_target = self._h_target
-        if h_target is None:
-            h_target = tt.dt if tt.dt is not None else min(every, tt.t_end) / 100
-            if tt.adaptive:
-                h_target = min(_ladder_floor(h_target), dt_max)
-        if not self._resumed:
+        tt, steps = self.case.time, self.steps
+        times = output_times(tt.t_end, self.case.output_every)
+        if not self.resumed:
             for obs in self.observers:
                 obs.frame(self)
         for t_out in times[1:]:
             if t_out <= self.t + 1e-12 * max(1.0, abs(t_out)):  # written before a resume
                 continue
-            while True:
-                self._h_target = h_target
-                remaining = t_out - self.t
-                if remaining <= 1e-12 * max(1.0, abs(t_out)):
-                    break
+            while (remaining := t_out - self.t) > 1e-12 * max(1.0, abs(t_out)):
+                h_target = steps.target
                 h_try, self.scheme.variant = h_target, 0
                 if self.limiter is not None:  # resolve the growing modes of the state
                     h_try, self.scheme.variant = self.limiter.limit(self.t, self.u, h_target, LADDER)
@@ -321,6 +250,7 @@ class Simulation:
                     raise NumericalError(f"t = {self.t:.6g}: {exc}", t=self.t, species=exc.species) from None
                 finite = np.isfinite(result.u).all(axis=1)
                 bad = None if finite.all() else self.names[int(np.argmin(finite))]
+                t_land = t_out if n == 1 else None
                 if not tt.adaptive:
                     if bad is not None or not result.converged:
                         raise NumericalError(
@@ -329,36 +259,31 @@ class Simulation:
                             t=self.t,
                             species=bad,
                         )
-                    self._accept(h, result.u, t_out if n == 1 else None, x_old)
+                    self._accept(h, result.u, t_land, x_old)
                     continue
                 if bad is not None or not result.converged:
                     norm, worst = math.inf, self.names.index(bad) if bad else 0
                 elif result.error is None:
                     norm, worst = max(0.5, geo_norm), 0
                 else:
-                    norm, worst = self._error_norm(result.error, self.u, result.u)
+                    norm, worst = steps.error_norm(result.error, self.u, result.u, self._active_count)
                     norm = max(norm, geo_norm)
                 if norm <= 1.0:
                     self.stats.mode_limited += h_try < h_target
-                    self._accept(h, result.u, t_out if n == 1 else None, x_old)
-                    fac = 5.0 if norm == 0 else min(5.0, 0.9 * norm**-0.5)
-                    proposal = min(h * fac, dt_max)
-                    if proposal >= 1.25 * h_target or proposal < h:
-                        h_target = min(_ladder_floor(proposal), dt_max)
+                    steps.accepted(h, norm)  # before the observers, so a checkpoint holds it
+                    self._accept(h, result.u, t_land, x_old)
                     continue
                 self.stats.rejected += 1
                 if self.growth is not None:
-                    self._move_to(x_old)
-                fac = 0.25 if not math.isfinite(norm) else max(0.2, 0.9 * norm**-0.5)
-                h_target = _ladder_floor(h * fac)
-                if h_target < dt_min:
+                    self.move_to(x_old)
+                if not steps.rejected(h, norm):
                     why = (
                         _failure(bad)
                         if bad or not result.converged
                         else f"the local error is dominated by species '{self.names[worst]}'"
                     )
                     raise NumericalError(
-                        f"t = {self.t:.6g}: step size fell below dt_min = {dt_min:.3g}; {why}",
+                        f"t = {self.t:.6g}: step size fell below dt_min = {steps.dt_min:.3g}; {why}",
                         t=self.t,
                         species=self.names[worst] if not bad else bad,
                     )
@@ -372,17 +297,19 @@ class Simulation:
         if self.growth is None:
             return self.scheme.step(self.t, h, self.u), 0.0
         moved = self.scheme.before_move(self.t, self.u)
-        u_end = self.u if self._slope is None else self.u + h * self._slope
+        u_end = self.u if self.slope is None else self.u + h * self.slope
         x_new, err_x = self.growth.advance(self.t, h, self.u, u_end)
         if not np.isfinite(x_new).all():
             return StepResult(self.u, None, converged=False), math.inf
-        self._move_to(x_new)
+        self.move_to(x_new)
         if np.any(np.sign(self.disc.signed_volumes) != self._orientation):  # an element inverted
             return StepResult(self.u, None, converged=False), math.inf
         geo = float(np.abs(err_x).max()) / (self.case.time.rtol * self.growth.length)
         return self.scheme.step(self.t, h, self.u, moved), geo
 
-    def _move_to(self, points: np.ndarray) -> None:
+    def move_to(self, points: np.ndarray) -> None:
+        """Put the vertices at ``points`` for the discretization and the scheme (the
+        NGSolve mesh follows when a step is accepted: :meth:`Discretization.commit_points`)."""
         self.disc.set_points(points)
         self.scheme.kinetics.refresh()
 
@@ -391,17 +318,12 @@ class Simulation:
             self._accept_geometry(h, u_new, x_old)
         self.scheme.accepted(self.t, h, self.u, u_new)
         if self.case.solver.positive:
-            self._clip_negative(u_new)
+            clip_negative(self.disc, u_new, self.stats)
         self.u = u_new
-        t0, h0, j = self._segment
-        if h != h0:  # a new run of equal steps starts here
-            t0, h0, j = self.t, h, 0
-        j += 1
-        self._segment = (t0, h0, j)
-        self.t = t_land if t_land is not None else t0 + j * h0
+        self.t = self.steps.land(self.t, h, t_land)
         self.dt = h
         self.stats.accepted += 1
-        if self._due:
+        if self.remeshing is not None and self.remeshing.due:
             self.remesh()
         for obs in self.observers:
             obs.step(self)
@@ -411,50 +333,15 @@ class Simulation:
         element degrades below the threshold (or stop if remeshing is off)."""
         x = self.disc.points
         quality = element_quality(x, self.disc.tets)
-        worst = float(quality.min())
-        if worst < self.threshold and not self._remesh_on:
-            self._move_to(x_old)
-            raise MeshQualityError(
-                f"t = {self.t + h:.6g}: the worst element quality fell to {worst:.3g}, below "
-                f"remesh.min_quality = {self.threshold:g} (element {int(quality.argmin())}) and "
-                "remesh.enabled = false: enable remeshing, stop earlier (time.t_end) or grow more slowly",
-                t=self.t + h,
-                species=None,
-            )
-        self._due = self._remesh_on and (worst < self.threshold or self._stretched(x))
+        try:
+            self.remeshing.judge(quality, x, self.t + h)
+        except MeshQualityError:
+            self.move_to(x_old)
+            raise
         self.velocity = (x - x_old) / h
-        self._slope = (u_new - self.u) / h
-        coords = self.mesh.ngmesh.Coordinates()
-        coords[:] = x
-        self.mesh.ngmesh.Update()
-        self._measure(quality)
-
-    def _made_sizes(self) -> np.ndarray:
-        """Per vertex, the mean length of its boundary edges (inf off the boundary). Taken
-        from the first mesh and carried with the tissue's surface through every remesh, it
-        is the resolution each remesh restores."""
-        nv, tris, x = self.disc.nv, self.disc.tris, self.disc.points
-        edges = np.unique(np.sort(np.concatenate([tris[:, :2], tris[:, 1:], tris[:, ::2]]), axis=1), axis=0)
-        lengths = np.linalg.norm(x[edges[:, 0]] - x[edges[:, 1]], axis=1)
-        ends = edges.ravel()
-        total = np.bincount(ends, np.repeat(lengths, 2), nv)
-        count = np.bincount(ends, minlength=nv)
-        with np.errstate(invalid="ignore", divide="ignore"):
-            return np.where(count > 0, total / count, np.inf)
-
-    def _stretched(self, x: np.ndarray) -> bool:
-        """Has some boundary's area grown beyond ``remesh.max_stretch``² times its area
-        when the mesh was made (its edges, on average, beyond ``max_stretch`` times)?"""
-        limit = self.case.remesh.max_stretch
-        if not limit:
-            return False
-        areas = self._boundary_areas(x)
-        return bool((areas > limit**2 * self._areas_made).any())
-
-    def _boundary_areas(self, x: np.ndarray) -> np.ndarray:
-        d = self.disc
-        n = self.mesh.ngmesh.GetNFaceDescriptors()
-        return np.bincount(d.tri_boundary, triangle_areas(x, d.tris), n)
+        self.slope = (u_new - self.u) / h
+        self.disc.commit_points()
+        self.measure(quality)
 
     def remesh(self) -> None:
         """Rebuild the mesh from the current shape and carry every field over to it.
@@ -466,163 +353,54 @@ class Simulation:
                 f"{self.case.source or 'case'}: remeshing needs a growing domain (growth.kind = 'none')"
             )
         start = _clock.perf_counter()
-        old_mesh, old_disc = self.mesh, self.disc
-        event = _remesh.RemeshEvent(
-            t=self.t,
-            reason=(
-                "quality"
-                if self.min_quality < self.threshold
-                else "stretch"
-                if self._stretched(self.disc.points)
-                else "requested"
-            ),
-            quality_before=self.min_quality,
-            elements_before=old_mesh.ne,
-            vertices_before=old_disc.nv,
-            volume_before=self.volume,
-            mass_before=self.masses(),
-        )
-        new_mesh, fresh, self._base_sizes = _remesh.rebuild(
-            old_mesh, self._sizes, self._maxh, event=event, vertex_sizes=self._base_sizes, folds=self._folds
-        )
-        t0 = _clock.perf_counter()
-        carry = _remesh.Transfer(
-            old_mesh, old_disc, np.array(new_mesh.ngmesh.Coordinates()), self.u, self._slope
-        )
-        self.mesh = new_mesh
+        old = self.disc
+        self.mesh, fresh, event = self.remeshing.rebuild(self.mesh, self.t, self.min_quality)
         t1 = _clock.perf_counter()
         self._setup(self.case)
         event.setup_seconds = _clock.perf_counter() - t1
-        self.disc.fallbacks = old_disc.fallbacks  # the run's record, across meshes
-        self.disc.material = carry.material
-        disc = self.disc
-        self.u, self._slope = carry.species(disc, self.t, self.case.remesh.conservative)
+        conservative = self.case.remesh.conservative
+        self.u, self.slope = _remesh.carry_over(
+            old, self.disc, self.u, self.slope, self.t, conservative, event
+        )
         self.velocity = self.growth.velocity(self.t, self.u)
-        event.transfer_seconds = _clock.perf_counter() - t0 - event.setup_seconds
-        self._measure()
-        # the trigger judges a fresh mesh against the quality it was made with, so that a
-        # sliver Netgen could not remove never triggers another remesh straight away
-        self.threshold = min(self.case.remesh.min_quality, FRESH_MARGIN * fresh)
+        self.measure()
+        self.remeshing.remeshed(self.disc, fresh)
         event.quality_after = self.min_quality
-        event.threshold_after = self.threshold
-        event.elements_after = new_mesh.ne
-        event.vertices_after = disc.nv
-        event.volume_after = self.volume
-        event.mass_after = self.masses()
+        event.threshold_after = self.remeshing.threshold
         event.wall_seconds = _clock.perf_counter() - start
         self.remesh_events.append(event)
         self.stats.remeshes += 1
-        self._due = False
-
-    # ------------------------------------------------------------------ checkpoints
-
-    def state(self) -> tuple[dict, dict[str, np.ndarray]]:
-        """Everything the rest of the run depends on, as plain data and arrays.
-
-        With the mesh's topology and labels (:mod:`ngorgano.checkpoint` stores both) this
-        is what :meth:`restore` needs to continue as if the run had not stopped: the
-        species, the vertex positions now and as the mesh was made, the material
-        coordinates, the step-size controller, the scheme's and the mesh motion's memory,
-        the remesh trigger and the counters.
-        """
-        st = self.stats
-        meta = {
-            "t": self.t,
-            "dt": self.dt,
-            "segment": list(self._segment),
-            "h_target": self._h_target,
-            "stats": {
-                "accepted": st.accepted,
-                "rejected": st.rejected,
-                "remeshes": st.remeshes,
-                "clips": st.clips,
-                "clipped": st.clipped,
-                "mode_limited": st.mode_limited,
-                "elapsed": _clock.time() - st.wall_start,
-            },
-            "remesh_events": [e.as_dict() for e in self.remesh_events],
-            "threshold": self.threshold,
-            "min_quality": self.case.remesh.min_quality,
-            "factorizations": self.disc.factorizations,
-        }
-        reference = self.disc.points if self.growth is None else self.growth.reference
-        arrays = {
-            "u": self.u,
-            "points": self.disc.points,
-            "reference": reference,
-            "material": self.disc.material,
-            "velocity": self.velocity,
-        }
-        if self._slope is not None:
-            arrays["slope"] = self._slope
-        if self.growth is not None:
-            meta.update(maxh=self._maxh, folds=self._folds)
-            arrays.update(sizes=self._sizes, base_sizes=self._base_sizes)
-            arrays.update({f"growth.{k}": v for k, v in self.growth.state().items()})
-        arrays.update({f"scheme.{k}": v for k, v in self.scheme.state().items()})
-        if self.limiter is not None:
-            arrays.update({f"limiter.{k}": v for k, v in self.limiter.state().items()})
-        arrays.update({f"disc.{k}": v for k, v in self.disc.state().items()})
-        return meta, arrays
-
-    def restore(self, meta: dict, arrays: dict[str, np.ndarray]) -> None:
-        """Continue from what :meth:`state` returned. The simulation must have been built
-        on the same mesh, with its vertices where they were when that mesh was made."""
-        expected = (len(self.names), self.disc.nv)
-        if arrays["u"].shape != expected or not np.array_equal(arrays["reference"], self.disc.points):
-            raise CaseError(
-                f"checkpoint: expected the state of {expected[0]} species on the checkpoint's mesh "
-                f"of {expected[1]} vertices, found {arrays['u'].shape[0]} × {arrays['u'].shape[1]} values "
-                "or other vertex positions"
-            )
-        self.t, self.dt = float(meta["t"]), float(meta["dt"])
-        t0, h0, j = meta["segment"]
-        self._segment = (float(t0), float(h0), int(j))
-        self._h_target = meta["h_target"]
-        st = meta["stats"]
-        self.stats = Stats(
-            accepted=st["accepted"],
-            rejected=st["rejected"],
-            remeshes=st["remeshes"],
-            clips=st["clips"],
-            clipped=st["clipped"],
-            mode_limited=st.get("mode_limited", 0),
-            wall_start=_clock.time() - st["elapsed"],
-        )
-        self.remesh_events = [_remesh.RemeshEvent(**e) for e in meta["remesh_events"]]
-        self.threshold = float(meta["threshold"])
-        min_quality = self.case.remesh.min_quality
-        if min_quality != meta["min_quality"]:  # resumed with another remesh.min_quality
-            last = self.remesh_events[-1] if self.remesh_events else None
-            self.threshold = (
-                min_quality if last is None else min(min_quality, FRESH_MARGIN * last.quality_after)
-            )
-        if self.growth is not None:
-            self._maxh, self._folds = float(meta["maxh"]), bool(meta["folds"])
-            self._sizes, self._base_sizes = np.array(arrays["sizes"]), np.array(arrays["base_sizes"])
-            x = np.array(arrays["points"])
-            self._move_to(x)
-            coords = self.mesh.ngmesh.Coordinates()
-            coords[:] = x
-            self.mesh.ngmesh.Update()
-            self.growth.restore(_part(arrays, "growth."))
-        self.scheme.restore(_part(arrays, "scheme."))
-        if self.limiter is not None:
-            self.limiter.restore(_part(arrays, "limiter."))
-        self.disc.restore(_part(arrays, "disc."))
-        self.disc.factorizations = int(meta["factorizations"])
-        self.disc.material = np.array(arrays["material"])
-        self.u = np.array(arrays["u"])
-        self._slope = np.array(arrays["slope"]) if "slope" in arrays else None
-        self.velocity = np.array(arrays["velocity"])
-        self._measure()
-        self._due = False
-        self._resumed = True
 
 
-def _part(arrays: dict[str, np.ndarray], prefix: str) -> dict[str, np.ndarray]:
-    """The arrays whose names start with ``prefix``, without it."""
-    return {k[len(prefix) :]: v for k, v in arrays.items() if k.startswith(prefix)}
+def clip_negative(disc: Discretization, u: np.ndarray, stats: Stats) -> None:
+    r"""Set negative values to 0 and rescale the species to its mass before the clip.
+
+    Neither the schemes nor P1 diffusion on meshes with obtuse dihedral angles are
+    positivity preserving for nonlinear stiff kinetics: with binding at k⁺ = 2·10⁴ and
+    dt = 0.01 a ROS2 step can undershoot zero by a few percent of the complex's range
+    (P1 diffusion alone, by about 10⁻⁵). The fix keeps :math:`\int X_i\,dx` of every
+    species, hence every conserved linear combination, exactly; it changes nothing
+    while the solution is non-negative. A species whose mass is not positive is left
+    alone (it is not a concentration: set ``[solver] positive = false`` for signed
+    fields). ``stats`` counts the clips.
+    """
+    for i in np.flatnonzero((u < 0).any(axis=1)):
+        fixed = disc.dirichlet[i][0]
+        row = u[i]
+        neg = row < 0
+        neg[fixed] = False
+        if not neg.any():
+            continue
+        m = disc.species_mass[i]
+        free = np.ones(len(row), bool)
+        free[fixed] = False
+        before = float(m[free] @ row[free])
+        if before <= 0:
+            continue
+        stats.clipped = max(stats.clipped, float(-row[neg].min()))
+        row[neg] = 0.0
+        row[free] *= before / float(m[free] @ row[free])
+        stats.clips += 1
 
 
 def _failure(bad: str | None) -> str:
@@ -635,30 +413,6 @@ def _failure(bad: str | None) -> str:
 def summarize_boundary_area(disc: Discretization) -> dict[str, float]:
     """Area of each named boundary."""
     return {name: float(mb.sum()) for name, mb in disc.boundary_mass.items()}
-
-
-@dataclass
-class Result:
-    """What a run produced: the final state, the history and the files written."""
-
-    case: Case
-    status: str
-    message: str | None
-    t: float
-    names: tuple[str, ...]
-    u: np.ndarray
-    history: dict[str, np.ndarray]
-    directory: Path | None
-    steps_accepted: int
-    steps_rejected: int
-    wall_time: float
-    simulation: Simulation | None = None
-    remesh_events: tuple = ()  # one RemeshEvent per remesh, in order
-    resumed_from: float | None = None  # the checkpoint's model time, if the run was resumed
-
-    def field(self, name: str) -> np.ndarray:
-        """Final vertex values of a species."""
-        return self.u[self.names.index(name)]
 
 
 @contextmanager

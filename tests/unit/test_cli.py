@@ -356,6 +356,22 @@ def test_blowup_run_json_records_failure(blowup) -> None:
     assert record["t"] == pytest.approx(1.0, abs=0.05)
 
 
+def test_blowup_through_the_api_returns_a_failed_result_when_asked(tmp_path: Path) -> None:
+    import ngorgano as ng
+
+    case = write(tmp_path, BLOWUP)
+    with pytest.raises(ng.NumericalError, match=r"species 'u'") as raised:
+        ng.run(case, tmp_path / "raised")
+    result = ng.run(case, tmp_path / "returned", raise_errors=False)
+    assert result.status == "failed"
+    assert result.message == str(raised.value)
+    assert result.t == pytest.approx(1.0, abs=0.05)
+    assert result.steps_accepted > 0 and np.isfinite(result.u).all()
+    record = json.loads((tmp_path / "returned" / "run.json").read_text())
+    assert (record["status"], record["message"]) == ("failed", result.message)
+    assert ng.run(case, overrides=["time.t_end=0.5"], raise_errors=False).status == "completed"
+
+
 def test_blowup_frames_written_so_far_are_readable(blowup) -> None:
     import pyvista as pv
 

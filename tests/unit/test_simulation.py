@@ -3,7 +3,7 @@
 import pytest
 
 from ngorgano.errors import CaseError
-from ngorgano.simulation import output_times
+from ngorgano.stepcontrol import output_times
 from ngorgano.steppers import SCHEMES, get_scheme
 
 

@@ -170,7 +170,7 @@ def test_a_fresh_sliver_does_not_trigger_again():
     event = sim.remesh_events[0]
     assert event.reason == "quality"
     assert event.threshold_after == pytest.approx(0.8 * event.quality_after)
-    assert sim.threshold == event.threshold_after
+    assert sim.remeshing.threshold == event.threshold_after
 
 
 def test_meshing_failure_retries_then_stops_with_exit_3(tmp_path, monkeypatch):

@@ -24,7 +24,7 @@ from test_growth import SHEAR_CASE
 import ngorgano as ng
 from ngorgano import checkpoint
 from ngorgano.io import read_frame
-from ngorgano.simulation import FRESH_MARGIN
+from ngorgano.remesh import FRESH_MARGIN
 
 GROWING = """\
 name = "growing"

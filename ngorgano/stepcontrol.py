@@ -1,0 +1,107 @@
+r"""Step-size control: which step to try next, and when model time lands on an output.
+
+A scheme returns a local error estimate :math:`e`; the step is accepted when
+
+.. math:: \|e\| = \Big(\frac{1}{N}\sum_{i,v}
+          \Big(\frac{e_{i,v}}{\mathrm{atol} + \mathrm{rtol}\,\max(|u_{i,v}|, |\hat u_{i,v}|)}\Big)^2\Big)^{1/2} \le 1
+
+and the next step is :math:`h\,\min(5, \max(0.2, 0.9\|e\|^{-1/2}))`. Step sizes are kept
+on a geometric ladder (ratio :math:`2^{1/4}`) and grow only by at least 25%, and each
+output interval is split into equal steps, so the step lands exactly on every output time
+and the same few step sizes recur: factorized matrices are reused instead of rebuilt after
+every small change. Model time is computed as ``t_start + j*h`` inside a run of equal
+steps, never accumulated over the whole run.
+"""
+
+from __future__ import annotations
+
+import math
+from fractions import Fraction
+
+import numpy as np
+
+from .case import TimeSettings
+
+LADDER = 2.0**0.25
+
+
+def ladder_floor(h: float) -> float:
+    """The largest step of the ladder :math:`2^{k/4}` not above ``h``."""
+    return LADDER ** math.floor(math.log(h, LADDER) + 1e-9)
+
+
+def output_times(t_end: float, every: float) -> list[float]:
+    """0, every, 2*every, ... and t_end, each the decimal k*every (3*0.025 is 0.075)."""
+    n = int(math.floor(t_end / every * (1 + 1e-12)))
+    step = Fraction(repr(every))
+    times = [float(k * step) for k in range(n + 1)]
+    if t_end - times[-1] > 1e-9 * every:
+        times.append(t_end)
+    else:
+        times[-1] = t_end
+    return times
+
+
+class StepControl:
+    """The step-size controller of one run (see the module docstring).
+
+    Parameters
+    ----------
+    time
+        The case's ``[time]`` section.
+    every
+        The output interval (the largest step unless ``time.dt_max`` says otherwise).
+    """
+
+    def __init__(self, time: TimeSettings, every: float):
+        self.time = time
+        self.dt_max = time.dt_max if time.dt_max is not None else every
+        self.dt_min = time.dt_min if time.dt_min is not None else 1e-10 * time.t_end
+        h = time.dt if time.dt is not None else min(every, time.t_end) / 100
+        #: the step to try next
+        self.target = min(ladder_floor(h), self.dt_max) if time.adaptive else h
+        #: (start, h, steps) of the current run of equal steps
+        self.segment = (0.0, 0.0, 0)
+
+    def error_norm(
+        self, err: np.ndarray, u: np.ndarray, u_new: np.ndarray, active: np.ndarray
+    ) -> tuple[float, int]:
+        """The weighted RMS norm of ``err`` (the mean over the ``active`` vertices of each
+        species) and the species that dominates it."""
+        scale = self.time.atol + self.time.rtol * np.maximum(np.abs(u), np.abs(u_new))
+        ratio2 = (err / scale) ** 2
+        per_species = ratio2.sum(axis=1) / active
+        return float(math.sqrt(per_species.mean())), int(np.argmax(per_species))
+
+    def land(self, t: float, h: float, t_land: float | None) -> float:
+        """Model time after an accepted step of size ``h`` from ``t`` (``t_land`` when the
+        step ends an output interval)."""
+        t0, h0, j = self.segment
+        if h != h0:  # a new run of equal steps starts here
+            t0, h0, j = t, h, 0
+        j += 1
+        self.segment = (t0, h0, j)
+        return t_land if t_land is not None else t0 + j * h0
+
+    def accepted(self, h: float, norm: float) -> None:
+        """Propose the next step after accepting one of size ``h`` with error ``norm``."""
+        fac = 5.0 if norm == 0 else min(5.0, 0.9 * norm**-0.5)
+        proposal = min(h * fac, self.dt_max)
+        if proposal >= 1.25 * self.target or proposal < h:
+            self.target = min(ladder_floor(proposal), self.dt_max)
+
+    def rejected(self, h: float, norm: float) -> bool:
+        """Shrink the target after rejecting a step; False when it fell below ``dt_min``."""
+        fac = 0.25 if not math.isfinite(norm) else max(0.2, 0.9 * norm**-0.5)
+        self.target = ladder_floor(h * fac)
+        return self.target >= self.dt_min
+
+    def state(self) -> dict:
+        """The controller's memory, as plain data (for checkpoints)."""
+        return {"segment": list(self.segment), "h_target": self.target}
+
+    def restore(self, state: dict) -> None:
+        """Continue from :meth:`state`."""
+        t0, h0, j = state["segment"]
+        self.segment = (float(t0), float(h0), int(j))
+        self.target = state["h_target"]
