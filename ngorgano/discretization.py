@@ -27,7 +27,7 @@ from collections.abc import Callable
 import numpy as np
 
 from .errors import CaseError, NumericalError
-from .geometry import surface_triangles, tetrahedra, triangle_areas, vertices
+from .geometry import barycentric_gradients, surface_triangles, tetrahedra, triangle_areas, vertices
 from .model import Model
 from .threads import parallel
 
@@ -131,15 +131,9 @@ class Discretization:
         Cached systems are dropped; the NGSolve mesh itself is not touched.
         """
         self.points = points
-        p = points[self.tets]
-        e1, e2, e3 = p[:, 1] - p[:, 0], p[:, 2] - p[:, 0], p[:, 3] - p[:, 0]
-        c23, c31, c12 = np.cross(e2, e3), np.cross(e3, e1), np.cross(e1, e2)
-        det = np.einsum("ij,ij->i", e1, c23)
+        grads, det = barycentric_gradients(points, self.tets)  # (ne, 4, 3), (ne,)
         self.signed_volumes = det / 6.0
         vol = np.abs(self.signed_volumes)
-        # barycentric gradients: grad λ1 = (e2×e3)/det, ..., grad λ0 = -(sum of the others)
-        g = np.stack([c23, c31, c12], axis=1) / det[:, None, None]  # (ne, 3 vertices, 3 coords)
-        grads = np.concatenate([-g.sum(axis=1, keepdims=True), g], axis=1)  # (ne, 4, 3)
         ke = (grads @ grads.transpose(0, 2, 1)) * vol[:, None, None]  # (ne, 4, 4)
         nnz = len(self.stiffness.AsVector())
         quarter = vol / 4

@@ -311,9 +311,31 @@ def vertices(mesh) -> np.ndarray:
 def tet_determinants(points: np.ndarray, tets: np.ndarray) -> np.ndarray:
     r"""Six times the signed volume of each tetrahedron,
     :math:`(x_1 - x_0)\cdot\big((x_2 - x_0)\times(x_3 - x_0)\big)` (the one formula the package
-    uses; :class:`~ngorgano.discretization.Discretization` computes the same with its gradients)."""
+    uses; :func:`barycentric_gradients` returns the same numbers with its gradients)."""
     p = np.asarray(points, float)[tets]
     return np.einsum("ij,ij->i", p[:, 1] - p[:, 0], np.cross(p[:, 2] - p[:, 0], p[:, 3] - p[:, 0]))
+
+
+def barycentric_gradients(points: np.ndarray, tets: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    r"""The gradients of the four barycentric coordinates of each tetrahedron, (ne, 4, 3),
+    and its determinant (:func:`tet_determinants`).
+
+    With edges :math:`e_k = x_k - x_0` and :math:`\det = e_1\cdot(e_2\times e_3)`,
+
+    .. math:: \nabla\lambda_1 = \frac{e_2\times e_3}{\det},\quad
+              \nabla\lambda_2 = \frac{e_3\times e_1}{\det},\quad
+              \nabla\lambda_3 = \frac{e_1\times e_2}{\det},\quad
+              \nabla\lambda_0 = -\sum_{k=1}^{3}\nabla\lambda_k .
+
+    The gradient of a P1 field on the element is :math:`\sum_i u_i\nabla\lambda_i`; the
+    stiffness and the recovered gradients of a remesh both use these.
+    """
+    p = points[tets]
+    e1, e2, e3 = p[:, 1] - p[:, 0], p[:, 2] - p[:, 0], p[:, 3] - p[:, 0]
+    c23, c31, c12 = np.cross(e2, e3), np.cross(e3, e1), np.cross(e1, e2)
+    det = np.einsum("ij,ij->i", e1, c23)
+    g = np.stack([c23, c31, c12], axis=1) / det[:, None, None]  # (ne, 3 vertices, 3 coords)
+    return np.concatenate([-g.sum(axis=1, keepdims=True), g], axis=1), det
 
 
 def tet_volumes(points: np.ndarray, tets: np.ndarray) -> np.ndarray:
