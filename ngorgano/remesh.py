@@ -35,6 +35,7 @@ import numpy as np
 from .case import RemeshSettings
 from .errors import MeshQualityError
 from .geometry import (
+    barycentric_gradients,
     element_quality,
     surface_triangles,
     tet_determinants,
@@ -645,11 +646,8 @@ def recovered_gradients(
     (k, nv, 3)."""
     if elements is not None:
         tets = tets[elements]
-    p = points[tets]
-    jac = np.stack([p[:, 1] - p[:, 0], p[:, 2] - p[:, 0], p[:, 3] - p[:, 0]], axis=2)  # columns
-    inv = np.linalg.inv(jac)  # rows: gradients of lambda_1..3
-    grad_l = np.concatenate([-inv.sum(axis=1, keepdims=True), inv], axis=1)  # (ne, 4, 3)
-    vol = np.abs(np.linalg.det(jac)) / 6
+    grad_l, det = barycentric_gradients(points, tets)  # (ne, 4, 3)
+    vol = np.abs(det) / 6
     grad_u = np.einsum("kne,nec->knc", values[:, tets], grad_l)  # (k, ne, 3)
     nv = len(points)
     out = np.zeros((len(values), nv, 3))
