@@ -117,6 +117,8 @@ class Simulation:
         self.dt = 0.0
         self.stats = Stats()
         self.remesh_events: list[_remesh.RemeshEvent] = []
+        #: du/dt of the last step, to extrapolate the species while the mesh moves
+        self.slope: np.ndarray | None = None
         self._setup(case)
         self.u = self.initial_state()
         # mesh (= tissue) velocity: at t = 0 that of the growth law, then that of the last step
@@ -150,8 +152,6 @@ class Simulation:
                 f"solver.scheme: '{case.solver.scheme}' cannot run on a growing domain "
                 f"(growth.kind = '{case.growth.kind}'); use ros2 or imex"
             )
-        #: du/dt of the last step, to extrapolate the species while the mesh moves
-        self.slope: np.ndarray | None = None
         self._orientation = np.sign(self.disc.signed_volumes)
         self._active_count = np.array([self.disc.nv - len(x) for x in self.disc.inactive], float)
 

@@ -144,6 +144,20 @@ def test_transfer_masses_positivity_and_linear_fields(two_tissues, conservative)
     assert sim.field("R")[active].min() > 0.4
 
 
+def test_the_rate_of_change_is_carried_over(two_tissues):
+    """The last step's du/dt (which extrapolates the species while the mesh moves) goes to
+    the new mesh with the species: a linear rate exactly."""
+    sim = Simulation(two_tissues)
+    x = sim.disc.points
+    sim.slope = np.stack([0.5 + 0.001 * x[:, 0] - 0.002 * x[:, 2]] * len(sim.names))
+    sim.remesh()
+    y = sim.disc.points
+    assert sim.slope is not None and sim.slope.shape == (len(sim.names), len(y))
+    for name in ("lin", "bump"):
+        error = sim.slope[sim.names.index(name)] - (0.5 + 0.001 * y[:, 0] - 0.002 * y[:, 2])
+        assert np.abs(error).max() < 1e-10, name
+
+
 def test_material_coordinates_follow_the_tissue(two_tissues):
     """X0, Y0, Z0 are carried over: at t = 0 they equal the positions, so exactly."""
     sim, *_ = remeshed(two_tissues, True)
