@@ -8,9 +8,9 @@ The Python API and the ``ngorgano`` command are two doors into the same objects:
 """
 
 # the organ shapes and surface files register their geometry kinds on import
-from . import organs, surfaces  # noqa: F401, I001 - before anything looks a kind up
+from .shapes import organs, surfaces  # noqa: F401, I001 - before anything looks a kind up
 from .api import Result, run
-from .case import (
+from .spec.case import (
     BoundaryCondition,
     Case,
     Geometry,
@@ -30,10 +30,10 @@ from .errors import (
     NumericalError,
     OutputError,
 )
-from .geometry import build_mesh
+from .shapes.geometry import build_mesh
 from .linearization import TuringReport, turing
-from .observers import Snapshots
-from .simulation import Observer, Simulation
+from .runs.observers import Snapshots
+from .runs.simulation import Observer, Simulation
 from .views import plot_history, render
 
 __version__ = "0.1.0"

@@ -9,12 +9,12 @@ from pathlib import Path
 
 import numpy as np
 
-from . import checkpoint
-from .case import Case, load_case
 from .errors import CaseError, NgorganoError
-from .observers import History, Progress, ProgressInfo, RunDirectory
-from .simulation import Observer, Simulation, located
-from .threads import set_threads
+from .numerics.threads import set_threads
+from .runs import checkpoint
+from .runs.observers import History, Progress, ProgressInfo, RunDirectory
+from .runs.simulation import Observer, Simulation, located
+from .spec.case import Case, load_case
 
 
 @dataclass
@@ -75,7 +75,7 @@ def run(
         Continue the run in ``out`` from its checkpoint (the state at its last frame)
         instead of starting afresh; the result is that of an uninterrupted run. ``case``
         must be the checkpointed case, except for the keys in
-        :data:`ngorgano.checkpoint.RESUMABLE` (a later ``time.t_end`` extends the run).
+        :data:`ngorgano.runs.checkpoint.RESUMABLE` (a later ``time.t_end`` extends the run).
     raise_errors
         With the default ``True`` a run that fails raises its error (after the run
         directory records it); with ``False`` it returns its :class:`Result` with

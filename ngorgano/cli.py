@@ -132,7 +132,7 @@ def _terminated(signum, frame):
 
 def _resume_hint(out: Path) -> str:
     """Where a stopped run can go on from, for the message."""
-    from . import checkpoint
+    from .runs import checkpoint
 
     try:
         t = checkpoint.load(out / "checkpoint").t
@@ -143,8 +143,8 @@ def _resume_hint(out: Path) -> str:
 
 def _cmd_run(args) -> int:
     from .api import run
-    from .case import load_case
-    from .surfaces import surface_of
+    from .shapes.surfaces import surface_of
+    from .spec.case import load_case
 
     case = load_case(args.case, args.overrides)
     out = args.out if args.out is not None else Path("runs") / case.name
@@ -184,9 +184,9 @@ QUALITY_WARNING = 0.1
 
 
 def _cmd_check(args) -> int:
-    from .case import load_case
-    from .simulation import mesh_summary
-    from .surfaces import surface_of
+    from .runs.simulation import mesh_summary
+    from .shapes.surfaces import surface_of
+    from .spec.case import load_case
 
     case = load_case(args.case, args.overrides)
     _, s, sim = mesh_summary(case)
@@ -244,10 +244,10 @@ def _cmd_check(args) -> int:
 
 def _cmd_mesh(args) -> int:
 
-    from .case import load_case
-    from .geometry import cell_arrays, vertices
     from .io import write_vtu
-    from .simulation import mesh_summary
+    from .runs.simulation import mesh_summary
+    from .shapes.geometry import cell_arrays, vertices
+    from .spec.case import load_case
 
     case = load_case(args.case, args.overrides)
     mesh, s, _ = mesh_summary(case)
@@ -270,8 +270,8 @@ def _fmt_state(values: dict[str, float]) -> str:
 def _cmd_turing(args) -> int:
     import json
 
-    from .case import load_case
     from .linearization import turing
+    from .spec.case import load_case
 
     case = load_case(args.case, args.overrides)
     out = args.out if args.out is not None else Path("runs") / case.name / "turing"
@@ -359,8 +359,8 @@ def _cmd_plot(args) -> int:
 
 
 def _cmd_list(args) -> int:
-    from .case import builtin_cases
-    from .geometry import BUILDERS, presets
+    from .shapes.geometry import BUILDERS, presets
+    from .spec.case import builtin_cases
 
     def plain(text: str) -> str:  # docstrings are RST: ``name`` reads as 'name' here
         return re.sub(r"``([^`]+)``", r"'\1'", text)

@@ -32,7 +32,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .case import Case
+from .spec.case import Case
 
 #: names that make kinetics depend on position or time (no homogeneous steady state)
 _PLACE = frozenset({"x", "y", "z", "X0", "Y0", "Z0", "t"})
@@ -157,7 +157,7 @@ def dispersion(jac: np.ndarray, D: np.ndarray, names: tuple[str, ...] = ()) -> D
     names
         Species names (for the activator and inhibitor of a two-species system).
     """
-    from .stability import growth_rates
+    from .numerics.stability import growth_rates
 
     n = len(D)
     scale = float(np.abs(jac).sum(axis=1).max()) if n else 1.0
@@ -571,8 +571,8 @@ def turing(
     mesh
         A prebuilt NGSolve mesh (default: built from the case).
     """
-    from .case import load_case
-    from .simulation import Simulation, located
+    from .runs.simulation import Simulation, located
+    from .spec.case import load_case
 
     if not isinstance(case, Case):
         case = load_case(case, overrides)
@@ -606,7 +606,7 @@ def turing(
                 write_report(report, Path(out))
             return report
         report.mesh_state = u_star
-        from .stability import ModeLimiter
+        from .numerics.stability import ModeLimiter
 
         local = ModeLimiter(sim.scheme, case.time)
         local.analyse(0.0, u_star)
@@ -653,7 +653,7 @@ def _start_state(sim, states: list[SteadyState]) -> np.ndarray:
 
 
 def stiffness_matrix(disc, region: str | None = None):
-    """The P1 stiffness matrix K of a :class:`~ngorgano.discretization.Discretization` (over
+    """The P1 stiffness matrix K of a :class:`~ngorgano.numerics.discretization.Discretization` (over
     one domain if ``region`` is given) as a scipy CSR matrix."""
     import scipy.sparse as sp
 
@@ -670,8 +670,8 @@ def laplacian_eigenvalues(mesh, k: int = 10, region: str | None = None) -> np.nd
     import scipy.sparse as sp
     from scipy.sparse.linalg import eigsh
 
-    from .discretization import Discretization
-    from .model import Model
+    from .numerics.discretization import Discretization
+    from .numerics.model import Model
 
     disc = Discretization(mesh, Model(species=(), parameters={}, boundaries=(), domains=()))
     kmat = stiffness_matrix(disc, region)
@@ -700,8 +700,8 @@ def write_report(report: TuringReport, out: Path) -> None:
     """``turing.json``, ``dispersion.csv`` and ``.png``, ``modes.vtu`` and ``modes.png``."""
     import json
 
-    from .geometry import cell_arrays
     from .io import atomic_write_text, write_vtu
+    from .shapes.geometry import cell_arrays
 
     out.mkdir(parents=True, exist_ok=True)
     files: dict[str, Path] = {}
@@ -765,8 +765,8 @@ def _plot_dispersion(report: TuringReport, path: Path) -> None:
 def _render_mode(report: TuringReport, path: Path) -> None:
     import pyvista as pv
 
-    from .geometry import cell_arrays
     from .io import tet_grid
+    from .shapes.geometry import cell_arrays
 
     tets, _, _ = cell_arrays(report.mesh, report.points)
     grid = tet_grid(report.points, tets)

@@ -522,7 +522,7 @@ def main() -> None:
         "machine": {
             "cpus": __import__("os").cpu_count(),
             "python": platform.python_version(),
-            "versions": ngorgano.observers.package_versions(),
+            "versions": ngorgano.runs.observers.package_versions(),
         }
     }
     if args.only in (None, "pattern"):

@@ -76,8 +76,8 @@ def main() -> None:
 
     import pyvista as pv
 
-    from ngorgano.geometry import cell_arrays
     from ngorgano.io import tet_grid
+    from ngorgano.shapes.geometry import cell_arrays
 
     tets, _, _ = cell_arrays(mesh, disc.points)
     grid = tet_grid(disc.points, tets)

@@ -25,7 +25,7 @@ import numpy as np  # noqa: E402
 import pyvista as pv  # noqa: E402
 
 import ngorgano  # noqa: E402
-from ngorgano.observers import package_versions  # noqa: E402
+from ngorgano.runs.observers import package_versions  # noqa: E402
 
 
 def digest(run: Path) -> dict:

@@ -1,4 +1,4 @@
-"""Unit tests for ngorgano.case: building, defaults, validation messages, overrides, round trip.
+"""Unit tests for ngorgano.spec.case: building, defaults, validation messages, overrides, round trip.
 
 Everything here runs in-process and never meshes: the geometry, model and scheme checks
 that need only names (``geometry.resolve``, ``model.build_model``, ``steppers.get_scheme``)
@@ -15,7 +15,8 @@ from typing import Any
 
 import pytest
 
-from ngorgano.case import (
+from ngorgano.errors import CaseError, ExpressionError, NgorganoError
+from ngorgano.spec.case import (
     BoundaryCondition,
     Case,
     Geometry,
@@ -28,8 +29,7 @@ from ngorgano.case import (
     load_case,
     read_case_dict,
 )
-from ngorgano.errors import CaseError, ExpressionError, NgorganoError
-from ngorgano.expressions import Expression
+from ngorgano.spec.expressions import Expression
 
 TOP_KEYS = "name, parameters, geometry, species, reactions, time, output, solver, growth, remesh, random"
 SPECIES_KEYS = "D, initial, region, boundary"
@@ -204,7 +204,7 @@ def test_case_from_dataclasses_with_boundaries_and_settings() -> None:
 
 
 def parse_expression_for_test() -> Expression:
-    from ngorgano.expressions import parse
+    from ngorgano.spec.expressions import parse
 
     return parse("k*u", where="test", allowed=("k", "u"))
 
@@ -464,7 +464,7 @@ def test_error_classes() -> None:
 
 
 def test_geometry_unknown_kind() -> None:
-    from ngorgano.geometry import resolve
+    from ngorgano.shapes.geometry import resolve
 
     with pytest.raises(CaseError) as info:
         resolve(Case.from_dict(with_(base(), "geometry.kind", "spher")).geometry)
@@ -474,7 +474,7 @@ def test_geometry_unknown_kind() -> None:
 
 
 def test_geometry_unknown_key() -> None:
-    from ngorgano.geometry import resolve
+    from ngorgano.shapes.geometry import resolve
 
     with pytest.raises(CaseError) as info:
         resolve(Case.from_dict(with_(without(base(), "geometry.radius"), "geometry.radus", 2.0)).geometry)
@@ -484,7 +484,7 @@ def test_geometry_unknown_key() -> None:
 
 
 def test_geometry_resolve_fills_defaults() -> None:
-    from ngorgano.geometry import resolve
+    from ngorgano.shapes.geometry import resolve
 
     builder, options = resolve(Case.from_dict(base()).geometry)
     assert builder.kind == "sphere"
@@ -492,7 +492,7 @@ def test_geometry_resolve_fills_defaults() -> None:
 
 
 def test_model_unknown_boundary() -> None:
-    from ngorgano.model import build_model
+    from ngorgano.numerics.model import build_model
 
     case = Case.from_dict(with_(base(), "species.u.boundary", {"outer": {"flux": "u"}}))
     with pytest.raises(CaseError) as info:
@@ -506,7 +506,7 @@ def test_model_unknown_boundary() -> None:
 
 
 def test_model_unknown_region() -> None:
-    from ngorgano.model import build_model
+    from ngorgano.numerics.model import build_model
 
     case = Case.from_dict(with_(base(), "species.u.region", "tisue"))
     with pytest.raises(CaseError) as info:
@@ -517,7 +517,7 @@ def test_model_unknown_region() -> None:
 
 
 def test_model_binds_parameters() -> None:
-    from ngorgano.model import build_model
+    from ngorgano.numerics.model import build_model
 
     model = build_model(Case.from_dict(base()), ("surface",), ("tissue",))
     assert model.names == ("u", "v")
@@ -529,7 +529,7 @@ def test_model_binds_parameters() -> None:
 
 
 def test_unknown_scheme() -> None:
-    from ngorgano.steppers import SCHEMES, get_scheme
+    from ngorgano.numerics.steppers import SCHEMES, get_scheme
 
     with pytest.raises(CaseError) as info:
         get_scheme("ros3")

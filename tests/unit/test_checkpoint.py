@@ -6,8 +6,8 @@ import json
 import numpy as np
 import pytest
 
-from ngorgano import checkpoint
 from ngorgano.errors import CaseError
+from ngorgano.runs import checkpoint
 
 
 def write_state(directory, **meta):

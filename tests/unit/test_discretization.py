@@ -4,9 +4,9 @@ import numpy as np
 import pytest
 
 from ngorgano import Case
-from ngorgano.discretization import Discretization
-from ngorgano.geometry import build_mesh
-from ngorgano.model import build_model
+from ngorgano.numerics.discretization import Discretization
+from ngorgano.numerics.model import build_model
+from ngorgano.shapes.geometry import build_mesh
 
 
 @pytest.fixture(scope="module")
@@ -51,7 +51,7 @@ def test_solver_keeps_dirichlet_values_and_solves_the_free_part(disc):
 
 
 def test_long_lived_systems_are_factorized_once_and_agree_with_cg(disc):
-    from ngorgano.discretization import CG_ALWAYS_UNTIL, LAZY_USES
+    from ngorgano.numerics.discretization import CG_ALWAYS_UNTIL, LAZY_USES
 
     c = 0.7
     assert 1 + c * disc.stiffness_bound > CG_ALWAYS_UNTIL  # a system that will factorize
@@ -107,7 +107,7 @@ def _assembled(mesh, region=None):
     """K and the vertex-quadrature mass assembled by NGSolve (over one domain if given)."""
     import ngsolve as ngs
 
-    from ngorgano.discretization import vertex_intrules
+    from ngorgano.numerics.discretization import vertex_intrules
 
     fes = ngs.H1(mesh, order=1)
     u, v = fes.TnT()
@@ -160,7 +160,7 @@ def test_a_cg_solve_at_its_iteration_limit_falls_back_to_a_direct_solve(monkeypa
     import json
 
     import ngorgano
-    from ngorgano import discretization
+    from ngorgano.numerics import discretization
 
     monkeypatch.setattr(discretization, "CG_MAXITER", 2)
     case = [
@@ -183,8 +183,8 @@ def test_a_cg_solve_at_its_iteration_limit_falls_back_to_a_direct_solve(monkeypa
 
 def test_a_cg_solve_at_its_iteration_limit_is_an_error_with_linear_cg(monkeypatch):
     import ngorgano
-    from ngorgano import discretization
     from ngorgano.errors import NumericalError
+    from ngorgano.numerics import discretization
 
     monkeypatch.setattr(discretization, "CG_MAXITER", 2)
     case = [

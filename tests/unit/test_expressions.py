@@ -1,4 +1,4 @@
-"""Unit tests for ngorgano.expressions: parsing, errors, derivatives, evaluation."""
+"""Unit tests for ngorgano.spec.expressions: parsing, errors, derivatives, evaluation."""
 
 from __future__ import annotations
 
@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from ngorgano.errors import ExpressionError
-from ngorgano.expressions import Expression, parse
+from ngorgano.spec.expressions import Expression, parse
 
 NAMES = ["L", "R", "a", "gamma", "t", "x", "y", "z", "K", "n"]
 

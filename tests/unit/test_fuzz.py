@@ -25,9 +25,9 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from ngorgano.case import Case, apply_overrides
 from ngorgano.errors import NgorganoError
-from ngorgano.expressions import FUNCTIONS, parse
+from ngorgano.spec.case import Case, apply_overrides
+from ngorgano.spec.expressions import FUNCTIONS, parse
 
 NAMES = ("u", "v", "k")
 FUZZ = settings(

@@ -5,9 +5,9 @@ import math
 import numpy as np
 import pytest
 
-from ngorgano.case import Geometry
 from ngorgano.errors import CaseError
-from ngorgano.geometry import BUILDERS, build_mesh, element_quality, summarize
+from ngorgano.shapes.geometry import BUILDERS, build_mesh, element_quality, summarize
+from ngorgano.spec.case import Geometry
 
 
 @pytest.mark.parametrize(

@@ -1,4 +1,5 @@
-"""The package's import graph (module-level imports between its modules) has no cycles."""
+"""The package's import graph: no cycles among module-level imports, and every import
+(lazy ones too) goes down the layers of the data flow, with three named exceptions."""
 
 from __future__ import annotations
 
@@ -16,13 +17,13 @@ def module_name(path: Path) -> str:
     return ".".join(parts)
 
 
-def top_level_imports(path: Path) -> set[str]:
-    """Modules of the package imported at module level (function-level imports are lazy)."""
+def top_level_imports(path: Path, lazy: bool = False) -> set[str]:
+    """Modules of the package imported at module level (with ``lazy``, in functions too)."""
     tree = ast.parse(path.read_text(encoding="utf-8"))
     me = module_name(path)
     base = me.split(".") if path.name == "__init__.py" else me.split(".")[:-1]
     out = set()
-    for node in tree.body:
+    for node in ast.walk(tree) if lazy else tree.body:
         if isinstance(node, ast.ImportFrom) and node.level:
             pkg = base[: len(base) - node.level + 1]
             target = ".".join([*pkg, node.module] if node.module else pkg)
@@ -56,3 +57,52 @@ def test_no_import_cycles() -> None:
         if m not in seen:
             visit(m, [m])
     assert not cycles, cycles
+
+
+#: the layers, bottom up: a module imports from its own layer and the ones below
+LAYERS = {
+    "errors": 0,
+    "spec": 1,  # the case and its expressions
+    "shapes": 2,  # geometry builders, surface files, the mesh cache, element geometry
+    "io": 3,  # VTU/PVD files
+    "numerics": 4,  # the bound model, the discretization, the schemes
+    "moving": 5,  # growth laws, mesh motion, remeshing
+    "runs": 6,  # the loop, step control, observers, checkpoints
+}
+TOP = 7  # api, cli, views, linearization, the package's door
+
+#: imports that go up a layer, each lazy (inside a function) and why
+UPWARD = {
+    ("ngorgano.spec.case", "ngorgano.numerics.steppers"): "scheme names are checked against the registry",
+    ("ngorgano.spec.case", "ngorgano.moving.growth"): "growth laws and mesh motions, against theirs",
+    (
+        "ngorgano.shapes.geometry",
+        "ngorgano.moving.remesh",
+    ): "a surface file's first mesh gets the sliver improvement",
+}
+
+
+def layer(module: str) -> int:
+    parts = module.split(".")
+    return LAYERS.get(parts[1], TOP) if len(parts) > 1 else TOP
+
+
+def test_imports_go_down_the_layers() -> None:
+    up = []
+    for path in PACKAGE.rglob("*.py"):
+        me = module_name(path)
+        for target in top_level_imports(path, lazy=True):
+            if layer(target) > layer(me) and (me, target) not in UPWARD:
+                up.append((me, target))
+            if (me, target) in UPWARD:
+                assert target not in top_level_imports(path), f"{me} imports {target} at module level"
+    assert not up, up
+    assert all(layer(a) < layer(b) for a, b in UPWARD)
+
+
+def test_every_layer_is_a_subpackage_with_a_docstring() -> None:
+    for name in LAYERS:
+        init = PACKAGE / name / "__init__.py"
+        if name == "errors":
+            init = PACKAGE / "errors.py"
+        assert ast.get_docstring(ast.parse(init.read_text(encoding="utf-8"))), init

@@ -6,9 +6,8 @@ import math
 import numpy as np
 import pytest
 
-from ngorgano.case import Geometry
 from ngorgano.errors import CaseError
-from ngorgano.geometry import (
+from ngorgano.shapes.geometry import (
     BUILDERS,
     build_mesh,
     load_preset,
@@ -18,7 +17,8 @@ from ngorgano.geometry import (
     tetrahedra,
     vertices,
 )
-from ngorgano.organs import OrganGeometry
+from ngorgano.shapes.organs import OrganGeometry
+from ngorgano.spec.case import Geometry
 
 LUNG_DOMAINS = {"epithelium", "mesenchyme"}
 LUNG_BOUNDARIES = {"epithelium_surface", "stalk_cut", "mesenchyme_cut", "outer"}

@@ -3,8 +3,8 @@
 import pytest
 
 from ngorgano.errors import CaseError
-from ngorgano.stepcontrol import output_times
-from ngorgano.steppers import SCHEMES, get_scheme
+from ngorgano.numerics.steppers import SCHEMES, get_scheme
+from ngorgano.runs.stepcontrol import output_times
 
 
 def test_output_times_are_exact_decimals_and_end_at_t_end():
@@ -25,7 +25,7 @@ def test_registry_lists_schemes_and_rejects_unknown_names():
 def test_eta_waits_for_two_percent_of_the_run_and_ignores_the_set_up(monkeypatch):
     from types import SimpleNamespace
 
-    from ngorgano import observers
+    from ngorgano.runs import observers
 
     now = [100.0]
     monkeypatch.setattr(observers._clock, "time", lambda: now[0])

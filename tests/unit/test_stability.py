@@ -9,8 +9,8 @@ import pytest
 
 from ngorgano import Case, Simulation
 from ngorgano.linearization import laplacian_eigenvalues, stiffness_matrix
-from ngorgano.stability import RATE_ACCURACY, fastest_modes, growth_rates
-from ngorgano.steppers import _ladder_ceil
+from ngorgano.numerics.stability import RATE_ACCURACY, fastest_modes, growth_rates
+from ngorgano.numerics.steppers import _ladder_ceil
 
 LR = np.array([[0.8, 1.0], [-1.8, -1.0]])
 
@@ -77,7 +77,7 @@ def test_amplification_is_the_scheme_step_on_a_mode(scheme):
 
 def test_ros2_amplification_is_its_stability_function():
     # one species, q = 0: R(z) = (1 + (1 - 2γ) z) / (1 - γ z)^2 (with the exact W)
-    from ngorgano.steppers import ROS2
+    from ngorgano.numerics.steppers import ROS2
 
     scheme = ROS2.__new__(ROS2)
     for variant, gamma in enumerate(ROS2.variants):

@@ -18,10 +18,10 @@ import numpy as np
 import pytest
 import pyvista as pv
 
-from ngorgano.case import Geometry
 from ngorgano.errors import CaseError, GeometryError
-from ngorgano.geometry import BUILDERS, build_mesh, element_quality, summarize, tetrahedra, vertices
-from ngorgano.surfaces import load_surface
+from ngorgano.shapes.geometry import BUILDERS, build_mesh, element_quality, summarize, tetrahedra, vertices
+from ngorgano.shapes.surfaces import load_surface
+from ngorgano.spec.case import Geometry
 
 ABC = (1.0, 0.7, 0.5)  # half-axes of the test ellipsoid
 ELLIPSOID_VOLUME = 4 / 3 * math.pi * ABC[0] * ABC[1] * ABC[2]

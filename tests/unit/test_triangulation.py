@@ -13,8 +13,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from ngorgano.remesh import boundary, boundary_sizes
-from ngorgano.triangulation import (
+from ngorgano.moving.remesh import boundary, boundary_sizes
+from ngorgano.moving.triangulation import (
     Remesher,
     Triangulation,
     closest_on_segments,

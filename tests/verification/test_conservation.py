@@ -13,7 +13,7 @@ import pytest
 
 import ngorgano
 from ngorgano import Case, Observer
-from ngorgano.steppers import SCHEMES
+from ngorgano.numerics.steppers import SCHEMES
 
 POSITIVE = {"X": "1 + 0.5*sin(3*x + 1)*cos(2*y) + 0.3*cos(5*z)", "Y": "2 + cos(4*x)*sin(2*z + 0.3) + 0.5*y"}
 SIGNED = {"X": "sin(3*x + 1)*cos(2*y) + 0.5*cos(5*z)", "Y": "cos(4*x)*sin(2*z + 0.3) - 0.1*y"}

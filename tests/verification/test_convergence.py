@@ -10,7 +10,7 @@ import pytest
 
 import ngorgano
 from ngorgano import Case
-from ngorgano.steppers import SCHEMES
+from ngorgano.numerics.steppers import SCHEMES
 
 # --------------------------------------------------------------------------- space
 

@@ -20,7 +20,9 @@ import pytest
 from clitools import error_line, ngorgano, read_history
 
 from ngorgano import Simulation
-from ngorgano.case import (
+from ngorgano.errors import CaseError
+from ngorgano.runs.simulation import Observer
+from ngorgano.spec.case import (
     BoundaryCondition,
     Case,
     Geometry,
@@ -31,8 +33,6 @@ from ngorgano.case import (
     Species,
     TimeSettings,
 )
-from ngorgano.errors import CaseError
-from ngorgano.simulation import Observer
 
 SPHERE = Geometry(kind="sphere", maxh=0.3)  # unit ball, 168 vertices
 
@@ -193,7 +193,7 @@ LUNG_FIXED = {
 
 @pytest.fixture(scope="module")
 def lung_mesh():
-    from ngorgano.geometry import build_mesh
+    from ngorgano.shapes.geometry import build_mesh
 
     return build_mesh(Geometry(preset="lung_bud", maxh=40))  # ~600 vertices, 2700 tetrahedra
 
@@ -364,7 +364,7 @@ def test_rigid_rotation_with_small_steps_keeps_volume_and_a_uniform_field():
 @pytest.fixture(scope="module")
 def ball():
     """A unit-ball mesh for tests that never take a step (a growing run moves its mesh)."""
-    from ngorgano.geometry import build_mesh
+    from ngorgano.shapes.geometry import build_mesh
 
     return build_mesh(SPHERE)
 

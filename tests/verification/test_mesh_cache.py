@@ -12,9 +12,9 @@ import pyvista as pv
 from clitools import ngorgano
 
 import ngorgano as ng
-from ngorgano import meshcache
-from ngorgano.case import Geometry
-from ngorgano.geometry import build_mesh_timed, vertices
+from ngorgano.shapes import meshcache
+from ngorgano.shapes.geometry import build_mesh_timed, vertices
+from ngorgano.spec.case import Geometry
 
 CASE = ["geometry.maxh=0.25", "time.t_end=0.05", "output.every=0.025"]
 

@@ -10,8 +10,8 @@ import numpy as np
 import pytest
 
 from ngorgano import Simulation
-from ngorgano.case import BoundaryCondition, Case, Geometry, SolverSettings, Species, TimeSettings
 from ngorgano.errors import CaseError
+from ngorgano.spec.case import BoundaryCondition, Case, Geometry, SolverSettings, Species, TimeSettings
 
 A, B = 0.5, 1.0
 
@@ -190,7 +190,7 @@ def test_ligand_from_the_shell_diffuses_into_the_core_as_the_radial_solution_say
 
 def test_epithelial_species_on_the_lung_bud_keeps_its_mass_in_the_epithelium():
     """The organ case: a receptor living in the epithelium with a source there, zero flux."""
-    from ngorgano.geometry import build_mesh
+    from ngorgano.shapes.geometry import build_mesh
 
     c = Case(
         name="lung",

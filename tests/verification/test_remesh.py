@@ -10,10 +10,11 @@ import numpy as np
 import pytest
 
 import ngorgano
-from ngorgano import Simulation, checkpoint
-from ngorgano.case import Case
+from ngorgano import Simulation
 from ngorgano.errors import MeshQualityError
-from ngorgano.geometry import element_quality, surface_triangles
+from ngorgano.runs import checkpoint
+from ngorgano.shapes.geometry import element_quality, surface_triangles
+from ngorgano.spec.case import Case
 
 GROWING_SPHERE = {
     "name": "growing_sphere",
@@ -190,7 +191,7 @@ def test_a_fresh_sliver_does_not_trigger_again():
 def test_meshing_failure_retries_then_stops_with_exit_3(tmp_path, monkeypatch):
     """Netgen failures: retried with smaller sizes near the worst elements, then exit 3 with
     the frames so far readable and ``run.json`` saying why."""
-    import ngorgano.remesh as rm
+    import ngorgano.moving.remesh as rm
     from ngorgano.cli import main
 
     calls = []
@@ -219,7 +220,7 @@ def test_meshing_failure_retries_then_stops_with_exit_3(tmp_path, monkeypatch):
 
 
 def test_meshing_retry_succeeds_and_is_recorded(monkeypatch):
-    import ngorgano.remesh as rm
+    import ngorgano.moving.remesh as rm
 
     real = rm.volume_mesh
     calls = []

@@ -16,9 +16,9 @@ import math
 import numpy as np
 import pytest
 
-from ngorgano.geometry import element_quality, tetrahedra, vertices
-from ngorgano.remesh import RemeshEvent, boundary, boundary_sizes, rebuild
-from ngorgano.triangulation import Triangulation, edges
+from ngorgano.moving.remesh import RemeshEvent, boundary, boundary_sizes, rebuild
+from ngorgano.moving.triangulation import Triangulation, edges
+from ngorgano.shapes.geometry import element_quality, tetrahedra, vertices
 
 AMPLITUDE = 0.1
 G_MAX = 2 / (3 * math.sqrt(3))  # max of sin²θ |cos θ| (at cos θ = 1/√3)

@@ -22,9 +22,9 @@ from clitools import TIMEOUT, error_line, ngorgano, read_history
 from test_growth import SHEAR_CASE
 
 import ngorgano as ng
-from ngorgano import checkpoint
 from ngorgano.io import read_frame
-from ngorgano.remesh import FRESH_MARGIN
+from ngorgano.moving.remesh import FRESH_MARGIN
+from ngorgano.runs import checkpoint
 
 GROWING = """\
 name = "growing"
@@ -319,9 +319,9 @@ def test_resume_on_a_fixed_domain_repeats_the_uninterrupted_run(tmp_path):
 def test_resume_with_iterative_elastic_motion_repeats_the_uninterrupted_run(tmp_path, monkeypatch):
     """Elastic mesh motion solved by CG (as on large meshes) starts from the previous
     displacement with a tolerance calibrated once: both are part of the checkpoint."""
-    import ngorgano.growth
+    import ngorgano.moving.growth
 
-    monkeypatch.setattr(ngorgano.growth, "DIRECT_ELASTIC_DOFS", 0)
+    monkeypatch.setattr(ngorgano.moving.growth, "DIRECT_ELASTIC_DOFS", 0)
     case = ng.load_case(
         "turing_sphere",
         [

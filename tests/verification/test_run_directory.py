@@ -10,9 +10,10 @@ from pathlib import Path
 import pytest
 
 import ngorgano
-from ngorgano import cli, observers
+from ngorgano import cli
 from ngorgano.errors import CaseError, OutputError
-from ngorgano.observers import History, RunDirectory
+from ngorgano.runs import observers
+from ngorgano.runs.observers import History, RunDirectory
 
 CASE = ["geometry.maxh=0.3", "time.t_end=0.05", "output.every=0.01"]
 

@@ -15,8 +15,8 @@ import pytest
 import pyvista as pv
 from clitools import error_line, ngorgano
 
-from ngorgano.case import Geometry
-from ngorgano.geometry import build_mesh, element_quality, summarize, tetrahedra, vertices
+from ngorgano.shapes.geometry import build_mesh, element_quality, summarize, tetrahedra, vertices
+from ngorgano.spec.case import Geometry
 
 RADIUS = 10.0  # in the file's units (think µm); cases read them with scale = 0.1
 
@@ -120,7 +120,7 @@ def test_with_repair_each_meshes_and_runs(corpus: Path, name: str) -> None:
 
 
 def test_the_repaired_hole_is_closed_where_it_was(corpus: Path) -> None:
-    from ngorgano.surfaces import load_surface
+    from ngorgano.shapes.surfaces import load_surface
 
     s = load_surface(corpus / "broken.stl", repair=True)
     assert s.n_components == 1
@@ -135,8 +135,8 @@ def test_the_repaired_hole_is_closed_where_it_was(corpus: Path) -> None:
 def test_first_surface_mesh_gets_the_sliver_improvement(corpus: Path) -> None:
     import ngsolve as ngs
 
-    from ngorgano.remesh import SLIVER_TARGET
-    from ngorgano.surfaces import SurfaceGeometry, load_surface
+    from ngorgano.moving.remesh import SLIVER_TARGET
+    from ngorgano.shapes.surfaces import SurfaceGeometry, load_surface
 
     file = corpus / "two.stl"
     raw = ngs.Mesh(SurfaceGeometry(load_surface(file)).GenerateMesh(maxh=2.0))

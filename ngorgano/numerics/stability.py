@@ -136,7 +136,7 @@ class ModeLimiter:
     Parameters
     ----------
     scheme
-        The time-stepping scheme; its :meth:`~ngorgano.steppers.Scheme.amplification` gives
+        The time-stepping scheme; its :meth:`~ngorgano.numerics.steppers.Scheme.amplification` gives
         the one-step amplification matrix of a frozen-coefficient mode.
     time
         The case's time settings: ``t_end`` (modes that cannot grow noticeably by then are

@@ -5,7 +5,7 @@ description of the shape: every face descriptor, with its two sides and its boun
 name, and every tissue keep their names and numbers. The boundary is remeshed
 isotropically to the size each boundary had when the run started (at most ``maxh``,
 finer where it bends) with its vertices on the curved (Phong) surface of the old
-triangulation (:mod:`ngorgano.triangulation`); Netgen then fills each tissue with
+triangulation (:mod:`ngorgano.moving.triangulation`); Netgen then fills each tissue with
 tetrahedra (``GenerateVolumeMesh``), honouring the interfaces as internal faces.
 
 Fields move by linear interpolation in the old tetrahedron that contains each new vertex
@@ -32,9 +32,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .case import RemeshSettings
-from .errors import MeshQualityError
-from .geometry import (
+from ..errors import MeshQualityError
+from ..shapes.geometry import (
     barycentric_gradients,
     element_quality,
     surface_triangles,
@@ -44,6 +43,7 @@ from .geometry import (
     vertex_normals,
     vertices,
 )
+from ..spec.case import RemeshSettings
 from .triangulation import Remesher, SurfaceIndex, Triangulation, features
 
 #: fresh elements below this quality have their free vertices moved to improve them
@@ -312,7 +312,7 @@ def self_crossing(tri: Triangulation) -> tuple[str, int] | None:
     """Where a boundary triangulation crosses itself (a growth that folds the surface onto
     itself), as ``("(x, y, z)", number of crossing pairs)``, or ``None``. Interfaces between
     tissues count as part of the boundary; triangles sharing a vertex never count."""
-    from .surfaces import intersecting_pairs
+    from ..shapes.surfaces import intersecting_pairs
 
     x = tri.points
     centre = 0.5 * (x.min(axis=0) + x.max(axis=0))
@@ -394,7 +394,7 @@ def improve_slivers(
     their elements: a compass search with steps of a third, a tenth and a thirtieth of the
     elements' extent, along the axes and towards their centre for interior vertices, and
     along the tangent plane for boundary vertices given in ``surface`` = (vertex numbers,
-    labels, :class:`~ngorgano.triangulation.SurfaceIndex` of the shape, unit normals),
+    labels, :class:`~ngorgano.moving.triangulation.SurfaceIndex` of the shape, unit normals),
     which are put back onto the curved shape after every move. Vertices flagged ``fixed``
     and not in ``surface`` never move. Works in place on ``points``; returns the number
     of moves."""

@@ -26,8 +26,8 @@ from collections.abc import Callable
 
 import numpy as np
 
-from .errors import CaseError, NumericalError
-from .geometry import barycentric_gradients, surface_triangles, tetrahedra, triangle_areas, vertices
+from ..errors import CaseError, NumericalError
+from ..shapes.geometry import barycentric_gradients, surface_triangles, tetrahedra, triangle_areas, vertices
 from .model import Model
 from .threads import parallel
 

@@ -30,8 +30,8 @@ from typing import Any
 
 import numpy as np
 
-from .case import Geometry, check_keys, check_number, suggest
-from .errors import CaseError, GeometryError
+from ..errors import CaseError, GeometryError
+from ..spec.case import Geometry, check_keys, check_number, suggest
 
 
 @dataclass(frozen=True)
@@ -44,7 +44,7 @@ class Builder:
     default_maxh: Callable[[dict[str, Any]], float]
     doc: str
     #: move the first mesh's vertices to raise its worst elements, as after a remesh
-    #: (:func:`ngorgano.remesh.improve_mesh`): for shapes Netgen meshes with slivers
+    #: (:func:`ngorgano.moving.remesh.improve_mesh`): for shapes Netgen meshes with slivers
     improve: bool = False
 
 
@@ -161,7 +161,7 @@ def _preset_files() -> dict[str, Any]:
     try:
         root = resources.files("ngorgano.geometries")
     except ModuleNotFoundError:  # a source tree that is not installed
-        root = Path(__file__).resolve().parent.parent / "geometries"
+        root = Path(__file__).resolve().parents[2] / "geometries"
     if not root.is_dir():
         return {}
     return {e.name[:-5]: e for e in sorted(root.iterdir(), key=lambda e: e.name) if e.name.endswith(".toml")}
@@ -240,7 +240,7 @@ def mesh_size(geometry: Geometry) -> float:
 
 def build_mesh(geometry: Geometry, cache: bool = True):
     """Build the NGSolve mesh of a case's geometry (from the mesh cache if it is there,
-    see :mod:`ngorgano.meshcache`).
+    see :mod:`ngorgano.shapes.meshcache`).
 
     Raises
     ------
@@ -253,7 +253,7 @@ def build_mesh(geometry: Geometry, cache: bool = True):
 
 
 def build_mesh_timed(geometry: Geometry, cache: bool = True):
-    """:func:`build_mesh`, and the :class:`~ngorgano.meshcache.MeshSource` that says whether
+    """:func:`build_mesh`, and the :class:`~ngorgano.shapes.meshcache.MeshSource` that says whether
     the mesh was built or came from the cache, and how long that took."""
     from . import meshcache
 
@@ -282,7 +282,7 @@ def _generate(b: Builder, options: dict[str, Any], maxh: float):
     if mesh.ne == 0:
         raise GeometryError(f"geometry: meshing kind '{b.kind}' with maxh = {maxh:g} produced no elements")
     if b.improve:
-        from .remesh import improve_mesh
+        from ..moving.remesh import improve_mesh
 
         improve_mesh(mesh)
     return mesh

@@ -36,7 +36,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .geometry import triangle_areas
+from ..shapes.geometry import triangle_areas
 
 CURVATURE_SAFETY = 2.0  # elements per radius of curvature
 GRADING = 0.3  # largest growth of the target size per unit length

@@ -17,9 +17,9 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from .case import Case, suggest
-from .errors import CaseError
-from .expressions import Expression
+from ..errors import CaseError
+from ..spec.case import Case, suggest
+from ..spec.expressions import Expression
 
 
 @dataclass(frozen=True)
@@ -37,7 +37,7 @@ class SpeciesModel:
 
 @dataclass(frozen=True)
 class GrowthModel:
-    """The growth law bound to the mesh (see :mod:`ngorgano.growth`): its registered
+    """The growth law bound to the mesh (see :mod:`ngorgano.moving.growth`): its registered
     ``kind``, its expressions with the parameters substituted, and its boundaries, checked
     against the mesh's names."""
 

@@ -23,10 +23,10 @@ from pathlib import Path
 
 import numpy as np
 
-from . import checkpoint
-from .errors import CaseError, OutputError
-from .geometry import cell_arrays
-from .io import atomic_write_text, write_pvd, write_vtu
+from ..runs import checkpoint
+from ..errors import CaseError, OutputError
+from ..shapes.geometry import cell_arrays
+from ..io import atomic_write_text, write_pvd, write_vtu
 from .simulation import Observer, Simulation
 
 
@@ -45,7 +45,7 @@ def package_versions() -> dict[str, str]:
 
 def _surface_repairs(case) -> list[str] | None:
     """What ``geometry.repair`` changed in a surface file (None for other geometries)."""
-    from .surfaces import surface_of
+    from ..shapes.surfaces import surface_of
 
     surface = surface_of(case.geometry)
     return None if surface is None else list(surface.repairs)
@@ -124,7 +124,7 @@ def _lock(directory: Path):
 
 class RunDirectory(Observer):
     """Writes the run directory: frames, ``result.pvd``, ``history.csv``, ``run.json`` and,
-    at every frame, ``checkpoint/`` (see :mod:`ngorgano.checkpoint`).
+    at every frame, ``checkpoint/`` (see :mod:`ngorgano.runs.checkpoint`).
 
     ``resumed`` is the record a checkpoint kept (:attr:`Checkpoint.run`): the run goes on
     from that checkpoint's frame, keeping the frames and history rows before it.

@@ -72,7 +72,7 @@ between two triangles sharing an edge. Netgen may then fail (a
 :func:`load_surface` gives the checked :class:`Surface` (cached by path, modification
 time and options); the builder returns a :class:`SurfaceGeometry` whose
 ``GenerateMesh(maxh)`` gives the named Netgen mesh. Its vertices are then moved to raise
-the worst elements' quality, as after a remesh (:func:`ngorgano.remesh.improve_mesh`).
+the worst elements' quality, as after a remesh (:func:`ngorgano.moving.remesh.improve_mesh`).
 """
 
 from __future__ import annotations
@@ -91,8 +91,8 @@ from typing import Any
 
 import numpy as np
 
-from .case import check_number
-from .errors import CaseError, GeometryError
+from ..errors import CaseError, GeometryError
+from ..spec.case import check_number
 from .geometry import builder, tet_volumes
 
 DEFAULTS = {"file": "", "scale": 1.0, "merge_tolerance": 1e-9, "repair": False}

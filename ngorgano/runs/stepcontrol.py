@@ -20,7 +20,7 @@ from fractions import Fraction
 
 import numpy as np
 
-from .case import TimeSettings
+from ..spec.case import TimeSettings
 
 LADDER = 2.0**0.25
 

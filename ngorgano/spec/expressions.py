@@ -67,7 +67,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from .errors import ExpressionError
+from ..errors import ExpressionError
 
 if TYPE_CHECKING:  # pragma: no cover
     import ngsolve

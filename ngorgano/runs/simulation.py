@@ -1,8 +1,8 @@
 """The time loop: steps, their acceptance, failures and remeshes; observers do all output.
 
-The step-size controller is :mod:`ngorgano.stepcontrol`; the remesh trigger and the field
-transfer are :class:`~ngorgano.remesh.RemeshControl` and :func:`~ngorgano.remesh.carry_over`;
-a checkpoint's state is read and written by :mod:`ngorgano.checkpoint`.
+The step-size controller is :mod:`ngorgano.runs.stepcontrol`; the remesh trigger and the field
+transfer are :class:`~ngorgano.moving.remesh.RemeshControl` and :func:`~ngorgano.moving.remesh.carry_over`;
+a checkpoint's state is read and written by :mod:`ngorgano.runs.checkpoint`.
 """
 
 from __future__ import annotations
@@ -15,18 +15,18 @@ from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
-from . import remesh as _remesh
-from .case import Case
-from .discretization import Discretization
-from .errors import CaseError, GeometryError, MeshQualityError, NgorganoError, NumericalError
-from .geometry import build_mesh, build_mesh_timed, element_quality, mesh_size, summarize
-from .growth import Growth, make_growth
-from .meshcache import MeshSource
-from .model import Model, build_model
-from .stability import ModeLimiter
+from ..moving import remesh as _remesh
+from ..spec.case import Case
+from ..numerics.discretization import Discretization
+from ..errors import CaseError, GeometryError, MeshQualityError, NgorganoError, NumericalError
+from ..shapes.geometry import build_mesh, build_mesh_timed, element_quality, mesh_size, summarize
+from ..moving.growth import Growth, make_growth
+from ..shapes.meshcache import MeshSource
+from ..numerics.model import Model, build_model
+from ..numerics.stability import ModeLimiter
 from .stepcontrol import LADDER, StepControl, output_times
-from .steppers import Scheme, StepResult, get_scheme
-from .threads import parallel
+from ..numerics.steppers import Scheme, StepResult, get_scheme
+from ..numerics.threads import parallel
 
 
 @dataclass
@@ -430,7 +430,7 @@ def located(case: Case):
 def mesh_summary(case: Case):
     """Check everything but time stepping: scheme, mesh, regions, growth law.
 
-    Returns the mesh, its :class:`~ngorgano.geometry.MeshSummary` and the (unrun)
+    Returns the mesh, its :class:`~ngorgano.shapes.geometry.MeshSummary` and the (unrun)
     :class:`Simulation`.
     """
     with located(case):

@@ -29,7 +29,7 @@ from importlib import resources
 from pathlib import Path
 from typing import Any
 
-from .errors import CaseError
+from ..errors import CaseError
 from .expressions import Expression, parse
 
 COORDINATES = ("x", "y", "z")
@@ -141,7 +141,7 @@ class TimeSettings:
     within ``[dt_min, dt_max]``. Without it every step is ``dt`` (clipped to land on
     output times). ``resolve_instabilities`` (with ``adaptive``) also keeps every step
     short enough to follow the linearly growing modes of the current state at their true
-    rate (see :mod:`ngorgano.stability`); it is inactive when nothing grows.
+    rate (see :mod:`ngorgano.numerics.stability`); it is inactive when nothing grows.
     """
 
     t_end: float = 1.0
@@ -468,7 +468,7 @@ def _validate_settings(case: Case, names: list[str]) -> None:
     s = case.solver
     if not isinstance(s.scheme, str):
         raise CaseError(f"solver.scheme: expected a scheme name, got {s.scheme!r}")
-    from .steppers import get_scheme  # noqa: PLC0415 - the schemes import this module
+    from ..numerics.steppers import get_scheme  # noqa: PLC0415 - the schemes import this module
 
     get_scheme(s.scheme)  # an unknown scheme is reported before any meshing
     if not isinstance(s.positive, bool):
@@ -519,8 +519,8 @@ def _validate_shape(case: Case) -> None:
 
 
 def _validate_growth(case: Case, params: dict[str, float], names: list[str], space: tuple[str, ...]) -> None:
-    from .growth import GROWTH_LAWS  # the registries (growth imports this module)
-    from .growth import MESH_MOTIONS as MOTIONS
+    from ..moving.growth import GROWTH_LAWS  # the registries (growth imports this module)
+    from ..moving.growth import MESH_MOTIONS as MOTIONS
 
     # names, as tuples: a value of any type may be compared with them, not only hashable ones
     GROWTH_KINDS = tuple(GROWTH_LAWS)  # noqa: N806 - or "none" (the default): a fixed domain

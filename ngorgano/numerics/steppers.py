@@ -1,6 +1,6 @@
 r"""Time-stepping schemes, registered by name.
 
-Every scheme advances the semi-discrete system of :mod:`ngorgano.discretization`,
+Every scheme advances the semi-discrete system of :mod:`ngorgano.numerics.discretization`,
 
 .. math:: \dot u = F(t, u) = -M_L^{-1} D K u + f(t, u),
 
@@ -51,9 +51,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .case import suggest
+from ..errors import CaseError
+from ..spec.case import suggest
 from .discretization import Discretization, VertexKinetics, bit_array, vertex_intrules
-from .errors import CaseError
 from .threads import parallel
 
 SCHEMES: dict[str, type[Scheme]] = {}
@@ -197,7 +197,7 @@ class Scheme(ABC):
         maps :math:`\hat u` to :math:`\mathcal M(h)\hat u`. ``jac`` is (k, ns, ns), ``qd``
         is (k, ns) with rows :math:`q D`; the result is (k, ns, ns) for the parameter set
         ``variants[variant]``. Used by the step
-        control to keep growing modes accurate (:mod:`ngorgano.stability`).
+        control to keep growing modes accurate (:mod:`ngorgano.numerics.stability`).
         """
         return None
 

@@ -35,10 +35,10 @@ from abc import ABC, abstractmethod
 
 import numpy as np
 
-from .discretization import Discretization, bit_array, cg_converged, cg_residual
-from .errors import CaseError
-from .geometry import vertex_normals
-from .model import GrowthModel, Model
+from ..errors import CaseError
+from ..numerics.discretization import Discretization, bit_array, cg_converged, cg_residual
+from ..numerics.model import GrowthModel, Model
+from ..shapes.geometry import vertex_normals
 
 #: up to this many unknowns the elastic mesh-motion matrix (constant: it lives on the
 #: reference mesh) is factorized once; beyond, CG from the previous solution is cheaper
