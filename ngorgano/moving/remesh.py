@@ -34,7 +34,7 @@ import numpy as np
 
 from ..errors import MeshQualityError
 from ..shapes.geometry import (
-    barycentric_gradients,
+    barycentric_gradients_by_inverse,
     element_quality,
     surface_triangles,
     tet_determinants,
@@ -646,8 +646,7 @@ def recovered_gradients(
     (k, nv, 3)."""
     if elements is not None:
         tets = tets[elements]
-    grad_l, det = barycentric_gradients(points, tets)  # (ne, 4, 3)
-    vol = np.abs(det) / 6
+    grad_l, vol = barycentric_gradients_by_inverse(points, tets)  # (ne, 4, 3), (ne,)
     grad_u = np.einsum("kne,nec->knc", values[:, tets], grad_l)  # (k, ne, 3)
     nv = len(points)
     out = np.zeros((len(values), nv, 3))

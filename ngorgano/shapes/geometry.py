@@ -338,6 +338,24 @@ def barycentric_gradients(points: np.ndarray, tets: np.ndarray) -> tuple[np.ndar
     return np.concatenate([-g.sum(axis=1, keepdims=True), g], axis=1), det
 
 
+def barycentric_gradients_by_inverse(points: np.ndarray, tets: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    r"""The barycentric gradients of :func:`barycentric_gradients`, (ne, 4, 3), from the
+    inverse of the edge matrix :math:`E = [e_1\ e_2\ e_3]` (rows of :math:`E^{-1}` are
+    :math:`\nabla\lambda_1, \nabla\lambda_2, \nabla\lambda_3`), and the volumes
+    :math:`|\det E|/6`.
+
+    The same quantities rounded differently in the last bits. The gradient recovery of a
+    remesh uses this form: the cross-product form moves limb_growth's fields by 2.8e-4
+    (relative) after its three remeshes, through slightly different new meshes, and the
+    built-in cases are kept bit for bit across refactors.
+    """
+    p = points[tets]
+    jac = np.stack([p[:, 1] - p[:, 0], p[:, 2] - p[:, 0], p[:, 3] - p[:, 0]], axis=2)  # columns
+    inv = np.linalg.inv(jac)  # rows: gradients of lambda_1..3
+    grads = np.concatenate([-inv.sum(axis=1, keepdims=True), inv], axis=1)  # (ne, 4, 3)
+    return grads, np.abs(np.linalg.det(jac)) / 6
+
+
 def tet_volumes(points: np.ndarray, tets: np.ndarray) -> np.ndarray:
     """Unsigned volume of each tetrahedron."""
     return np.abs(tet_determinants(points, tets)) / 6.0
