@@ -52,6 +52,7 @@ def run(
     mesh=None,
     resume: bool = False,
     raise_errors: bool = True,
+    diagnose: bool = False,
 ) -> Result:
     """Run a case to its ``t_end``.
 
@@ -81,6 +82,9 @@ def run(
         directory records it); with ``False`` it returns its :class:`Result` with
         ``status = "failed"``, the error's ``message`` and the state where it stopped (a
         sweep keeps going). Errors of the case itself raise either way.
+    diagnose
+        Frames also hold ``error_X`` and ``stiffness_X`` per species (``run.json`` names what
+        limits the step in any case; see :mod:`ngorgano.runs.diagnosis`).
 
     Returns
     -------
@@ -103,7 +107,7 @@ def run(
     obs: list[Observer] = [history]
     directory = None
     if out is not None:
-        directory = RunDirectory(out, history, resumed=ck.run if ck is not None else None)
+        directory = RunDirectory(out, history, resumed=ck.run if ck is not None else None, diagnose=diagnose)
         obs.append(directory)
     if progress is not None:
         obs.append(Progress(progress))

@@ -51,6 +51,11 @@ def _parser() -> argparse.ArgumentParser:
         help="continue the run in --out from its checkpoint (its last frame); a later time.t_end extends it",
     )
     r.add_argument("--quiet", action="store_true", help="no progress line")
+    r.add_argument(
+        "--diagnose",
+        action="store_true",
+        help="frames also hold error_X and stiffness_X per species (what limits the step, and where)",
+    )
     r.add_argument("--threads", type=int, default=None, help="NGSolve threads (default 1)")
     c = sub.add_parser("check", help="validate a case, build its mesh and report regions and quality")
     case_args(c)
@@ -104,6 +109,7 @@ def _progress_printer(stream):
         stream.write(
             f"\r  t = {info.t:.4g} / {info.t_end:g} ({pct:3.0f}%)  dt = {info.dt:.2e}  "
             f"elements = {info.n_elements}  remeshes = {info.remeshes}  steps = {info.steps}  ETA {eta}   "
+            + (f"step limited by {info.limiting}   " if info.limiting else "")
         )
         stream.flush()
 
@@ -157,7 +163,9 @@ def _cmd_run(args) -> int:
     # a cluster's time limit sends SIGTERM: stop like Ctrl-C, with run.json saying so
     previous = signal.signal(signal.SIGTERM, _terminated)
     try:
-        result = run(case, out, progress=show, threads=args.threads, resume=args.resume)
+        result = run(
+            case, out, progress=show, threads=args.threads, resume=args.resume, diagnose=args.diagnose
+        )
     except KeyboardInterrupt as exc:
         if show is not None:
             sys.stderr.write("\n")

@@ -215,7 +215,8 @@ class ModeLimiter:
         scheme, D = self.scheme, self.D
         mu = np.linalg.eigvals(scheme.amplification(h, jac, q[:, None] * D[None, :], variant))
         # the eigenvalue that continues the growing mode: the one closest to exp(h*sigma)
-        exact = np.exp(h * sigma)
+        with np.errstate(over="ignore"):  # a blow-up: no eigenvalue continues it (all equally far)
+            exact = np.exp(h * sigma)
         pick = np.abs(mu - exact[:, None]).argmin(axis=1)
         modulus = np.abs(mu[np.arange(len(pick)), pick])
         with np.errstate(divide="ignore"):

@@ -27,6 +27,7 @@ from ..runs import checkpoint
 from ..errors import CaseError, OutputError
 from ..shapes.geometry import cell_arrays
 from ..io import atomic_write_text, write_pvd, write_vtu
+from .diagnosis import COLLAPSED
 from .simulation import Observer, Simulation
 
 
@@ -123,17 +124,25 @@ def _lock(directory: Path):
 
 
 class RunDirectory(Observer):
-    """Writes the run directory: frames, ``result.pvd``, ``history.csv``, ``run.json`` and,
+    r"""Writes the run directory: frames, ``result.pvd``, ``history.csv``, ``run.json`` and,
     at every frame, ``checkpoint/`` (see :mod:`ngorgano.runs.checkpoint`).
 
     ``resumed`` is the record a checkpoint kept (:attr:`Checkpoint.run`): the run goes on
-    from that checkpoint's frame, keeping the frames and history rows before it.
+    from that checkpoint's frame, keeping the frames and history rows before it. With
+    ``diagnose`` every frame also holds, per species X, ``error_X`` (the last step's local
+    error relative to its tolerance) and ``stiffness_X`` (:math:`-\partial R_X/\partial X`,
+    the local decay rate of X by its reactions).
     """
 
-    def __init__(self, directory: Path | str, history: History, resumed: dict | None = None):
+    def __init__(
+        self, directory: Path | str, history: History, resumed: dict | None = None, diagnose: bool = False
+    ):
         self.directory = Path(directory)
         self.history = history
         self.resumed = resumed
+        self.diagnose = diagnose
+        #: one record per output interval: what limited its steps (see :mod:`ngorgano.runs.diagnosis`)
+        self.diagnosis: list[dict] = []
         self.entries: list[tuple[float, str]] = []
         self.record: dict = {}
         self._mesh_saved: object | None = None
@@ -193,6 +202,7 @@ class RunDirectory(Observer):
         else:  # keep what came before the checkpoint, drop what a killed run wrote after it
             self.entries = [(float(t), str(f)) for t, f in self.resumed["entries"]]
             self.history.rows = [dict(r) for r in self.resumed["history"]]
+            self.diagnosis = list(self.resumed.get("diagnosis", []))
             self.record["resumed"] = [*self.resumed["resumed"], {"t": sim.t, "at": self.record["start"]}]
             self.record["start"] = self.resumed["start"]
             self.record["mesh"] = self.resumed["mesh"]
@@ -215,11 +225,16 @@ class RunDirectory(Observer):
         fields = {f: sim.output_field(f) for f in sim.case.output_fields}
         if sim.growth is not None:
             fields["velocity"] = sim.velocity
+        if self.diagnose:
+            fields.update(diagnostic_fields(sim))
+        if sim.diagnosis.last is not None and sim.diagnosis.last["t"][1] == sim.t:
+            self.diagnosis.append(sim.diagnosis.last)
         write_vtu(self.directory / "frames" / name, sim.disc.points, tets, fields, cells, names)
         self.entries.append((sim.t, f"frames/{name}"))
         write_pvd(self.directory / "result.pvd", self.entries)
         atomic_write_text(self.directory / "history.csv", self.history.csv())
         self._checkpoint(sim)
+        self._write_record(sim)
 
     def step(self, sim: Simulation) -> None:
         self._written(sim, lambda: self._step(sim))
@@ -238,6 +253,7 @@ class RunDirectory(Observer):
             "start": self.record["start"],
             "mesh": self.record["mesh"],
             "resumed": self.record.get("resumed", []),
+            "diagnosis": self.diagnosis,
         }
         self._mesh_saved = checkpoint.save(self.directory / "checkpoint", sim, run, self._mesh_saved)
         self._checkpointed = _clock.monotonic()
@@ -276,9 +292,25 @@ class RunDirectory(Observer):
                 "frames": len(self.entries),
                 "remeshes": sim.stats.remeshes,
                 "remesh_events": [e.as_dict() for e in sim.remesh_events],
+                "diagnosis": self.diagnosis,
             }
         )
         atomic_write_text(self.directory / "run.json", json.dumps(self.record, indent=2) + "\n")
+
+
+def diagnostic_fields(sim: Simulation) -> dict[str, np.ndarray]:
+    """``error_X`` and ``stiffness_X`` point arrays of every species (see :class:`RunDirectory`);
+    ``error_X`` is NaN before the first step with an error estimate on the current mesh."""
+    out = {}
+    ratio2 = sim.diagnosis.ratio2
+    kin = sim.scheme.kinetics
+    with np.errstate(all="ignore"):
+        jac = None if kin.empty else kin.jacobian(sim.t, sim.u)
+    for i, name in enumerate(sim.names):
+        fresh = ratio2 is not None and ratio2.shape[1] == sim.disc.nv
+        out[f"error_{name}"] = np.sqrt(ratio2[i]) if fresh else np.full(sim.disc.nv, np.nan)
+        out[f"stiffness_{name}"] = np.zeros(sim.disc.nv) if jac is None else -jac[:, i, i]
+    return out
 
 
 @dataclass
@@ -293,6 +325,9 @@ class ProgressInfo:
     steps: int
     elapsed: float
     eta: float | None
+    #: when the step has collapsed (below ``COLLAPSED`` times the output interval): the
+    #: species that limits it and where, e.g. "C near (1, 2, 3) in 'mesenchyme'"
+    limiting: str | None = None
 
 
 #: fraction of the run after which the progress line shows an ETA
@@ -320,8 +355,12 @@ class Progress(Observer):
             done = sim.t - t0
             if done >= ETA_AFTER * (t_end - t0) and done > 0:
                 eta = (now - wall0) * (t_end - sim.t) / done
+        limiting = None
+        if sim.diagnosis.limiting is not None and 0 < sim.dt < COLLAPSED * sim.case.output_every:
+            name, where = sim.diagnosis.limiting
+            limiting = f"{name} {where}"
         return ProgressInfo(
-            sim.t, t_end, sim.dt, sim.mesh.ne, sim.stats.remeshes, sim.stats.accepted, elapsed, eta
+            sim.t, t_end, sim.dt, sim.mesh.ne, sim.stats.remeshes, sim.stats.accepted, elapsed, eta, limiting
         )
 
     def start(self, sim: Simulation) -> None:

@@ -24,6 +24,7 @@ from ..moving.growth import Growth, make_growth
 from ..shapes.meshcache import MeshSource
 from ..numerics.model import Model, build_model
 from ..numerics.stability import ModeLimiter
+from .diagnosis import Diagnosis, place
 from .stepcontrol import LADDER, StepControl, output_times
 from ..numerics.steppers import Scheme, StepResult, get_scheme
 from ..numerics.threads import parallel
@@ -117,6 +118,8 @@ class Simulation:
         self.dt = 0.0
         self.stats = Stats()
         self.remesh_events: list[_remesh.RemeshEvent] = []
+        #: what limited the steps, per output interval
+        self.diagnosis = Diagnosis(self.names)
         #: du/dt of the last step, to extrapolate the species while the mesh moves
         self.slope: np.ndarray | None = None
         self._setup(case)
@@ -254,20 +257,22 @@ class Simulation:
                 if not tt.adaptive:
                     if bad is not None or not result.converged:
                         raise NumericalError(
-                            f"t = {self.t:.6g}: {_failure(bad)} with the fixed step dt = {h:.3g}; "
+                            f"t = {self.t:.6g}: {self._failure(bad, result.u)} with the fixed step dt = {h:.3g}; "
                             "try a smaller time.dt or time.adaptive = true",
                             t=self.t,
                             species=bad,
                         )
                     self._accept(h, result.u, t_land, x_old)
                     continue
+                ratio2 = None
                 if bad is not None or not result.converged:
                     norm, worst = math.inf, self.names.index(bad) if bad else 0
                 elif result.error is None:
                     norm, worst = max(0.5, geo_norm), 0
                 else:
-                    norm, worst = steps.error_norm(result.error, self.u, result.u, self._active_count)
+                    norm, worst, ratio2 = steps.error_norm(result.error, self.u, result.u, self._active_count)
                     norm = max(norm, geo_norm)
+                self.diagnosis.attempt(self.disc, norm <= 1.0, worst, ratio2)
                 if norm <= 1.0:
                     self.stats.mode_limited += h_try < h_target
                     steps.accepted(h, norm)  # before the observers, so a checkpoint holds it
@@ -278,9 +283,10 @@ class Simulation:
                     self.move_to(x_old)
                 if not steps.rejected(h, norm):
                     why = (
-                        _failure(bad)
+                        self._failure(bad, result.u)
                         if bad or not result.converged
                         else f"the local error is dominated by species '{self.names[worst]}'"
+                        + self.diagnosis.where(worst)
                     )
                     raise NumericalError(
                         f"t = {self.t:.6g}: step size fell below dt_min = {steps.dt_min:.3g}; {why}",
@@ -288,8 +294,18 @@ class Simulation:
                         species=self.names[worst] if not bad else bad,
                     )
             self.t = t_out
+            self.diagnosis.close(self.t, self.disc, self.scheme.kinetics, self.u)
             for obs in self.observers:
                 obs.frame(self)
+
+    def _failure(self, bad: str | None, u_try: np.ndarray) -> str:
+        """Why a step failed, for messages: a species that became non-finite, and where it
+        started (its largest value among the vertices that did), or a failed stage solve."""
+        if not bad:
+            return "the step's solve failed (singular stage matrix or Newton iteration not converged)"
+        i = self.names.index(bad)
+        started = np.where(np.isfinite(u_try[i]), -np.inf, np.abs(self.u[i]))
+        return f"species '{bad}' became non-finite (NaN or inf) {place(self.disc, int(np.argmax(started)), i)}"
 
     def _attempt(self, h: float) -> tuple[StepResult, float]:
         """One step; on a growing domain the mesh moves first. Returns the result and the
@@ -401,13 +417,6 @@ def clip_negative(disc: Discretization, u: np.ndarray, stats: Stats) -> None:
         row[neg] = 0.0
         row[free] *= before / float(m[free] @ row[free])
         stats.clips += 1
-
-
-def _failure(bad: str | None) -> str:
-    """Why a step failed, for messages: a non-finite species or a failed stage solve."""
-    if bad:
-        return f"species '{bad}' became non-finite (NaN or inf)"
-    return "the step's solve failed (singular stage matrix or Newton iteration not converged)"
 
 
 def summarize_boundary_area(disc: Discretization) -> dict[str, float]:

@@ -23,6 +23,10 @@ import numpy as np
 from ..spec.case import TimeSettings
 
 LADDER = 2.0**0.25
+#: the default smallest step, as a fraction of ``t_end``: a few hundred rounding units of
+#: model time, so that only a step that cannot advance time any more is refused (a stiff
+#: transient, complex formation at k⁺ = 10⁷ from far off equilibrium, needs 3·10⁻¹⁰·t_end)
+DT_MIN = 1e-14
 
 
 def ladder_floor(h: float) -> float:
@@ -56,7 +60,7 @@ class StepControl:
     def __init__(self, time: TimeSettings, every: float):
         self.time = time
         self.dt_max = time.dt_max if time.dt_max is not None else every
-        self.dt_min = time.dt_min if time.dt_min is not None else 1e-10 * time.t_end
+        self.dt_min = time.dt_min if time.dt_min is not None else DT_MIN * time.t_end
         h = time.dt if time.dt is not None else min(every, time.t_end) / 100
         #: the step to try next
         self.target = min(ladder_floor(h), self.dt_max) if time.adaptive else h
@@ -65,13 +69,14 @@ class StepControl:
 
     def error_norm(
         self, err: np.ndarray, u: np.ndarray, u_new: np.ndarray, active: np.ndarray
-    ) -> tuple[float, int]:
+    ) -> tuple[float, int, np.ndarray]:
         """The weighted RMS norm of ``err`` (the mean over the ``active`` vertices of each
-        species) and the species that dominates it."""
+        species), the species that dominates it, and the squared error relative to its
+        tolerance at every vertex, (ns, nv)."""
         scale = self.time.atol + self.time.rtol * np.maximum(np.abs(u), np.abs(u_new))
         ratio2 = (err / scale) ** 2
         per_species = ratio2.sum(axis=1) / active
-        return float(math.sqrt(per_species.mean())), int(np.argmax(per_species))
+        return float(math.sqrt(per_species.mean())), int(np.argmax(per_species)), ratio2
 
     def land(self, t: float, h: float, t_land: float | None) -> float:
         """Model time after an accepted step of size ``h`` from ``t`` (``t_land`` when the

@@ -138,8 +138,10 @@ class TimeSettings:
 
     ``dt`` is the first step; with ``adaptive`` the step is then chosen so that the
     estimated local error satisfies ``|e_i| <= atol + rtol*|X_i|`` (RMS norm),
-    within ``[dt_min, dt_max]``. Without it every step is ``dt`` (clipped to land on
-    output times). ``resolve_instabilities`` (with ``adaptive``) also keeps every step
+    within ``[dt_min, dt_max]`` (defaults: ``1e-14*t_end``, close to the resolution of
+    model time, so a stiff transient such as complex formation at k⁺ = 10⁷ from a state far
+    from equilibrium is followed, not refused; and the output interval). Without it every
+    step is ``dt`` (clipped to land on output times). ``resolve_instabilities`` (with ``adaptive``) also keeps every step
     short enough to follow the linearly growing modes of the current state at their true
     rate (see :mod:`ngorgano.numerics.stability`); it is inactive when nothing grows.
     """

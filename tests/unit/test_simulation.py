@@ -32,9 +32,10 @@ def test_eta_waits_for_two_percent_of_the_run_and_ignores_the_set_up(monkeypatch
     sim = SimpleNamespace(
         t=0.5,  # a resumed run
         dt=1e-6,
-        case=SimpleNamespace(time=SimpleNamespace(t_end=10.5)),
+        case=SimpleNamespace(time=SimpleNamespace(t_end=10.5), output_every=0.5),
         mesh=SimpleNamespace(ne=10),
         stats=SimpleNamespace(wall_start=40.0, remeshes=0, accepted=0),  # 60 s of set-up
+        diagnosis=SimpleNamespace(limiting=None),
     )
     shown = []
     progress = observers.Progress(shown.append, interval=0.0)
@@ -46,3 +47,27 @@ def test_eta_waits_for_two_percent_of_the_run_and_ignores_the_set_up(monkeypatch
     progress.step(sim)
     assert shown[-1].eta == pytest.approx(10.0 * 9.5 / 0.5)
     assert shown[-1].elapsed == pytest.approx(70.0)
+
+
+def test_the_progress_line_names_what_limits_a_collapsed_step():
+    from types import SimpleNamespace
+
+    from ngorgano.runs import observers
+    from ngorgano.runs.diagnosis import COLLAPSED, Place
+
+    where = Place((1.0, 2.0, 3.0), "mesenchyme")
+    sim = SimpleNamespace(
+        t=0.1,
+        dt=0.5 * COLLAPSED * 0.5,
+        case=SimpleNamespace(time=SimpleNamespace(t_end=1.0), output_every=0.5),
+        mesh=SimpleNamespace(ne=10),
+        stats=SimpleNamespace(wall_start=0.0, remeshes=0, accepted=3),
+        diagnosis=SimpleNamespace(limiting=("C", where)),
+    )
+    shown = []
+    progress = observers.Progress(shown.append, interval=0.0)
+    progress.step(sim)
+    assert shown[-1].limiting == "C near (1, 2, 3) in 'mesenchyme'"
+    sim.dt = 2 * COLLAPSED * 0.5  # a step that has not collapsed: nothing to say
+    progress.step(sim)
+    assert shown[-1].limiting is None
