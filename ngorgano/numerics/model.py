@@ -33,6 +33,7 @@ class SpeciesModel:
     reaction: Expression | None
     flux: dict[str, Expression]  # boundary name -> outward flux q
     value: dict[str, Expression]  # boundary name -> Dirichlet value g
+    atol: float | None = None  # its own absolute error tolerance (None: scaled time.atol)
 
 
 @dataclass(frozen=True)
@@ -119,6 +120,7 @@ def build_model(case: Case, boundaries: tuple[str, ...], domains: tuple[str, ...
                 reaction=None if reaction is None else bind(reaction),
                 flux={b: bind(e) for (s, b), e in case.flux.items() if s == name},
                 value={b: bind(e) for (s, b), e in case.value.items() if s == name},
+                atol=None if sp.atol is None else float(sp.atol),
             )
         )
     return Model(

@@ -28,9 +28,9 @@ from typing import Any
 
 import numpy as np
 
-from ..spec.case import Case
 from ..errors import CaseError
 from ..moving.remesh import RemeshEvent
+from ..spec.case import Case
 from .simulation import Observer, Simulation, Stats
 
 FORMAT = 1

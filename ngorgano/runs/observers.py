@@ -23,10 +23,10 @@ from pathlib import Path
 
 import numpy as np
 
-from ..runs import checkpoint
 from ..errors import CaseError, OutputError
-from ..shapes.geometry import cell_arrays
 from ..io import atomic_write_text, write_pvd, write_vtu
+from ..runs import checkpoint
+from ..shapes.geometry import cell_arrays
 from .diagnosis import COLLAPSED
 from .simulation import Observer, Simulation
 

@@ -15,19 +15,19 @@ from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
-from ..moving import remesh as _remesh
-from ..spec.case import Case
-from ..numerics.discretization import Discretization
 from ..errors import CaseError, GeometryError, MeshQualityError, NgorganoError, NumericalError
-from ..shapes.geometry import build_mesh, build_mesh_timed, element_quality, mesh_size, summarize
+from ..moving import remesh as _remesh
 from ..moving.growth import Growth, make_growth
-from ..shapes.meshcache import MeshSource
+from ..numerics.discretization import Discretization
 from ..numerics.model import Model, build_model
 from ..numerics.stability import ModeLimiter
-from .diagnosis import Diagnosis, place
-from .stepcontrol import LADDER, StepControl, output_times
 from ..numerics.steppers import Scheme, StepResult, get_scheme
 from ..numerics.threads import parallel
+from ..shapes.geometry import build_mesh, build_mesh_timed, element_quality, mesh_size, summarize
+from ..shapes.meshcache import MeshSource
+from ..spec.case import Case
+from .diagnosis import Diagnosis, place
+from .stepcontrol import LADDER, StepControl, output_times
 
 
 @dataclass
@@ -128,7 +128,8 @@ class Simulation:
         self.velocity = (
             np.zeros((self.disc.nv, 3)) if self.growth is None else self.growth.velocity(0.0, self.u)
         )
-        self.steps = StepControl(case.time, case.output_every)
+        self.steps = StepControl(case.time, case.output_every, tuple(sp.atol for sp in self.model.species))
+        self.steps.observe(self.u)
         #: continues from a checkpoint, whose frame is already written
         self.resumed = False
         self.measure()
@@ -305,7 +306,9 @@ class Simulation:
             return "the step's solve failed (singular stage matrix or Newton iteration not converged)"
         i = self.names.index(bad)
         started = np.where(np.isfinite(u_try[i]), -np.inf, np.abs(self.u[i]))
-        return f"species '{bad}' became non-finite (NaN or inf) {place(self.disc, int(np.argmax(started)), i)}"
+        return (
+            f"species '{bad}' became non-finite (NaN or inf) {place(self.disc, int(np.argmax(started)), i)}"
+        )
 
     def _attempt(self, h: float) -> tuple[StepResult, float]:
         """One step; on a growing domain the mesh moves first. Returns the result and the
@@ -336,6 +339,7 @@ class Simulation:
         if self.case.solver.positive:
             clip_negative(self.disc, u_new, self.stats)
         self.u = u_new
+        self.steps.observe(u_new)
         self.t = self.steps.land(self.t, h, t_land)
         self.dt = h
         self.stats.accepted += 1

@@ -3,7 +3,12 @@ r"""Step-size control: which step to try next, and when model time lands on an o
 A scheme returns a local error estimate :math:`e`; the step is accepted when
 
 .. math:: \|e\| = \Big(\frac{1}{N}\sum_{i,v}
-          \Big(\frac{e_{i,v}}{\mathrm{atol} + \mathrm{rtol}\,\max(|u_{i,v}|, |\hat u_{i,v}|)}\Big)^2\Big)^{1/2} \le 1
+          \Big(\frac{e_{i,v}}{\mathrm{atol}_i + \mathrm{rtol}\,\max(|u_{i,v}|, |\hat u_{i,v}|)}\Big)^2\Big)^{1/2} \le 1
+
+with :math:`\mathrm{atol}_i` the species' own ``atol`` or, by default,
+:math:`\mathrm{atol}\cdot\min(1, s_i)`: :math:`s_i` is the species' size, the largest
+:math:`|u_i|` so far and in the step's result, at least :data:`SCALE_FLOOR` times the largest
+size of all species (a species that is zero everywhere is not held to rounding noise)
 
 and the next step is :math:`h\,\min(5, \max(0.2, 0.9\|e\|^{-1/2}))`. Step sizes are kept
 on a geometric ladder (ratio :math:`2^{1/4}`) and grow only by at least 25%, and each
@@ -27,6 +32,8 @@ LADDER = 2.0**0.25
 #: model time, so that only a step that cannot advance time any more is refused (a stiff
 #: transient, complex formation at k⁺ = 10⁷ from far off equilibrium, needs 3·10⁻¹⁰·t_end)
 DT_MIN = 1e-14
+#: a species' size for its default atol is at least this fraction of the largest species' size
+SCALE_FLOOR = 1e-10
 
 
 def ladder_floor(h: float) -> float:
@@ -57,7 +64,7 @@ class StepControl:
         The output interval (the largest step unless ``time.dt_max`` says otherwise).
     """
 
-    def __init__(self, time: TimeSettings, every: float):
+    def __init__(self, time: TimeSettings, every: float, atol: tuple[float | None, ...] = ()):
         self.time = time
         self.dt_max = time.dt_max if time.dt_max is not None else every
         self.dt_min = time.dt_min if time.dt_min is not None else DT_MIN * time.t_end
@@ -66,6 +73,21 @@ class StepControl:
         self.target = min(ladder_floor(h), self.dt_max) if time.adaptive else h
         #: (start, h, steps) of the current run of equal steps
         self.segment = (0.0, 0.0, 0)
+        #: per species its own absolute tolerance, NaN: time.atol scaled to its size
+        self.species_atol = np.array([np.nan if a is None else a for a in atol], float)
+        #: per species the largest |u| so far (see :meth:`observe`)
+        self.sizes = np.zeros(len(atol))
+
+    def observe(self, u: np.ndarray) -> None:
+        """Take the largest values of an accepted state ``u`` (ns, nv) into the species' sizes."""
+        self.sizes = np.maximum(self.sizes, np.abs(u).max(axis=1))
+
+    def atol(self, u_new: np.ndarray) -> np.ndarray:
+        """The absolute tolerance of each species (ns,) for a step whose result is ``u_new``."""
+        size = np.maximum(self.sizes, np.abs(u_new).max(axis=1))
+        size = np.maximum(size, SCALE_FLOOR * size.max())
+        scaled = self.time.atol * np.minimum(1.0, size)
+        return np.where(np.isnan(self.species_atol), scaled, self.species_atol)
 
     def error_norm(
         self, err: np.ndarray, u: np.ndarray, u_new: np.ndarray, active: np.ndarray
@@ -73,8 +95,9 @@ class StepControl:
         """The weighted RMS norm of ``err`` (the mean over the ``active`` vertices of each
         species), the species that dominates it, and the squared error relative to its
         tolerance at every vertex, (ns, nv)."""
-        scale = self.time.atol + self.time.rtol * np.maximum(np.abs(u), np.abs(u_new))
-        ratio2 = (err / scale) ** 2
+        scale = self.atol(u_new)[:, None] + self.time.rtol * np.maximum(np.abs(u), np.abs(u_new))
+        with np.errstate(invalid="ignore"):  # 0/0: a species that is zero and stays so
+            ratio2 = np.nan_to_num((err / scale) ** 2, nan=0.0)
         per_species = ratio2.sum(axis=1) / active
         return float(math.sqrt(per_species.mean())), int(np.argmax(per_species)), ratio2
 
@@ -103,10 +126,12 @@ class StepControl:
 
     def state(self) -> dict:
         """The controller's memory, as plain data (for checkpoints)."""
-        return {"segment": list(self.segment), "h_target": self.target}
+        return {"segment": list(self.segment), "h_target": self.target, "sizes": self.sizes.tolist()}
 
     def restore(self, state: dict) -> None:
         """Continue from :meth:`state`."""
         t0, h0, j = state["segment"]
         self.segment = (float(t0), float(h0), int(j))
         self.target = state["h_target"]
+        if "sizes" in state:
+            self.sizes = np.array(state["sizes"], float)

@@ -113,13 +113,16 @@ class Species:
 
     ``D`` is a number or an expression of parameters; ``initial`` an expression of
     ``x, y, z`` and parameters; ``region`` optionally restricts the species to one
-    domain; ``boundary`` maps boundary names to conditions (default: zero flux).
+    domain; ``boundary`` maps boundary names to conditions (default: zero flux);
+    ``atol`` is the species' own absolute error tolerance (default: ``time.atol`` scaled
+    to the species' size, see :class:`TimeSettings`).
     """
 
     D: str | float = 1.0
     initial: str | float = 0.0
     region: str | None = None
     boundary: Mapping[str, BoundaryCondition] = field(default_factory=dict)
+    atol: float | None = None
 
 
 @dataclass(frozen=True)
@@ -134,16 +137,26 @@ class Geometry:
 
 @dataclass(frozen=True)
 class TimeSettings:
-    """Time span and step-size control.
+    r"""Time span and step-size control.
 
     ``dt`` is the first step; with ``adaptive`` the step is then chosen so that the
-    estimated local error satisfies ``|e_i| <= atol + rtol*|X_i|`` (RMS norm),
-    within ``[dt_min, dt_max]`` (defaults: ``1e-14*t_end``, close to the resolution of
-    model time, so a stiff transient such as complex formation at k⁺ = 10⁷ from a state far
-    from equilibrium is followed, not refused; and the output interval). Without it every
-    step is ``dt`` (clipped to land on output times). ``resolve_instabilities`` (with ``adaptive``) also keeps every step
-    short enough to follow the linearly growing modes of the current state at their true
-    rate (see :mod:`ngorgano.numerics.stability`); it is inactive when nothing grows.
+    estimated local error of every species satisfies
+
+    .. math:: |e_{i,v}| \le \mathrm{atol}_i + \mathrm{rtol}\,|X_{i,v}| \quad\text{(RMS norm)},
+              \qquad \mathrm{atol}_i = \mathrm{atol}\cdot\min(1, s_i),
+
+    where :math:`s_i` is the largest :math:`|X_i|` so far (at least :data:`~ngorgano.runs.stepcontrol.SCALE_FLOOR`
+    times the largest of all species): ``atol`` is the absolute tolerance of species of
+    size 1 or more, and a species that stays smaller is held to the same accuracy relative
+    to its own size (a species at 10⁻⁵ next to one at 1 is not left to a 10% tolerance).
+    ``[species.X] atol`` sets a species' absolute tolerance instead. Steps stay within
+    ``[dt_min, dt_max]`` (defaults: ``1e-14*t_end``, close to the resolution of model time,
+    so a stiff transient such as complex formation at k⁺ = 10⁷ from a state far from
+    equilibrium is followed, not refused; and the output interval). Without ``adaptive``
+    every step is ``dt`` (clipped to land on output times). ``resolve_instabilities``
+    (with ``adaptive``) also keeps every step short enough to follow the linearly growing
+    modes of the current state at their true rate (see :mod:`ngorgano.numerics.stability`);
+    it is inactive when nothing grows.
     """
 
     t_end: float = 1.0
@@ -309,6 +322,8 @@ class Case:
             entry: dict[str, Any] = {"D": sp.D, "initial": sp.initial}
             if sp.region is not None:
                 entry["region"] = sp.region
+            if sp.atol is not None:
+                entry["atol"] = sp.atol
             if sp.boundary:
                 entry["boundary"] = {
                     b: {k: v for k, v in (("flux", bc.flux), ("value", bc.value)) if v is not None}
@@ -399,6 +414,8 @@ def _validate(case: Case) -> None:
         initial[name] = _expression(sp.initial, f"{base}.initial", (*params, *space))
         if sp.region is not None:
             _name(sp.region, f"{base}.region")
+        if sp.atol is not None:
+            check_number(sp.atol, f"{base}.atol", minimum=0.0, strict=True)
         for bname, bc in sp.boundary.items():
             where = f"{base}.boundary.{bname}"
             if (bc.flux is None) == (bc.value is None):
@@ -623,7 +640,11 @@ def _from_dict(data: Mapping[str, Any], source: Path | None) -> Case:
         if region is not None and not isinstance(region, str):
             raise CaseError(f"{where}.region: expected a region name, got {region!r}")
         species[sname] = Species(
-            D=table.get("D", 1.0), initial=table.get("initial", 0.0), region=region, boundary=boundary
+            D=table.get("D", 1.0),
+            initial=table.get("initial", 0.0),
+            region=region,
+            boundary=boundary,
+            atol=table.get("atol"),
         )
 
     reactions = dict(_table(data.get("reactions", {}), "reactions"))

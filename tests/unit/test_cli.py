@@ -136,7 +136,7 @@ INVALID = [
         "unknown-species-key",
         edit(TINY, "D = 0.1", "diffusion = 0.1"),
         "run",
-        ["species.u.diffusion: unknown key", "D, initial, region, boundary"],
+        ["species.u.diffusion: unknown key", "D, initial, region, boundary, atol"],
     ),
     (
         "unknown-time-key",
