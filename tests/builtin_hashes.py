@@ -71,7 +71,11 @@ def main() -> int:
         for file, h in files.items()
         if now["cases"].get(case, {}).get(file) != h
     ]
-    print("bit-identical" if not bad else f"{len(bad)} files differ: {', '.join(bad[:10])}")
+    cases = {}
+    for name in bad:
+        cases[name.split("/")[0]] = cases.get(name.split("/")[0], 0) + 1
+    per_case = ", ".join(f"{c}: {n}" for c, n in cases.items())
+    print("bit-identical" if not bad else f"{len(bad)} files differ ({per_case}): {', '.join(bad[:10])}")
     return 0 if not bad else 1
 
 

@@ -271,7 +271,9 @@ class Simulation:
                 elif result.error is None:
                     norm, worst = max(0.5, geo_norm), 0
                 else:
-                    norm, worst, ratio2 = steps.error_norm(result.error, self.u, result.u, self._active_count)
+                    norm, worst, ratio2 = steps.error_norm(
+                        result.error, self.u, result.u, h, self._active_count
+                    )
                     norm = max(norm, geo_norm)
                 self.diagnosis.attempt(self.disc, norm <= 1.0, worst, ratio2)
                 if norm <= 1.0:

@@ -6,9 +6,12 @@ A scheme returns a local error estimate :math:`e`; the step is accepted when
           \Big(\frac{e_{i,v}}{\mathrm{atol}_i + \mathrm{rtol}\,\max(|u_{i,v}|, |\hat u_{i,v}|)}\Big)^2\Big)^{1/2} \le 1
 
 with :math:`\mathrm{atol}_i` the species' own ``atol`` or, by default,
-:math:`\mathrm{atol}\cdot\min(1, s_i)`: :math:`s_i` is the species' size, the largest
-:math:`|u_i|` so far and in the step's result, at least :data:`SCALE_FLOOR` times the largest
-size of all species (a species that is zero everywhere is not held to rounding noise)
+:math:`\min(\mathrm{atol}, \mathrm{TAIL}\cdot\mathrm{rtol}\cdot s_i)`. The species' size
+:math:`s_i` is the largest :math:`|u_i|` so far and in the step's result, or, if more, the
+change of the step at its rate over one output interval (a species that is being made from
+zero is judged by what it becomes, not by its first tiny values), and at least
+:data:`SCALE_FLOOR` times the largest size of all species (a species that is zero everywhere
+is not held to rounding noise). Species of ordinary size keep ``atol``.
 
 and the next step is :math:`h\,\min(5, \max(0.2, 0.9\|e\|^{-1/2}))`. Step sizes are kept
 on a geometric ladder (ratio :math:`2^{1/4}`) and grow only by at least 25%, and each
@@ -34,6 +37,8 @@ LADDER = 2.0**0.25
 DT_MIN = 1e-14
 #: a species' size for its default atol is at least this fraction of the largest species' size
 SCALE_FLOOR = 1e-10
+#: a small species' default atol: rtol times this fraction of its size
+TAIL = 0.01
 
 
 def ladder_floor(h: float) -> float:
@@ -66,6 +71,7 @@ class StepControl:
 
     def __init__(self, time: TimeSettings, every: float, atol: tuple[float | None, ...] = ()):
         self.time = time
+        self.every = every
         self.dt_max = time.dt_max if time.dt_max is not None else every
         self.dt_min = time.dt_min if time.dt_min is not None else DT_MIN * time.t_end
         h = time.dt if time.dt is not None else min(every, time.t_end) / 100
@@ -82,20 +88,22 @@ class StepControl:
         """Take the largest values of an accepted state ``u`` (ns, nv) into the species' sizes."""
         self.sizes = np.maximum(self.sizes, np.abs(u).max(axis=1))
 
-    def atol(self, u_new: np.ndarray) -> np.ndarray:
-        """The absolute tolerance of each species (ns,) for a step whose result is ``u_new``."""
-        size = np.maximum(self.sizes, np.abs(u_new).max(axis=1))
+    def atol(self, u: np.ndarray, u_new: np.ndarray, h: float) -> np.ndarray:
+        """The absolute tolerance of each species (ns,) for a step of size ``h`` from ``u``
+        to ``u_new``."""
+        ahead = np.abs(u_new - u).max(axis=1) * (self.every / h)  # one output interval at this rate
+        size = np.maximum(np.maximum(self.sizes, np.abs(u_new).max(axis=1)), ahead)
         size = np.maximum(size, SCALE_FLOOR * size.max())
-        scaled = self.time.atol * np.minimum(1.0, size)
+        scaled = np.minimum(self.time.atol, TAIL * self.time.rtol * size)
         return np.where(np.isnan(self.species_atol), scaled, self.species_atol)
 
     def error_norm(
-        self, err: np.ndarray, u: np.ndarray, u_new: np.ndarray, active: np.ndarray
+        self, err: np.ndarray, u: np.ndarray, u_new: np.ndarray, h: float, active: np.ndarray
     ) -> tuple[float, int, np.ndarray]:
-        """The weighted RMS norm of ``err`` (the mean over the ``active`` vertices of each
-        species), the species that dominates it, and the squared error relative to its
-        tolerance at every vertex, (ns, nv)."""
-        scale = self.atol(u_new)[:, None] + self.time.rtol * np.maximum(np.abs(u), np.abs(u_new))
+        """The weighted RMS norm of the error ``err`` of a step of size ``h`` from ``u`` to
+        ``u_new`` (the mean over the ``active`` vertices of each species), the species that
+        dominates it, and the squared error relative to its tolerance at every vertex, (ns, nv)."""
+        scale = self.atol(u, u_new, h)[:, None] + self.time.rtol * np.maximum(np.abs(u), np.abs(u_new))
         with np.errstate(invalid="ignore"):  # 0/0: a species that is zero and stays so
             ratio2 = np.nan_to_num((err / scale) ** 2, nan=0.0)
         per_species = ratio2.sum(axis=1) / active

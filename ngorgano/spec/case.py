@@ -143,12 +143,14 @@ class TimeSettings:
     estimated local error of every species satisfies
 
     .. math:: |e_{i,v}| \le \mathrm{atol}_i + \mathrm{rtol}\,|X_{i,v}| \quad\text{(RMS norm)},
-              \qquad \mathrm{atol}_i = \mathrm{atol}\cdot\min(1, s_i),
+              \qquad \mathrm{atol}_i = \min(\mathrm{atol},\ 0.01\,\mathrm{rtol}\,s_i),
 
-    where :math:`s_i` is the largest :math:`|X_i|` so far (at least :data:`~ngorgano.runs.stepcontrol.SCALE_FLOOR`
-    times the largest of all species): ``atol`` is the absolute tolerance of species of
-    size 1 or more, and a species that stays smaller is held to the same accuracy relative
-    to its own size (a species at 10⁻⁵ next to one at 1 is not left to a 10% tolerance).
+    where :math:`s_i` is the species' size: its largest :math:`|X_i|` so far, or what it
+    reaches in one output interval at its present rate if that is more (at least 10⁻¹⁰
+    times the largest species' size; see :mod:`ngorgano.runs.stepcontrol`). ``atol`` is the
+    absolute tolerance of species of ordinary size; one that is small (below 10⁻⁴ at the
+    defaults) is held to 1% of ``rtol`` of its own size instead, so a species at 10⁻⁵ next
+    to one at 1 is not left to a tolerance of its whole size.
     ``[species.X] atol`` sets a species' absolute tolerance instead. Steps stay within
     ``[dt_min, dt_max]`` (defaults: ``1e-14*t_end``, close to the resolution of model time,
     so a stiff transient such as complex formation at k⁺ = 10⁷ from a state far from

@@ -22,7 +22,7 @@ name = "two_scales"
 kind = "box"
 min = [0, 0, 0]
 max = [1, 1, 1]
-maxh = 0.25
+maxh = 0.4
 
 [species.A]
 D = 0.05
@@ -61,14 +61,16 @@ def errors(result: ng.Result, reference: ng.Result, name: str) -> tuple[float, f
     each relative to the reference's largest value."""
     m, m_ref = result.history[f"mass_{name}"], reference.history[f"mass_{name}"]
     u, u_ref = result.field(name), reference.field(name)
-    return float(np.abs(m - m_ref).max() / np.abs(m_ref).max()), float(np.abs(u - u_ref).max() / np.abs(u_ref).max())
+    return float(np.abs(m - m_ref).max() / np.abs(m_ref).max()), float(
+        np.abs(u - u_ref).max() / np.abs(u_ref).max()
+    )
 
 
 def test_the_small_species_matches_the_reference_at_default_tolerances(case, reference) -> None:
     assert np.abs(reference.field("A")).max() / np.abs(reference.field("B")).max() > 1e5
     result = ng.run(case)  # default rtol and atol
     mass, field = errors(result, reference, "B")
-    assert mass < 0.01 and field < 0.01, (mass, field)  # measured 3.8e-4 and 2.1e-4
+    assert mass < 0.01 and field < 0.01, (mass, field)  # measured 3.8e-4 and 2.2e-4
     mass, field = errors(result, reference, "A")
     assert mass < 1e-3 and field < 1e-3, (mass, field)
 
