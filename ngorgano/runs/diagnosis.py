@@ -125,6 +125,17 @@ class Diagnosis:
         return record
 
 
+def failure(disc, bad: str | None, u: np.ndarray, u_try: np.ndarray) -> str:
+    """Why a step from ``u`` to ``u_try`` failed, for messages: a species ``bad`` that became
+    non-finite, and where it started (its largest value in ``u`` among the vertices that did),
+    or a failed stage solve."""
+    if not bad:
+        return "the step's solve failed (singular stage matrix or Newton iteration not converged)"
+    i = disc.model.names.index(bad)
+    started = np.where(np.isfinite(u_try[i]), -np.inf, np.abs(u[i]))
+    return f"species '{bad}' became non-finite (NaN or inf) {place(disc, int(np.argmax(started)), i)}"
+
+
 def stiffest(disc, kinetics, t: float, u: np.ndarray) -> dict | None:
     r"""The most negative real part of an eigenvalue of the vertex reaction Jacobians,
     with the species of the most negative diagonal entry there and the place; None without

@@ -26,7 +26,7 @@ from ..numerics.threads import parallel
 from ..shapes.geometry import build_mesh, build_mesh_timed, element_quality, mesh_size, summarize
 from ..shapes.meshcache import MeshSource
 from ..spec.case import Case
-from .diagnosis import Diagnosis, place
+from .diagnosis import Diagnosis, failure
 from .stepcontrol import LADDER, StepControl, output_times
 
 
@@ -123,7 +123,7 @@ class Simulation:
         #: du/dt of the last step, to extrapolate the species while the mesh moves
         self.slope: np.ndarray | None = None
         self._setup(case)
-        self.u = self.initial_state()
+        self.u = initial_values(case, self.model, self.disc)
         # mesh (= tissue) velocity: at t = 0 that of the growth law, then that of the last step
         self.velocity = (
             np.zeros((self.disc.nv, 3)) if self.growth is None else self.growth.velocity(0.0, self.u)
@@ -168,21 +168,8 @@ class Simulation:
         self.min_quality = float(quality.min())
 
     def initial_state(self) -> np.ndarray:
-        """Initial vertex values (ns, nv) from the case's expressions and Dirichlet data."""
-        env = self.disc.env(0.0)
-        u = np.empty((len(self.names), self.disc.nv))
-        for i, sp in enumerate(self.model.species):
-            with np.errstate(all="ignore"):
-                regions = self.disc.region_weights(i) if sp.initial.regions else None
-                u[i] = sp.initial.numpy(env, regions)
-            if len(self.disc.dirichlet[i][0]):
-                u[i, self.disc.dirichlet[i][0]] = self.disc.dirichlet_values(i, 0.0)
-            if not np.all(np.isfinite(u[i])):
-                raise CaseError(
-                    f"{self.case.source or 'case'}: species.{sp.name}.initial: expected finite values, "
-                    f"got NaN or inf at some vertices from '{self.case.initial[sp.name].text}'"
-                )
-        return u
+        """Initial vertex values (ns, nv) on the current mesh (:func:`initial_values`)."""
+        return initial_values(self.case, self.model, self.disc)
 
     # ------------------------------------------------------------------ queries
 
@@ -258,7 +245,7 @@ class Simulation:
                 if not tt.adaptive:
                     if bad is not None or not result.converged:
                         raise NumericalError(
-                            f"t = {self.t:.6g}: {self._failure(bad, result.u)} with the fixed step dt = {h:.3g}; "
+                            f"t = {self.t:.6g}: {failure(self.disc, bad, self.u, result.u)} with the fixed step dt = {h:.3g}; "
                             "try a smaller time.dt or time.adaptive = true",
                             t=self.t,
                             species=bad,
@@ -286,7 +273,7 @@ class Simulation:
                     self.move_to(x_old)
                 if not steps.rejected(h, norm):
                     why = (
-                        self._failure(bad, result.u)
+                        failure(self.disc, bad, self.u, result.u)
                         if bad or not result.converged
                         else f"the local error is dominated by species '{self.names[worst]}'"
                         + self.diagnosis.where(worst)
@@ -300,17 +287,6 @@ class Simulation:
             self.diagnosis.close(self.t, self.disc, self.scheme.kinetics, self.u)
             for obs in self.observers:
                 obs.frame(self)
-
-    def _failure(self, bad: str | None, u_try: np.ndarray) -> str:
-        """Why a step failed, for messages: a species that became non-finite, and where it
-        started (its largest value among the vertices that did), or a failed stage solve."""
-        if not bad:
-            return "the step's solve failed (singular stage matrix or Newton iteration not converged)"
-        i = self.names.index(bad)
-        started = np.where(np.isfinite(u_try[i]), -np.inf, np.abs(self.u[i]))
-        return (
-            f"species '{bad}' became non-finite (NaN or inf) {place(self.disc, int(np.argmax(started)), i)}"
-        )
 
     def _attempt(self, h: float) -> tuple[StepResult, float]:
         """One step; on a growing domain the mesh moves first. Returns the result and the
@@ -392,6 +368,24 @@ class Simulation:
         event.wall_seconds = _clock.perf_counter() - start
         self.remesh_events.append(event)
         self.stats.remeshes += 1
+
+
+def initial_values(case: Case, model: Model, disc: Discretization) -> np.ndarray:
+    """Initial vertex values (ns, nv) from the case's expressions and Dirichlet data."""
+    env = disc.env(0.0)
+    u = np.empty((len(model.species), disc.nv))
+    for i, sp in enumerate(model.species):
+        with np.errstate(all="ignore"):
+            regions = disc.region_weights(i) if sp.initial.regions else None
+            u[i] = sp.initial.numpy(env, regions)
+        if len(disc.dirichlet[i][0]):
+            u[i, disc.dirichlet[i][0]] = disc.dirichlet_values(i, 0.0)
+        if not np.all(np.isfinite(u[i])):
+            raise CaseError(
+                f"{case.source or 'case'}: species.{sp.name}.initial: expected finite values, "
+                f"got NaN or inf at some vertices from '{case.initial[sp.name].text}'"
+            )
+    return u
 
 
 def clip_negative(disc: Discretization, u: np.ndarray, stats: Stats) -> None:
