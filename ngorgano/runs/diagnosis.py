@@ -68,16 +68,21 @@ class Diagnosis:
     def _open(self, t: float) -> None:
         ns = len(self.names)
         self._start = t
-        self._accepted = np.zeros(ns, np.int64)
+        self._steps = [0, 0]  # accepted, rejected
+        self._accepted = np.zeros(ns, np.int64)  # by the species that limited them
         self._rejected = np.zeros(ns, np.int64)
         self._worst = np.full(ns, -np.inf)
         self._where: dict[int, Place] = {}
         self._latest: dict[int, tuple[object, int]] = {}  # the last attempt's largest error
 
-    def attempt(self, disc, accepted: bool, species: int, ratio2: np.ndarray | None) -> None:
-        """Book one step whose error norm species ``species`` dominated; ``ratio2`` is the
-        squared error relative to its tolerance at every vertex (None: not finite, or no
-        estimate)."""
+    def attempt(self, disc, accepted: bool, species: int | None, ratio2: np.ndarray | None) -> None:
+        """Book one step whose error norm species ``species`` dominated (None: no species,
+        such as a fixed step, a scheme without an error estimate or a failed stage solve);
+        ``ratio2`` is the squared error relative to its tolerance at every vertex (None: not
+        finite, or no estimate)."""
+        self._steps[0 if accepted else 1] += 1
+        if species is None:
+            return
         (self._accepted if accepted else self._rejected)[species] += 1
         if ratio2 is not None:
             vertex = int(np.argmax(ratio2[species]))
@@ -104,8 +109,8 @@ class Diagnosis:
         :attr:`last`), and a new interval opened."""
         record: dict = {
             "t": [self._start, t],
-            "accepted": int(self._accepted.sum()),
-            "rejected": int(self._rejected.sum()),
+            "accepted": self._steps[0],
+            "rejected": self._steps[1],
         }
         if self._accepted.any():
             i = int(np.argmax(self._accepted))

@@ -250,6 +250,7 @@ class Simulation:
                             t=self.t,
                             species=bad,
                         )
+                    self.diagnosis.attempt(self.disc, True, None, None)
                     self._accept(h, result.u, t_land, x_old)
                     continue
                 ratio2 = None
@@ -261,8 +262,10 @@ class Simulation:
                     norm, worst, ratio2 = steps.error_norm(
                         result.error, self.u, result.u, h, self._active_count
                     )
-                    norm = max(norm, geo_norm)
-                self.diagnosis.attempt(self.disc, norm <= 1.0, worst, ratio2)
+                    if geo_norm > norm:  # the vertex positions limit the step, not a species
+                        norm, ratio2 = geo_norm, None
+                limiter = worst if bad is not None or ratio2 is not None else None  # None: no species to name
+                self.diagnosis.attempt(self.disc, norm <= 1.0, limiter, ratio2)
                 if norm <= 1.0:
                     self.stats.mode_limited += h_try < h_target
                     steps.accepted(h, norm)  # before the observers, so a checkpoint holds it

@@ -128,3 +128,13 @@ def test_diagnose_writes_error_and_stiffness_per_species(stiff) -> None:
     assert 0 < np.sqrt(np.mean(errors**2)) <= 1.0
     stiffness = grid["stiffness_B"]  # -dR_B/dB = k+ A + 0.1 in the mesenchyme, 0.1 elsewhere
     assert stiffness.max() > 1e6 and stiffness.min() == pytest.approx(0.1)
+
+
+def test_fixed_steps_are_counted_without_naming_a_species(tmp_path: Path) -> None:
+    (tmp_path / "case.toml").write_text(BLOWUP.replace('u = "u^2"', 'u = "-u"'))
+    out = tmp_path / "run"
+    result = ng.run(tmp_path / "case.toml", out, overrides=["time.adaptive=false", "time.dt=0.05"])
+    intervals = json.loads((out / "run.json").read_text())["diagnosis"]
+    assert [d["accepted"] for d in intervals] == [5] * 8 and result.steps_accepted == 40
+    assert not any("limiting" in d or "rejections" in d for d in intervals)
+    assert all(d["stiffest"]["eigenvalue"] == pytest.approx(-1.0) for d in intervals)
