@@ -167,17 +167,16 @@ def carry_over(
     gives ``new`` the carried material coordinates and the run's record of linear-solver
     fallbacks, and books the sizes, volumes, masses and transfer time in ``event``."""
     start = _clock.perf_counter()
-    names = old.model.names
     event.elements_before, event.vertices_before = len(old.tets), old.nv
     event.volume_before = float(old.mass.sum())
-    event.mass_before = dict(zip(names, (float(m) for m in old.integrate(u)), strict=True))
+    event.mass_before = old.masses(u)
     carry = Transfer(old.mesh, old, new.points, u, slope)
     new.fallbacks = old.fallbacks  # the run's record, across meshes
     new.material = carry.material
     u, slope = carry.species(new, t, conservative)
     event.elements_after, event.vertices_after = len(new.tets), new.nv
     event.volume_after = float(new.mass.sum())
-    event.mass_after = dict(zip(names, (float(m) for m in new.integrate(u)), strict=True))
+    event.mass_after = new.masses(u)
     event.transfer_seconds = _clock.perf_counter() - start
     return u, slope
 

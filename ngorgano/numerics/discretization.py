@@ -298,6 +298,10 @@ class Discretization:
         """∫ X_i dx over each species' domain (exact for P1 with the lumped mass); u is (ns, nv)."""
         return np.array([row @ m for row, m in zip(np.asarray(u), self.species_mass, strict=True)])
 
+    def masses(self, u: np.ndarray) -> dict[str, float]:
+        """:meth:`integrate` by species name."""
+        return dict(zip(self.model.names, (float(m) for m in self.integrate(u)), strict=True))
+
     # ------------------------------------------------------------------ operators
 
     def operator_values(self, region: str | None) -> tuple[np.ndarray, np.ndarray]:
@@ -564,6 +568,15 @@ class VertexKinetics:
                 val = expr.numpy(env, self.region_values[i])
                 out[i] += val if w is None else w * val
         return out
+
+    def live_jacobian(self, t: float, u: np.ndarray) -> np.ndarray:
+        """:meth:`jacobian` with each species absent where it does not live (its rows and
+        columns zero at the vertices outside its domain)."""
+        jac = self.jacobian(t, u)
+        for i, inactive in enumerate(self.disc.inactive):
+            jac[inactive, i, :] = 0.0
+            jac[inactive, :, i] = 0.0
+        return jac
 
     def jacobian(self, t: float, u: np.ndarray) -> np.ndarray:
         """∂f/∂u at every vertex, shape (nv, ns, ns); Dirichlet rows are zero."""

@@ -171,11 +171,7 @@ class ModeLimiter:
         if kin.empty:
             self.sigma_max, self._top = -math.inf, None
             return
-        jac = kin.jacobian(t, u)
-        # a species counts as absent (0) where it does not live
-        for i, inactive in enumerate(self.scheme.disc.inactive):
-            jac[inactive, i, :] = 0.0
-            jac[inactive, :, i] = 0.0
+        jac = kin.live_jacobian(t, u)
         ns = len(self.D)
         if ns > 2 and len(jac) > SAMPLE:
             pick = np.unique(

@@ -149,10 +149,7 @@ def stiffest(disc, kinetics, t: float, u: np.ndarray) -> dict | None:
     if kinetics.empty:
         return None
     with np.errstate(all="ignore"):
-        jac = kinetics.jacobian(t, u)
-    for i, inactive in enumerate(disc.inactive):  # a species is absent where it does not live
-        jac[inactive, i, :] = 0.0
-        jac[inactive, :, i] = 0.0
+        jac = kinetics.live_jacobian(t, u)
     jac[~np.isfinite(jac)] = 0.0
     bound = np.abs(jac).sum(axis=2).max(axis=1)
     pick = np.argsort(bound)[::-1][:STIFF_SAMPLE]

@@ -25,8 +25,8 @@ import numpy as np
 
 from ..errors import CaseError, OutputError
 from ..io import atomic_write_text, write_pvd, write_vtu
-from ..runs import checkpoint
 from ..shapes.geometry import cell_arrays
+from . import checkpoint
 from .diagnosis import COLLAPSED
 from .simulation import Observer, Simulation
 

@@ -189,7 +189,7 @@ class Simulation:
 
     def masses(self) -> dict[str, float]:
         """∫ X dx of every species."""
-        return dict(zip(self.names, (float(m) for m in self.disc.integrate(self.u)), strict=True))
+        return self.disc.masses(self.u)
 
     # ------------------------------------------------------------------ loop
 
