@@ -8,10 +8,10 @@ A scheme returns a local error estimate :math:`e`; the step is accepted when
 with :math:`\mathrm{atol}_i` the species' own ``atol`` or, by default,
 :math:`\min(\mathrm{atol}, \mathrm{TAIL}\cdot\mathrm{rtol}\cdot s_i)`. The species' size
 :math:`s_i` is the largest :math:`|u_i|` so far and in the step's result, or, if more, the
-change of the step at its rate over one output interval (a species that is being made from
-zero is judged by what it becomes, not by its first tiny values), and at least
-:data:`SCALE_FLOOR` times the largest size of all species (a species that is zero everywhere
-is not held to rounding noise). Species of ordinary size keep ``atol``.
+change of the step at its rate over :data:`HORIZON` output intervals (a species that is being
+made from zero is judged by what it becomes, not by its first tiny values), and at least
+:data:`SCALE_FLOOR` times the largest size of all species (a species that is zero everywhere,
+or a million times smaller than the largest, is not held to rounding noise). Species of ordinary size keep ``atol``.
 
 and the next step is :math:`h\,\min(5, \max(0.2, 0.9\|e\|^{-1/2}))`. Step sizes are kept
 on a geometric ladder (ratio :math:`2^{1/4}`) and grow only by at least 25%, and each
@@ -36,9 +36,11 @@ LADDER = 2.0**0.25
 #: transient, complex formation at k⁺ = 10⁷ from far off equilibrium, needs 3·10⁻¹⁰·t_end)
 DT_MIN = 1e-14
 #: a species' size for its default atol is at least this fraction of the largest species' size
-SCALE_FLOOR = 1e-10
+SCALE_FLOOR = 1e-6
 #: a small species' default atol: rtol times this fraction of its size
 TAIL = 0.01
+#: a species' size is at least what it reaches in this many output intervals at its present rate
+HORIZON = 10
 
 
 def ladder_floor(h: float) -> float:
@@ -91,7 +93,7 @@ class StepControl:
     def atol(self, u: np.ndarray, u_new: np.ndarray, h: float) -> np.ndarray:
         """The absolute tolerance of each species (ns,) for a step of size ``h`` from ``u``
         to ``u_new``."""
-        ahead = np.abs(u_new - u).max(axis=1) * (self.every / h)  # one output interval at this rate
+        ahead = np.abs(u_new - u).max(axis=1) * (HORIZON * self.every / h)  # HORIZON intervals at this rate
         size = np.maximum(np.maximum(self.sizes, np.abs(u_new).max(axis=1)), ahead)
         size = np.maximum(size, SCALE_FLOOR * size.max())
         scaled = np.minimum(self.time.atol, TAIL * self.time.rtol * size)

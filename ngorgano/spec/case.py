@@ -146,7 +146,7 @@ class TimeSettings:
               \qquad \mathrm{atol}_i = \min(\mathrm{atol},\ 0.01\,\mathrm{rtol}\,s_i),
 
     where :math:`s_i` is the species' size: its largest :math:`|X_i|` so far, or what it
-    reaches in one output interval at its present rate if that is more (at least 10⁻¹⁰
+    reaches in ten output intervals at its present rate if that is more (at least 10⁻⁶
     times the largest species' size; see :mod:`ngorgano.runs.stepcontrol`). ``atol`` is the
     absolute tolerance of species of ordinary size; one that is small (below 10⁻⁴ at the
     defaults) is held to 1% of ``rtol`` of its own size instead, so a species at 10⁻⁵ next

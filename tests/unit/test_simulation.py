@@ -76,7 +76,7 @@ def test_the_progress_line_names_what_limits_a_collapsed_step():
 def test_each_species_gets_an_absolute_tolerance_for_its_size():
     import numpy as np
 
-    from ngorgano.runs.stepcontrol import SCALE_FLOOR, TAIL, StepControl
+    from ngorgano.runs.stepcontrol import HORIZON, SCALE_FLOOR, TAIL, StepControl
     from ngorgano.spec.case import TimeSettings
 
     steps = StepControl(TimeSettings(t_end=1.0, rtol=1e-3, atol=1e-6), 0.1, (None, None, 1e-9, None))
@@ -88,7 +88,8 @@ def test_each_species_gets_an_absolute_tolerance_for_its_size():
     assert atol[2] == 1e-9  # its own [species.X] atol
     assert atol[3] == TAIL * 1e-3 * (SCALE_FLOOR * 5.0)  # zero everywhere: the floor
     born = u.copy()
-    born[3] = [1e-7, 0.0]  # being made from zero: judged by one output interval at this rate
-    assert steps.atol(u, born, 0.01)[3] == TAIL * 1e-3 * (1e-7 * (0.1 / 0.01))
+    born[3] = [1e-7, 0.0]  # being made from zero: judged by ten output intervals at this rate
+    assert HORIZON == 10
+    assert steps.atol(u, born, 0.01)[3] == TAIL * 1e-3 * (1e-7 * HORIZON * (0.1 / 0.01))
     steps.observe(born * 1e3)  # sizes only grow
     assert steps.sizes.tolist() == [2000.0, 0.02, 5000.0, 1e-7 * 1e3]

@@ -1,0 +1,126 @@
+"""The built-in limb_network case: 15 species on the growing limb bud (issue 14, acceptance 1).
+
+`ngorgano run limb_network` with its default settings, through the real command; the
+qualitative facts of the mouse limb bud must hold on the grown bud, with numbers:
+SHH posterior; GREM1 in a posterior-distal crescent anterior of the ZPA, excluded from
+it, spreading anteriorly (the GREM1–BMP front); free BMP4 low where GREM1 is high;
+AER-FGF distal; RA high proximally and cleared distally; concentrations over more than
+four orders of magnitude. Axes: x anterior (−) to posterior (+), z proximal (flank,
+z < 0) to distal.
+
+Slow: the whole growing run (minutes).
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+import pyvista as pv
+
+from ngorgano.io import field_strings, read_frame
+
+pytestmark = pytest.mark.slow
+
+
+def domain_vertices(frame: pv.UnstructuredGrid, name: str) -> np.ndarray:
+    """Vertices of the cells of one region (its closure, interfaces included)."""
+    names = field_strings(frame.field_data)
+    cells = np.flatnonzero(frame.cell_data["region"] == names.index(name))
+    return np.unique(frame.cells_dict[pv.CellType.TETRA][cells])
+
+
+def field(frame: pv.UnstructuredGrid, name: str) -> np.ndarray:
+    """A species at every vertex, 0 where it does not live (NaN in the frame)."""
+    return np.nan_to_num(frame.point_data[name])
+
+
+def centroid(frame: pv.UnstructuredGrid, name: str) -> np.ndarray:
+    c = field(frame, name)
+    return (frame.points * c[:, None]).sum(axis=0) / c.sum()
+
+
+def grem1_domain(frame: pv.UnstructuredGrid) -> np.ndarray:
+    """Bud mesenchyme vertices (z > 0) where GREM1 is above half its maximum."""
+    z = frame.points[:, 2]
+    bud = domain_vertices(frame, "mesenchyme")
+    bud = bud[z[bud] > 0]
+    G = field(frame, "G")
+    return bud[G[bud] > 0.5 * G.max()]
+
+
+@pytest.fixture(scope="module")
+def network(tmp_path_factory):
+    out = tmp_path_factory.mktemp("limb_network") / "run"
+    proc = subprocess.run(
+        [sys.executable, "-m", "ngorgano", "run", "limb_network", "--out", str(out), "--quiet"],
+        capture_output=True,
+        text=True,
+        timeout=3000,
+    )
+    assert proc.returncode == 0, proc.stderr
+    return out
+
+
+def test_completes_at_defaults_through_remeshes(network):
+    run = json.loads((network / "run.json").read_text())
+    assert run["status"] == "completed"
+    assert len(run["remesh_events"]) >= 2
+    first, last = read_frame(network, 0), read_frame(network, -1)
+    assert last.points[:, 2].max() - first.points[:, 2].max() > 100.0  # µm of distal outgrowth
+    flank = first.points[:, 2] < -1
+    assert np.abs(last.points[last.points[:, 2] < -1, 0]).max() == pytest.approx(
+        np.abs(first.points[flank, 0]).max(), abs=1.0
+    )  # the flank stays put
+
+
+def test_shh_posterior_and_grem1_in_a_crescent_anterior_of_it(network):
+    frame = read_frame(network, -1)
+    shh, grem = centroid(frame, "S"), centroid(frame, "G")
+    tip = frame.points[:, 2].max()
+    assert shh[0] > 80.0  # SHH: posterior (the ZPA is X0 > 100 µm of a bud 250 µm wide)
+    assert 0.0 < grem[0] < shh[0] - 30.0  # GREM1: posterior half, anterior of the SHH source
+    assert grem[2] > 0.5 * tip  # ... and distal
+    # SHH-descendant cells make no GREM1: the ZPA core holds little of it
+    x = frame.points[:, 0]
+    mes = domain_vertices(frame, "mesenchyme")
+    G = field(frame, "G")
+    assert G[mes[x[mes] > 150]].max() < 0.5 * G.max()
+
+
+def test_grem1_front_travels_anteriorly(network):
+    # the anterior edge of the GREM1 domain, frame by frame from t = 30 on
+    frames = [read_frame(network, k) for k in (3, 6, 9, -1)]
+    edges = [frame.points[grem1_domain(frame), 0].min() for frame in frames]
+    assert all(b < a for a, b in zip(edges, edges[1:], strict=False))
+    assert edges[0] - edges[-1] > 80.0  # µm
+
+
+def test_free_bmp4_low_where_grem1_is_high(network):
+    frame = read_frame(network, -1)
+    B = field(frame, "B")
+    high = grem1_domain(frame)
+    z = frame.points[:, 2]
+    mes = domain_vertices(frame, "mesenchyme")
+    G = field(frame, "G")
+    low = mes[(z[mes] > 0) & (G[mes] < 0.05 * G.max())]
+    assert B[high].mean() < 1e-2 * B[low].mean()
+    # concentrations over more than four orders of magnitude: receptors at ~10² nM,
+    # free BMP4 in the GREM1 domain below 10⁻³
+    assert field(frame, "FR").max() / B[high].mean() > 1e4
+
+
+def test_aer_fgf_distal_and_ra_cleared_distally(network):
+    frame = read_frame(network, -1)
+    z = frame.points[:, 2]
+    tip = z.max()
+    assert centroid(frame, "F")[2] > tip - 100.0  # AER-FGF at the distal rim
+    A = field(frame, "A")
+    mes = domain_vertices(frame, "mesenchyme")
+    proximal, distal = mes[z[mes] < 0], mes[z[mes] > tip - 80.0]
+    assert A[proximal].mean() > 10.0 * A[distal].mean()  # RA high proximally, cleared distally
+    assert field(frame, "Y")[distal].mean() > 10.0 * field(frame, "Y")[proximal].mean()  # by CYP26B1
+    assert centroid(frame, "M")[2] < 0.0  # MEIS: proximal
