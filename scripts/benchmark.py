@@ -22,7 +22,8 @@ more meshes, each in a fresh process for its peak memory), and peak RSS.
 Run::
 
     python scripts/benchmark.py                 # everything, ~20-30 min on 2 cores
-    python scripts/benchmark.py --only scaling  # one part (pattern, turing, newton, stiff, scaling, growth, remesh)
+    python scripts/benchmark.py --only scaling  # one part (pattern, turing, newton, stiff, scaling, growth,
+                                                # remesh, network, ceiling)
     python scripts/benchmark.py --json bench.json
 """
 
@@ -390,6 +391,129 @@ def scaling(sizes=(0.12, 0.075, 0.058, 0.045), steps=20):
     return out_all
 
 
+# ----------------------------------------------------------------------------- limb network
+
+#: limb_network meshes: (maxh, surface_maxh) -> about this many tetrahedra (ectoderm 20 µm)
+NETWORK_MESHES = {"100k": (25.0, 12.0), "250k": (19.0, 9.0), "500k": (15.0, 7.2), "1M": (12.0, 5.7)}
+
+
+def fixed_network(overrides=()) -> ngorgano.Case:
+    """``limb_network`` on a fixed domain: the case without its ``[growth]`` section."""
+    data = ngorgano.load_case("limb_network", overrides).to_dict()
+    data.pop("growth", None)
+    params = data["parameters"]
+    for name in ("v_max", "K_grow"):  # used by the growth law only
+        params["_" + name] = params.pop(name)
+    return ngorgano.Case.from_dict(data)
+
+
+def network_worker(size: str, steps: int, scheme: str) -> dict:
+    """In a fresh process: time per step of the 15-species network at dt = 0.1 min on a
+    fixed bud of about ``size`` tetrahedra, and the process' peak memory."""
+    maxh, surface = NETWORK_MESHES[size]
+    case = fixed_network(
+        [f"geometry.maxh={maxh}", f"geometry.surface_maxh={surface}", f"solver.scheme='{scheme}'"]
+    )
+    t0 = time.perf_counter()
+    mesh = ngorgano.build_mesh(case.geometry)
+    mesh_s = time.perf_counter() - t0
+    sim = ngorgano.Simulation(case, mesh=mesh)
+    u = sim.u
+    h = 0.1
+    times = []
+    for k in range(steps + 1):
+        t0 = time.perf_counter()
+        u = sim.scheme.step(k * h, h, u).u
+        times.append(time.perf_counter() - t0)
+    ns = len(case.species)
+    return {
+        "size": size,
+        "scheme": scheme,
+        "tets": mesh.ne,
+        "vertices": mesh.nv,
+        "unknowns": ns * mesh.nv,
+        "mesh_s": mesh_s,
+        "s_per_step": statistics.median(times[1:]) if steps else times[0],
+        "first_step_s": times[0],
+        "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+    }
+
+
+def _network_row(size: str, steps: int, scheme: str = "ros2") -> dict:
+    out = subprocess.run(
+        [sys.executable, __file__, "--network-worker", size, str(steps), scheme],
+        capture_output=True,
+        text=True,
+        check=True,
+    )
+    row = json.loads(out.stdout.strip().splitlines()[-1])
+    print(
+        f"  {scheme:<7} {size:>5}: tets {row['tets']:>8}  unknowns {row['unknowns']:>9}  "
+        f"{row['s_per_step']:7.2f} s/step (first {row['first_step_s']:.2f} s)  mesh {row['mesh_s']:.0f} s  "
+        f"peak RSS {row['peak_rss_mb']:.0f} MB",
+        flush=True,
+    )
+    return row
+
+
+def ceiling(sizes=("250k", "500k", "1M"), steps=3):
+    print(
+        f"\n== ceiling: limb_network's 15 species on a fixed bud, ROS2 at dt = 0.1, median of {steps} steps"
+    )
+    return [_network_row(size, steps) for size in sizes]
+
+
+def network(size: str = "100k", t_end: float | None = None):
+    """The whole growing limb_network run at about ``size`` tetrahedra, with the default
+    settings, in this process; the semi-implicit and Newton baselines per step (each in a
+    fresh process on the same first mesh), extrapolated to the run."""
+    maxh, surface = NETWORK_MESHES[size]
+    overrides = [f"geometry.maxh={maxh}", f"geometry.surface_maxh={surface}"]
+    if t_end is not None:
+        overrides.append(f"time.t_end={t_end}")
+    print(f"\n== network: the growing limb_network at about {size} tetrahedra, default settings")
+    case = ngorgano.load_case("limb_network", overrides)
+    t0 = time.perf_counter()
+    result = ngorgano.run(case, "runs/benchmark_network")
+    wall = time.perf_counter() - t0
+    diagnosis = json.loads((result.directory / "run.json").read_text())["diagnosis"]
+    row = {
+        "size": size,
+        "t_end": case.time.t_end,
+        "status": result.status,
+        "wall_s": wall,
+        "steps": result.steps_accepted,
+        "rejected": result.steps_rejected,
+        "remeshes": len(result.remesh_events),
+        "tets_first": result.remesh_events[0].elements_before if result.remesh_events else None,
+        "tets_last": int(result.history["n_elements"][-1]),
+        "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+    }
+    print(
+        f"  ros2: {row['status']} to t = {row['t_end']:g} in {wall:.0f} s, {row['steps']} steps "
+        f"({row['rejected']} rejected), {row['remeshes']} remeshes, {row['tets_last']} tets at the end, "
+        f"peak RSS {row['peak_rss_mb']:.0f} MB",
+        flush=True,
+    )
+    # the semi-implicit scheme is stable only for dt below 2/|λ| of the stiffest reaction
+    stiffest = min(d["stiffest"]["eigenvalue"] for d in diagnosis if d.get("stiffest"))
+    imex = _network_row(size, 3, "imex")
+    dt_stable = 2.0 / abs(stiffest)
+    row["imex"] = {
+        **imex,
+        "dt_stable": dt_stable,
+        "steps_needed": case.time.t_end / dt_stable,
+        "extrapolated_s": imex["s_per_step"] * case.time.t_end / dt_stable,
+    }
+    print(
+        f"  imex: stable only below dt = {dt_stable:.2g} (stiffest reaction {stiffest:.3g}/min): "
+        f"{case.time.t_end / dt_stable:.3g} steps, about {row['imex']['extrapolated_s'] / 3600:.3g} h "
+        f"({row['imex']['extrapolated_s'] / wall:.0f}x ROS2's whole run)",
+        flush=True,
+    )
+    return row
+
+
 # ----------------------------------------------------------------------------- growth
 
 
@@ -508,13 +632,22 @@ def remesh(maxh: float = 10.0, runs: int = 3):
 
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--only", choices=["pattern", "turing", "newton", "stiff", "scaling", "growth", "remesh"])
+    p.add_argument(
+        "--only",
+        choices=["pattern", "turing", "newton", "stiff", "scaling", "growth", "remesh", "network", "ceiling"],
+    )
+    p.add_argument("--size", default="100k", help="the network run's mesh (100k, 250k, 500k, 1M)")
+    p.add_argument("--network-worker", nargs=3, help=argparse.SUPPRESS)
     p.add_argument("--json", help="write the results here")
     p.add_argument("--worker", nargs=3, help=argparse.SUPPRESS)
     args = p.parse_args()
     ngorgano.api.set_threads(1)
     if args.worker:
         print(json.dumps(scaling_worker(float(args.worker[0]), int(args.worker[1]), args.worker[2])))
+        return
+    if args.network_worker:
+        size, steps, scheme = args.network_worker
+        print(json.dumps(network_worker(size, int(steps), scheme)))
         return
     import platform
 
@@ -548,6 +681,10 @@ def main() -> None:
         results["growth"] = growth()
     if args.only in (None, "remesh"):
         results["remesh"] = remesh()
+    if args.only in (None, "network"):
+        results["network"] = network(args.size)
+    if args.only in (None, "ceiling"):
+        results["ceiling"] = ceiling()
     results["peak_rss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     print(f"\npeak RSS of this process: {results['peak_rss_mb']:.0f} MB")
     if args.json:

@@ -8,6 +8,9 @@ renders the last frame:
   (grey: where a species is not defined, the ectoderm for SHH and GREM1);
 * ``limb_growth``: the mid-plane y = 0 with its mesh at t = 0 and at the end (after the
   remeshes), coloured by AER-FGF;
+* ``limb_network``: the grown bud at the end, six of its 15 species on the mid-plane
+  y = 0 (``limb_network_midplane.png``) and on the outer surface of the mesenchyme seen
+  from dorsal (``limb_network_surface.png``);
 * ``lung_growth``: ``ngorgano.render`` of every frame as a GIF (one colour scale across its
   remeshes) and ``ngorgano.plot_history`` of its history.
 
@@ -24,6 +27,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+import numpy as np
 import pyvista as pv
 
 import ngorgano
@@ -88,6 +92,43 @@ def limb_growth(run: Path, png: Path) -> None:
     p.screenshot(str(png))
 
 
+NETWORK_FIELDS = (
+    ("F", "AER-FGF"),
+    ("S", "SHH"),
+    ("G", "GREM1"),
+    ("B", "free BMP4 (log10)"),
+    ("A", "RA"),
+    ("H", "5' HOXD"),
+)
+
+
+def _network_panels(mesh: pv.DataSet, png: Path, view) -> None:
+    p = pv.Plotter(off_screen=True, shape=(2, 3), window_size=(1500, 980))
+    for k, (field, title) in enumerate(NETWORK_FIELDS):
+        p.subplot(k // 3, k % 3)
+        shown = mesh.copy()
+        if field == "B":
+            shown["log10 B"] = np.log10(np.maximum(shown["B"], 1e-12))
+            field = "log10 B"
+        p.add_mesh(
+            shown, scalars=field, cmap="viridis", nan_color="lightgray", scalar_bar_args={"title": title}
+        )
+        view(p)
+        p.add_text(f"{title}  (posterior to the right)", font_size=9)
+    p.link_views()
+    p.screenshot(str(png))
+
+
+def limb_network(run: Path, png: Path) -> None:
+    mesh = read_frame(run)
+    cut = mesh.slice(normal="y", origin=(0.0, 0.0, 0.0))
+    _network_panels(cut, png.with_name("limb_network_midplane.png"), lambda p: p.view_xz())
+    mes = region_cells(mesh, "mesenchyme").extract_surface(algorithm="dataset_surface")
+    _network_panels(
+        mes, png.with_name("limb_network_surface.png"), lambda p: p.view_vector((0.25, -1.0, 0.35))
+    )
+
+
 def lung_growth(run: Path, gif: Path) -> None:
     ngorgano.render(run, gif, field="R", size=(480, 360))
     ngorgano.plot_history(run, gif.with_name("lung_growth_history.png"), size=(900, 600))
@@ -102,6 +143,7 @@ def main() -> None:
         ("lung_turing", lung, ".png"),
         ("limb_patterning", limb, ".png"),
         ("limb_growth", limb_growth, ".png"),
+        ("limb_network", limb_network, ".png"),
         ("lung_growth", lung_growth, ".gif"),
     ):
         png = HERE / "figures" / f"{case}{suffix}"

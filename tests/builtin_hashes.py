@@ -7,7 +7,7 @@ Record before a refactor that must not change numbers, compare after::
 
 The hashes depend on the versions of NGSolve, Netgen and numpy (the file records them);
 compare on the machine and environment that recorded them. The mesh cache is off, so every
-case meshes.
+case meshes. ``limb_network`` (15 species, ~15 min) is left out; its slow test checks it.
 """
 
 from __future__ import annotations
@@ -42,10 +42,14 @@ def digest(run: Path) -> dict:
     return out
 
 
+#: built-in cases too long to run for every comparison
+LONG = {"limb_network"}
+
+
 def record_all() -> dict:
     cases = {}
     with tempfile.TemporaryDirectory() as tmp:
-        for name in sorted(ngorgano.builtin_cases()):
+        for name in sorted(set(ngorgano.builtin_cases()) - LONG):
             print(f"running {name} ...", flush=True)
             ngorgano.run(name, Path(tmp) / name)
             cases[name] = digest(Path(tmp) / name)

@@ -81,14 +81,14 @@ def test_shh_posterior_and_grem1_in_a_crescent_anterior_of_it(network):
     frame = read_frame(network, -1)
     shh, grem = centroid(frame, "S"), centroid(frame, "G")
     tip = frame.points[:, 2].max()
-    assert shh[0] > 80.0  # SHH: posterior (the ZPA is X0 > 100 µm of a bud 250 µm wide)
+    assert shh[0] > 100.0  # SHH: posterior (the ZPA is X0 > 100 µm of a bud 250 µm wide)
     assert 0.0 < grem[0] < shh[0] - 30.0  # GREM1: posterior half, anterior of the SHH source
     assert grem[2] > 0.5 * tip  # ... and distal
-    # SHH-descendant cells make no GREM1: the ZPA core holds little of it
-    x = frame.points[:, 0]
+    # SHH-descendant cells make no GREM1: little of it where SHH is high
     mes = domain_vertices(frame, "mesenchyme")
-    G = field(frame, "G")
-    assert G[mes[x[mes] > 150]].max() < 0.5 * G.max()
+    S, G = field(frame, "S"), field(frame, "G")
+    zpa = mes[S[mes] > 0.5 * S.max()]
+    assert G[zpa].mean() < 0.1 * G.max()
 
 
 def test_grem1_front_travels_anteriorly(network):
@@ -117,10 +117,11 @@ def test_aer_fgf_distal_and_ra_cleared_distally(network):
     frame = read_frame(network, -1)
     z = frame.points[:, 2]
     tip = z.max()
-    assert centroid(frame, "F")[2] > tip - 100.0  # AER-FGF at the distal rim
-    A = field(frame, "A")
     mes = domain_vertices(frame, "mesenchyme")
     proximal, distal = mes[z[mes] < 0], mes[z[mes] > tip - 80.0]
+    F, A, Y = field(frame, "F"), field(frame, "A"), field(frame, "Y")
+    assert centroid(frame, "F")[2] > 0.7 * tip  # AER-FGF: distal
+    assert F[distal].mean() > 1e3 * F[proximal].mean()
     assert A[proximal].mean() > 10.0 * A[distal].mean()  # RA high proximally, cleared distally
-    assert field(frame, "Y")[distal].mean() > 10.0 * field(frame, "Y")[proximal].mean()  # by CYP26B1
+    assert Y[distal].mean() > 1e3 * Y[proximal].mean()  # ... by CYP26B1, made on FGF signalling
     assert centroid(frame, "M")[2] < 0.0  # MEIS: proximal
