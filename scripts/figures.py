@@ -9,7 +9,7 @@ renders the last frame:
 * ``limb_growth``: the mid-plane y = 0 with its mesh at t = 0 and at the end (after the
   remeshes), coloured by AER-FGF;
 * ``limb_network``: the grown bud at the end, six of its 15 species on the mid-plane
-  y = 0 (``limb_network_midplane.png``) and on the outer surface of the mesenchyme seen
+  y = 0 (``limb_network.png``) and on the outer surface of the mesenchyme seen
   from dorsal (``limb_network_surface.png``);
 * ``lung_growth``: ``ngorgano.render`` of every frame as a GIF (one colour scale across its
   remeshes) and ``ngorgano.plot_history`` of its history.
@@ -122,7 +122,7 @@ def _network_panels(mesh: pv.DataSet, png: Path, view) -> None:
 def limb_network(run: Path, png: Path) -> None:
     mesh = read_frame(run)
     cut = mesh.slice(normal="y", origin=(0.0, 0.0, 0.0))
-    _network_panels(cut, png.with_name("limb_network_midplane.png"), lambda p: p.view_xz())
+    _network_panels(cut, png, lambda p: p.view_xz())
     mes = region_cells(mesh, "mesenchyme").extract_surface(algorithm="dataset_surface")
     _network_panels(
         mes, png.with_name("limb_network_surface.png"), lambda p: p.view_vector((0.25, -1.0, 0.35))
