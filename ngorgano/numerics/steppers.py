@@ -401,6 +401,8 @@ class ImplicitEulerNewton(_MilneEstimate):
         # unknowns: free dofs of the compound space, minus each species' prescribed vertices
         fixed = [np.flatnonzero(~np.array(list(self.fes.FreeDofs()), bool))]
         fixed += [i * disc.nv + dofs for i, (dofs, _) in enumerate(disc.dirichlet)]
+        # a species restricted to a tissue has no equation outside it: not an unknown there
+        fixed += [i * disc.nv + inactive for i, inactive in enumerate(disc.inactive)]
         self.free = bit_array(self.fes.ndof, np.concatenate(fixed))
         self.nv = disc.nv
         self.ns = len(model.species)
