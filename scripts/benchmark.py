@@ -393,13 +393,14 @@ def scaling(sizes=(0.12, 0.075, 0.058, 0.045), steps=20):
 
 # ----------------------------------------------------------------------------- limb network
 
-#: limb_network meshes: (maxh, surface_maxh; 0: the default) -> about this many tetrahedra (ectoderm 20 µm)
+#: limb_network meshes: (maxh, surface_maxh; 0: the default) -> about this many tetrahedra (ectoderm 20 µm;
+#: measured: 25k 24,784, 100k 108,636, 250k 212,114, 500k 416,969; (12, 5.7) gave 626,200)
 NETWORK_MESHES = {
     "25k": (50.0, 0.0),
     "100k": (25.0, 12.0),
     "250k": (19.0, 9.0),
     "500k": (15.0, 7.2),
-    "1M": (12.0, 5.7),
+    "1M": (10.2, 4.85),
 }
 
 
