@@ -1,4 +1,4 @@
-"""Helpers for tests that run the ``ngorgano`` command in a subprocess."""
+"""Helpers for tests that run the ``ngorgano`` command in a subprocess and read its frames."""
 
 from __future__ import annotations
 
@@ -37,3 +37,24 @@ def read_history(path: Path) -> tuple[list[str], dict[str, list[float]]]:
         rows = list(reader)
         columns = list(reader.fieldnames or [])
     return columns, {c: [float(r[c]) for r in rows] for c in columns}
+
+
+def domain_vertices(frame, name: str):
+    """Vertices of the cells of one region of a frame (its closure, interfaces included)."""
+    import numpy as np
+    import pyvista as pv
+
+    from ngorgano.io import field_strings
+
+    names = field_strings(frame.field_data)
+    cells = np.flatnonzero(frame.cell_data["region"] == names.index(name))
+    return np.unique(frame.cells_dict[pv.CellType.TETRA][cells])
+
+
+def centroid(frame, field: str):
+    """The centroid of a species in a frame, weighted by its vertex values (0 where it does
+    not live)."""
+    import numpy as np
+
+    c = np.nan_to_num(frame.point_data[field])
+    return (frame.points * c[:, None]).sum(axis=0) / c.sum()

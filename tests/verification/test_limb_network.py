@@ -20,27 +20,16 @@ import sys
 import numpy as np
 import pytest
 import pyvista as pv
+from clitools import centroid, domain_vertices
 
-from ngorgano.io import field_strings, read_frame
+from ngorgano.io import read_frame
 
 pytestmark = pytest.mark.slow
-
-
-def domain_vertices(frame: pv.UnstructuredGrid, name: str) -> np.ndarray:
-    """Vertices of the cells of one region (its closure, interfaces included)."""
-    names = field_strings(frame.field_data)
-    cells = np.flatnonzero(frame.cell_data["region"] == names.index(name))
-    return np.unique(frame.cells_dict[pv.CellType.TETRA][cells])
 
 
 def field(frame: pv.UnstructuredGrid, name: str) -> np.ndarray:
     """A species at every vertex, 0 where it does not live (NaN in the frame)."""
     return np.nan_to_num(frame.point_data[name])
-
-
-def centroid(frame: pv.UnstructuredGrid, name: str) -> np.ndarray:
-    c = field(frame, name)
-    return (frame.points * c[:, None]).sum(axis=0) / c.sum()
 
 
 def grem1_domain(frame: pv.UnstructuredGrid) -> np.ndarray:

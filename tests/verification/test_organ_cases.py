@@ -12,8 +12,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 import pyvista as pv
+from clitools import centroid, domain_vertices
 
-from ngorgano.io import field_strings, read_frame
+from ngorgano.io import read_frame
 
 
 def run(case: str, out: Path, *overrides: str) -> pv.UnstructuredGrid:
@@ -26,14 +27,6 @@ def run(case: str, out: Path, *overrides: str) -> pv.UnstructuredGrid:
     )
     assert proc.returncode == 0, proc.stderr
     return read_frame(out)
-
-
-def domain_vertices(frame: pv.UnstructuredGrid, name: str) -> np.ndarray:
-    """Vertices of the cells of one region (its closure, interfaces included)."""
-    names = field_strings(frame.field_data)
-    cells = np.flatnonzero(frame.cell_data["region"] == names.index(name))
-    conn = frame.cells_dict[pv.CellType.TETRA][cells]
-    return np.unique(conn)
 
 
 @pytest.fixture(scope="module")
@@ -58,11 +51,6 @@ def test_lung_receptor_lives_only_in_the_epithelium_and_forms_spots(lung):
     assert R[epi].min() < 0.3
     L = lung.point_data["L"]
     assert np.isfinite(L).all() and L.min() > 0
-
-
-def centroid(frame: pv.UnstructuredGrid, field: str) -> np.ndarray:
-    c = np.nan_to_num(frame.point_data[field])
-    return (frame.points * c[:, None]).sum(axis=0) / c.sum()
 
 
 def test_limb_sources_sit_at_the_distal_rim_and_the_posterior_side(limb):
