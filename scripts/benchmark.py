@@ -334,18 +334,22 @@ def pattern(spec=PATTERN):
 # ----------------------------------------------------------------------------- scaling
 
 
-def scaling_worker(maxh: float, steps: int, linear: str = "direct") -> dict:
-    """In a fresh process: time per ROS2 step at fixed dt on the Turing model."""
-    case = ngorgano.load_case("turing_sphere", [f"geometry.maxh={maxh}", f"solver.linear='{linear}'"])
-    mesh = ngorgano.build_mesh(case.geometry)
-    sim = ngorgano.Simulation(case, mesh=mesh)
+def step_times(sim, h: float, steps: int) -> list[float]:
+    """Wall times of ``steps + 1`` fixed steps of size ``h`` of the scheme from the initial state."""
     u = sim.u
     times = []
-    h = 1e-3
     for k in range(steps + 1):
         t0 = time.perf_counter()
         u = sim.scheme.step(k * h, h, u).u
         times.append(time.perf_counter() - t0)
+    return times
+
+
+def scaling_worker(maxh: float, steps: int, linear: str = "direct") -> dict:
+    """In a fresh process: time per ROS2 step at fixed dt on the Turing model."""
+    case = ngorgano.load_case("turing_sphere", [f"geometry.maxh={maxh}", f"solver.linear='{linear}'"])
+    mesh = ngorgano.build_mesh(case.geometry)
+    times = step_times(ngorgano.Simulation(case, mesh=mesh), 1e-3, steps)
     per = statistics.median(times[1:])  # the first step factorizes
     rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     return {
@@ -394,7 +398,7 @@ def scaling(sizes=(0.12, 0.075, 0.058, 0.045), steps=20):
 # ----------------------------------------------------------------------------- limb network
 
 #: limb_network meshes: (maxh, surface_maxh; 0: the default) -> about this many tetrahedra (ectoderm 20 µm;
-#: measured: 25k 24,784, 100k 108,636, 250k 212,114, 500k 416,969; (12, 5.7) gave 626,200)
+#: measured: 25k 24,784, 100k 108,636, 250k 212,114, 500k 416,969, 1M 878,701; (12, 5.7) gave 626,200)
 NETWORK_MESHES = {
     "25k": (50.0, 0.0),
     "100k": (25.0, 12.0),
@@ -424,14 +428,7 @@ def network_worker(size: str, steps: int, scheme: str) -> dict:
     t0 = time.perf_counter()
     mesh = ngorgano.build_mesh(case.geometry)
     mesh_s = time.perf_counter() - t0
-    sim = ngorgano.Simulation(case, mesh=mesh)
-    u = sim.u
-    h = 0.1
-    times = []
-    for k in range(steps + 1):
-        t0 = time.perf_counter()
-        u = sim.scheme.step(k * h, h, u).u
-        times.append(time.perf_counter() - t0)
+    times = step_times(ngorgano.Simulation(case, mesh=mesh), 0.1, steps)
     ns = len(case.species)
     return {
         "size": size,
@@ -472,8 +469,9 @@ def ceiling(sizes=("250k", "500k", "1M"), steps=3):
 
 def network(size: str = "100k", t_end: float | None = None):
     """The whole growing limb_network run at about ``size`` tetrahedra, with the default
-    settings, in this process; the semi-implicit and Newton baselines per step (each in a
-    fresh process on the same first mesh), extrapolated to the run."""
+    settings, in this process; then the semi-implicit scheme per step (in a fresh process,
+    on the fixed first mesh), extrapolated to the run at its stability limit. (``newton``
+    does not run on a growing domain, and its coupled matrix of this case does not factorize.)"""
     maxh, surface = NETWORK_MESHES[size]
     overrides = [f"geometry.maxh={maxh}", f"geometry.surface_maxh={surface}"]
     if t_end is not None:
