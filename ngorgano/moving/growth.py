@@ -41,8 +41,11 @@ from ..numerics.model import GrowthModel, Model
 from ..shapes.geometry import vertex_normals
 
 #: up to this many unknowns the elastic mesh-motion matrix (constant: it lives on the
-#: reference mesh) is factorized once; beyond, CG from the previous solution is cheaper
-DIRECT_ELASTIC_DOFS = 60_000
+#: reference mesh) is factorized once; beyond, CG from the previous solution. Measured on
+#: limb_network: at 68k unknowns (100k tetrahedra) a solve takes 83 ms against CG's 240 ms
+#: (80 iterations), the factor 1 s and 170 MB; at 131k (212k tetrahedra) 155 ms, 40 s and
+#: 460 MB. Beyond that the factor's time and memory grow faster than a run saves.
+DIRECT_ELASTIC_DOFS = 150_000
 MOTION_MAXITER = 10_000  # CG iterations of the elastic mesh motion before a direct solve
 
 

@@ -55,6 +55,12 @@ CG_ALWAYS_UNTIL = 5.0
 CG_FIRST_UNTIL = 1e3
 LAZY_USES = 16
 CG_MAXITER = 5000
+#: CG stops at this residual relative to the first: for a state (semi-implicit Euler's
+#: u_{n+1}), 1e-14 (1e-12 with ``linear = "cg"``); for a rate (a stage of ROS2, whose error
+#: enters u only times h), RATE_TOL. Either way the solution conserves mass to rounding
+#: (``_System._conserve``).
+STATE_TOL = {"direct": 1e-14, "cg": 1e-12}
+RATE_TOL = 1e-10
 LARGE_MESH = 15_000  # vertices
 
 
@@ -351,8 +357,9 @@ class Discretization:
         The returned function maps ``(b, g)`` to ``x`` with :math:`(M_L + cK)x = b` on the
         free vertices and ``x = g`` on the Dirichlet vertices. Systems are cached by
         (c, Dirichlet set). With ``linear = "direct"`` a system is factorized only once it
-        has proved long-lived: its first solves use Jacobi-preconditioned CG (to 1e-14, so
-        mass stays exact), and systems that are nearly diagonal never factorize.
+        has proved long-lived: its first solves use Jacobi-preconditioned CG (to ``STATE_TOL``,
+        or ``RATE_TOL`` when called with ``rate=True``; corrected so mass stays exact), and
+        systems that are nearly diagonal never factorize.
         """
         key = self._system_key(c, species)
         if key not in self._cache:
@@ -387,12 +394,13 @@ class _System:
         return inv
 
     def _cg(self):
-        tol = 1e-12 if self.disc.linear == "cg" else 1e-14
         return self.disc.ngs.la.CGSolver(
-            self.mat, self.mat.CreateSmoother(self.free), tol=tol, maxiter=CG_MAXITER
+            self.mat, self.mat.CreateSmoother(self.free), tol=STATE_TOL[self.disc.linear], maxiter=CG_MAXITER
         )
 
-    def __call__(self, b: np.ndarray, g: np.ndarray | None = None) -> np.ndarray:
+    def __call__(self, b: np.ndarray, g: np.ndarray | None = None, rate: bool = False) -> np.ndarray:
+        """x with (M_L + cK)x = b on the free vertices and x = g on the Dirichlet ones; ``rate``:
+        x is a rate (an increment), which CG need only solve to ``RATE_TOL``."""
         disc, dofs = self.disc, self.dofs
         self.uses += 1
         if (
@@ -412,14 +420,30 @@ class _System:
         else:
             r = b
         self.rhs.FV().NumPy()[:] = r
+        if not self.direct:
+            self.inv.tol = RATE_TOL if rate else STATE_TOL[disc.linear]
         with parallel():
             self.sol.data = self.inv * self.rhs
         if not self.direct and not cg_converged(self.inv) and np.isfinite(r).all():
             self._not_converged()
         x[:] += self.sol.FV().NumPy()
+        if not self.direct:
+            self._conserve(x, r)
         if len(dofs):
             x[dofs] = g if g is not None else 0.0
         return x
+
+    def _conserve(self, x: np.ndarray, r: np.ndarray) -> None:
+        r"""Make a CG solution conserve mass to rounding: with the residual
+        :math:`\rho = r - (M_L + cK)s` of the CG solution :math:`s`, adding
+        :math:`M_L^{-1}\rho` on the free vertices gives :math:`\sum_v m_v x_v = \sum_v r_v`
+        (the columns of K sum to zero), and the solution stays within the CG tolerance."""
+        self.rhs.data = self.mat * self.sol
+        rho = r - self.rhs.FV().NumPy()
+        m = self.disc.species_mass[self.species]
+        where = m > 0
+        where[self.dofs] = False
+        x += np.divide(rho, m, out=np.zeros_like(rho), where=where)
 
     def _not_converged(self) -> None:
         """A CG solve stopped at its iteration limit: factorize and solve again (``linear =
@@ -499,6 +523,48 @@ def _with(dofs: np.ndarray, g: np.ndarray, n: int) -> np.ndarray:
     return x
 
 
+def dependency_blocks(pattern: np.ndarray) -> list[np.ndarray]:
+    """The strongly connected components of the graph "species i depends on species j"
+    (``pattern[i, j]``), each after the components it depends on (Tarjan's algorithm).
+
+    Ordered so, the Jacobian is block lower triangular.
+    """
+    n = len(pattern)
+    index = [-1] * n
+    low = [0] * n
+    on_stack = [False] * n
+    stack: list[int] = []
+    blocks: list[np.ndarray] = []
+    counter = 0
+
+    def visit(v: int) -> None:
+        nonlocal counter
+        index[v] = low[v] = counter
+        counter += 1
+        stack.append(v)
+        on_stack[v] = True
+        for w in np.flatnonzero(pattern[v]):
+            if index[w] < 0:
+                visit(int(w))
+                low[v] = min(low[v], low[w])
+            elif on_stack[w]:
+                low[v] = min(low[v], index[w])
+        if low[v] == index[v]:  # v is the root of a component: it is complete on the stack
+            block = []
+            while True:
+                w = stack.pop()
+                on_stack[w] = False
+                block.append(w)
+                if w == v:
+                    break
+            blocks.append(np.array(sorted(block), np.int64))
+
+    for v in range(n):
+        if index[v] < 0:
+            visit(v)
+    return blocks
+
+
 class VertexKinetics:
     """Reactions and boundary fluxes as vertex-local rates, with their Jacobian.
 
@@ -534,6 +600,12 @@ class VertexKinetics:
                     self.jac_terms.append((i, j, d, k))
         self.empty = not self.terms
         self.diagonal = all(i == j for i, j, _, _ in self.jac_terms)
+        #: where the Jacobian can be non-zero, and the blocks of species that depend on
+        #: each other (see :func:`dependency_blocks`)
+        self.pattern = np.zeros((ns, ns), bool)
+        for i, j, _, _ in self.jac_terms:
+            self.pattern[i, j] = True
+        self.blocks = dependency_blocks(self.pattern)
         # Dirichlet vertices of each species: their rates are prescribed, not computed
         self.masks = [d[0] for d in disc.dirichlet]
         self.refresh()
@@ -552,8 +624,8 @@ class VertexKinetics:
         # region("R") in the equation of species i: see Discretization.region_weights
         self.region_values = [disc.region_weights(i) if self.uses_regions else {} for i in range(self.ns)]
 
-    def _env(self, t: float, u: np.ndarray) -> dict:
-        env = self.disc.env(t)
+    def _env(self, t: float, u: np.ndarray, verts: np.ndarray | slice = slice(None)) -> dict:
+        env = self.disc.env(t, verts)
         env.update(zip(self.names, u, strict=True))
         return env
 
@@ -569,20 +641,37 @@ class VertexKinetics:
                 out[i] += val if w is None else w * val
         return out
 
-    def live_jacobian(self, t: float, u: np.ndarray) -> np.ndarray:
+    def live_jacobian(self, t: float, u: np.ndarray, vertices: np.ndarray | None = None) -> np.ndarray:
         """:meth:`jacobian` with each species absent where it does not live (its rows and
         columns zero at the vertices outside its domain)."""
-        jac = self.jacobian(t, u)
+        jac = self.jacobian(t, u, vertices)
         for i, inactive in enumerate(self.disc.inactive):
-            jac[inactive, i, :] = 0.0
-            jac[inactive, :, i] = 0.0
+            where = inactive if vertices is None else np.isin(vertices, inactive)
+            jac[where, i, :] = 0.0
+            jac[where, :, i] = 0.0
         return jac
 
-    def jacobian(self, t: float, u: np.ndarray) -> np.ndarray:
-        """∂f/∂u at every vertex, shape (nv, ns, ns); Dirichlet rows are zero."""
+    def jacobian(self, t: float, u: np.ndarray, vertices: np.ndarray | None = None) -> np.ndarray:
+        """∂f/∂u at every vertex (or at ``vertices`` only, then ``u`` is the state there),
+        shape (nv, ns, ns); Dirichlet rows are zero."""
+        verts = slice(None) if vertices is None else vertices
         jac = np.zeros((u.shape[1], self.ns, self.ns))
         if self.empty:
             return jac
+        env = self._env(t, u, verts)
+        with np.errstate(all="ignore"):
+            for i, j, d, k in self.jac_terms:
+                w = self.weights[k]
+                regions = self.region_values[i]
+                if vertices is not None:
+                    w = None if w is None else w[verts]
+                    regions = {r: v[verts] for r, v in regions.items()}
+                val = d.numpy(env, regions)
+                jac[:, i, j] += val if w is None else w * val
+        for i, dofs in enumerate(self.masks):
+            if len(dofs):
+                jac[dofs if vertices is None else np.isin(vertices, dofs), i, :] = 0.0
+        return jac
         env = self._env(t, u)
         with np.errstate(all="ignore"):
             for i, j, d, k in self.jac_terms:

@@ -171,21 +171,16 @@ class ModeLimiter:
         if kin.empty:
             self.sigma_max, self._top = -math.inf, None
             return
-        jac = kin.live_jacobian(t, u)
-        ns = len(self.D)
-        if ns > 2 and len(jac) > SAMPLE:
+        ns, nv = len(self.D), u.shape[1]
+        if ns > 2 and nv > SAMPLE:
             pick = np.unique(
                 np.concatenate(
-                    [
-                        np.linspace(0, len(jac) - 1, SAMPLE).astype(np.int64),
-                        u.argmax(axis=1),
-                        u.argmin(axis=1),
-                    ]
+                    [np.linspace(0, nv - 1, SAMPLE).astype(np.int64), u.argmax(axis=1), u.argmin(axis=1)]
                 )
             )
+            jac = kin.live_jacobian(t, u[:, pick], pick)
         else:
-            pick = np.arange(len(jac))
-        jac = jac[pick]
+            jac = kin.live_jacobian(t, u)
         jac[~np.isfinite(jac)] = 0.0
         sigma, _ = fastest_modes(jac, self.D, self.q)
         order = np.argsort(sigma)[::-1][:TOP_VERTICES]

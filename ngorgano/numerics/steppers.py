@@ -208,6 +208,54 @@ class Scheme(ABC):
         ]
 
 
+class ReactionFactor:
+    r"""The reaction factor :math:`I - \gamma h J` of W at every vertex, solved block by block.
+
+    The species are split into the strongly connected components of their dependency graph
+    (:attr:`VertexKinetics.blocks`, dependencies first), so :math:`I - \gamma h J` is block
+    lower triangular and
+
+    .. math:: (I - \gamma h J_{BB})\, z_B = r_B + \gamma h \sum_{C \prec B} J_{BC}\, z_C
+
+    needs only the inverses of the diagonal blocks: for ``limb_network`` one of 8 species, one
+    of 3 and four single ones instead of one of 15 (at 22k vertices 0.04 s instead of 0.12 s).
+
+    Parameters
+    ----------
+    jac
+        (nv, ns, ns) Jacobians of the vertex kinetics.
+    gh
+        γh.
+    blocks
+        Index arrays of the species of each block, each block after those it depends on.
+    pattern
+        (ns, ns) where J can be non-zero.
+    """
+
+    def __init__(self, jac: np.ndarray, gh: float, blocks: list[np.ndarray], pattern: np.ndarray):
+        ns = jac.shape[1]
+        self.steps = []
+        done = np.zeros(ns, bool)
+        for idx in blocks:
+            w = -gh * jac[:, idx][:, :, idx]
+            w[:, np.arange(len(idx)), np.arange(len(idx))] += 1.0
+            inverse = 1.0 / w[:, 0, 0] if len(idx) == 1 else np.linalg.inv(w)
+            coupled = np.flatnonzero(done & pattern[idx].any(axis=0))
+            coupling = gh * jac[:, idx][:, :, coupled] if len(coupled) else None
+            self.steps.append((idx, inverse, coupled, coupling))
+            done[idx] = True
+
+    def solve(self, rhs: np.ndarray) -> np.ndarray:
+        """z with (I - γh J) z = rhs at every vertex; ``rhs`` and z are (ns, nv)."""
+        z = np.empty_like(rhs)
+        for idx, inverse, coupled, coupling in self.steps:
+            r = rhs[idx]
+            if coupling is not None:
+                r = r + np.einsum("vbc,cv->bv", coupling, z[coupled])
+            z[idx] = r * inverse if inverse.ndim == 1 else np.einsum("vij,jv->iv", inverse, r)
+        return z
+
+
 class _MilneEstimate(Scheme):
     """First-order schemes: local error from the difference to a linear extrapolation.
 
@@ -252,19 +300,16 @@ class ROS2(Scheme):
     def gamma(self) -> float:
         return self.variants[self.variant]
 
-    def _w_solve(self, gh: float, jinv: np.ndarray | None, rhs: np.ndarray, fixed: list) -> np.ndarray:
+    def _w_solve(
+        self, gh: float, reaction: ReactionFactor | None, rhs: np.ndarray, fixed: list
+    ) -> np.ndarray:
         """Solve W k = rhs with W = (I - γh J_f)(I - γh J_D): reactions first, then diffusion."""
         disc = self.disc
-        if jinv is None:
-            z = rhs.copy()
-        elif jinv.ndim == 2:  # diagonal reactions: (ns, nv) of 1/(1 - gh J_ii)
-            z = rhs * jinv
-        else:
-            z = np.einsum("vij,jv->iv", jinv, rhs)
+        z = rhs.copy() if reaction is None else reaction.solve(rhs)
         gh = _ladder_ceil(gh)
         for i, d in enumerate(self.D):
             if d > 0:
-                z[i] = disc.solver(gh * d, i)(disc.species_mass[i] * z[i], fixed[i])
+                z[i] = disc.solver(gh * d, i)(disc.species_mass[i] * z[i], fixed[i], rate=True)
             elif fixed[i] is not None:
                 z[i, disc.dirichlet[i][0]] = fixed[i]
         return z
@@ -292,21 +337,14 @@ class ROS2(Scheme):
         f1 = self.rhs(t, u) if moved is None else self.per_new_mass(moved.reaction + moved.diffusion)
         u = u0
         kin = self.kinetics
-        jinv = None
-        if not kin.empty:
-            jac = kin.jacobian(t, u)
-            if kin.diagonal:
-                jinv = 1.0 / (1.0 - gh * np.einsum("vii->iv", jac))
-            else:
-                eye = np.eye(kin.ns)
-                jinv = np.linalg.inv(eye[None] - gh * jac)
+        reaction = None if kin.empty else ReactionFactor(kin.jacobian(t, u), gh, kin.blocks, kin.pattern)
         targets = self.dirichlet_targets(t + h)
         rates = [
             None if g is None else (g - u[i, self.disc.dirichlet[i][0]]) / h for i, g in enumerate(targets)
         ]
-        k1 = self._w_solve(gh, jinv, f1, rates)
+        k1 = self._w_solve(gh, reaction, f1, rates)
         f2 = self.rhs(t + h, u + h * k1) - 2.0 * k1
-        k2 = self._w_solve(gh, jinv, f2, [None if r is None else -r for r in rates])
+        k2 = self._w_solve(gh, reaction, f2, [None if r is None else -r for r in rates])
         u_new = u + h * (1.5 * k1 + 0.5 * k2)
         return StepResult(u_new, 0.5 * h * (k1 + k2))
 

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from ngorgano import Case
-from ngorgano.numerics.discretization import Discretization
+from ngorgano.numerics.discretization import RATE_TOL, STATE_TOL, Discretization
 from ngorgano.numerics.model import build_model
 from ngorgano.shapes.geometry import build_mesh
 
@@ -36,6 +36,18 @@ def test_stiffness_annihilates_constants_and_integrates_linear_gradients(disc):
     assert x @ disc.apply_stiffness(x) == pytest.approx(2.0, rel=1e-12)
 
 
+def dense_solve(disc, c, b, dofs=None, g=None):
+    """(M_L + cK)x = b on the free vertices, x = g on ``dofs``, by a dense solve."""
+    dofs = np.zeros(0, np.int64) if dofs is None else dofs
+    g = np.zeros(0) if g is None else g
+    a = np.diag(disc.mass) + c * np.column_stack([disc.apply_stiffness(e) for e in np.eye(disc.nv)])
+    free = np.setdiff1d(np.arange(disc.nv), dofs)
+    x = np.zeros(disc.nv)
+    x[dofs] = g
+    x[free] = np.linalg.solve(a[np.ix_(free, free)], b[free] - a[np.ix_(free, dofs)] @ g)
+    return x
+
+
 def test_solver_keeps_dirichlet_values_and_solves_the_free_part(disc):
     c = 0.3
     solve = disc.solver(c, 0)
@@ -45,9 +57,23 @@ def test_solver_keeps_dirichlet_values_and_solves_the_free_part(disc):
     b = disc.mass * np.cos(disc.points[:, 1])
     x = solve(b, g)
     np.testing.assert_allclose(x[dofs], g)
-    residual = disc.mass * x + c * disc.apply_stiffness(x) - b
-    free = np.setdiff1d(np.arange(disc.nv), dofs)
-    assert np.abs(residual[free]).max() < 1e-10
+    exact = dense_solve(disc, c, b, dofs, g)
+    assert np.abs(x - exact).max() < 10 * STATE_TOL["direct"] * np.abs(exact).max()
+    x = solve(b, g, rate=True)  # a rate (ROS2's stages) is solved to RATE_TOL only
+    assert 10 * STATE_TOL["direct"] * np.abs(exact).max() < np.abs(x - exact).max()
+    assert np.abs(x - exact).max() < 10 * RATE_TOL * np.abs(exact).max()
+
+
+def test_cg_solutions_conserve_mass_to_rounding(disc):
+    """Stopped at RATE_TOL, a CG solution is corrected so that sum(m x) = sum(b) exactly:
+    M_L + cK maps mass to mass (the columns of K sum to zero)."""
+    rng = np.random.default_rng(3)
+    b = disc.mass * rng.random(disc.nv)
+    for c in (0.01, 0.3):
+        x = disc.solver(c, 1)(b, rate=True)  # species 1 has no Dirichlet vertices
+        assert abs((disc.mass * x).sum() - b.sum()) < 1e-14 * b.sum()
+        error = np.abs(x - dense_solve(disc, c, b)).max()
+        assert 1e-14 * np.abs(x).max() < error < 10 * RATE_TOL * np.abs(x).max()
 
 
 def test_long_lived_systems_are_factorized_once_and_agree_with_cg(disc):
@@ -61,8 +87,10 @@ def test_long_lived_systems_are_factorized_once_and_agree_with_cg(disc):
     for _ in range(LAZY_USES):
         last = disc.solver(c, 1)(b)  # the last of these is the direct solve
     assert disc.factorizations == before + 1
-    # CG stops at a relative residual of 1e-14 and cond(M_L + cK) < 1e3: agreement to 1e-12
-    np.testing.assert_allclose(first, last, rtol=0, atol=1e-12)
+    # CG stops at a relative residual of 1e-14: the error is at most cond(M_L + cK) times that
+    cond = 1 + c * disc.stiffness_bound
+    assert np.abs(first - last).max() < cond * STATE_TOL["direct"] * np.abs(last).max()
+    assert np.abs(last - dense_solve(disc, c, b)).max() < 1e-13 * np.abs(last).max()
     disc.solver(c, 1)(b)
     assert disc.factorizations == before + 1
 
@@ -74,8 +102,7 @@ def test_nearly_diagonal_systems_never_factorize(disc):
     for _ in range(40):
         x = disc.solver(c, 1)(b)
     assert disc.factorizations == before
-    residual = disc.mass * x + c * disc.apply_stiffness(x) - b
-    assert np.abs(residual).max() < 1e-13 * np.abs(b).max()
+    assert np.abs(x - dense_solve(disc, c, b)).max() < 10 * STATE_TOL["direct"] * np.abs(x).max()
 
 
 @pytest.fixture(scope="module")
@@ -199,5 +226,61 @@ def test_a_cg_solve_at_its_iteration_limit_is_an_error_with_linear_cg(monkeypatc
     message = str(info.value)
     assert message.startswith("t = 0: the CG solve of M_L + ")
     assert "did not converge in 2 iterations (relative residual " in message
-    assert message.endswith("> 1e-12); try solver.linear = 'direct'")
+    assert message.endswith("> 1e-10); try solver.linear = 'direct'")  # a ROS2 stage: a rate
     assert info.value.t == 0.0 and info.value.species in ("L", "R", "C")
+
+
+def test_dependency_blocks_are_the_cycles_in_dependency_order():
+    from ngorgano.numerics.discretization import dependency_blocks
+
+    # 0 <-> 1 (a complex and its ligand), 2 made from 1, 3 <-> 4 made from 2, 5 alone
+    pattern = np.eye(6, dtype=bool)
+    for i, j in [(0, 1), (1, 0), (2, 1), (3, 2), (3, 4), (4, 3)]:
+        pattern[i, j] = True
+    blocks = [b.tolist() for b in dependency_blocks(pattern)]
+    assert sorted(blocks) == [[0, 1], [2], [3, 4], [5]]
+    position = {s: k for k, b in enumerate(blocks) for s in b}
+    assert position[1] < position[2] < position[3]  # what a block depends on comes first
+
+
+def test_the_block_reaction_factor_solves_the_full_system():
+    from ngorgano.numerics.discretization import dependency_blocks
+    from ngorgano.numerics.steppers import ReactionFactor
+
+    rng = np.random.default_rng(5)
+    ns, nv, gh = 7, 50, 0.3
+    pattern = np.eye(ns, dtype=bool)
+    for i, j in [(0, 1), (1, 0), (2, 1), (3, 2), (3, 4), (4, 3), (4, 5), (5, 3), (6, 0), (6, 4)]:
+        pattern[i, j] = True
+    jac = rng.normal(size=(nv, ns, ns)) * pattern
+    rhs = rng.normal(size=(ns, nv))
+    z = ReactionFactor(jac, gh, dependency_blocks(pattern), pattern).solve(rhs)
+    exact = np.linalg.solve(np.eye(ns) - gh * jac, rhs.T[:, :, None])[:, :, 0].T
+    assert np.abs(z - exact).max() < 1e-12 * np.abs(exact).max()
+
+
+def test_the_jacobian_at_some_vertices_is_that_of_the_whole_mesh_there(two_tissues):
+    """Sampled evaluation (the growth-rate analysis): fluxes, region() and a restricted species."""
+    mesh, _ = two_tissues
+    from ngorgano.numerics.discretization import VertexKinetics
+
+    case = Case.from_dict(
+        {
+            "geometry": {"kind": "sphere"},
+            "parameters": {"k": 2.0},
+            "species": {
+                "R": {"region": "core"},
+                "L": {"boundary": {"surface": {"flux": "L^2 + y*L"}}},
+            },
+            "reactions": {"R": "-k*R*L + region('core')*x*L^2", "L": "R*L - L^3*z"},
+            "time": {"t_end": 1.0},
+        }
+    )
+    model = build_model(case, tuple(mesh.GetBoundaries()), tuple(mesh.GetMaterials()))
+    kin = VertexKinetics(Discretization(mesh, model))
+    rng = np.random.default_rng(2)
+    u = 0.5 + rng.random((2, kin.disc.nv))
+    pick = np.unique(rng.integers(0, kin.disc.nv, 40))
+    full = kin.live_jacobian(0.3, u)
+    assert np.abs(full).max() > 0
+    np.testing.assert_array_equal(kin.live_jacobian(0.3, u[:, pick], pick), full[pick])
