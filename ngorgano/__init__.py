@@ -35,6 +35,7 @@ from .linearization import TuringReport, turing
 from .runs.observers import Snapshots
 from .runs.simulation import Observer, Simulation
 from .views import plot_history, render
+from .sweeps import sweep  # Dask is imported only when a sweep runs
 
 __version__ = "0.1.0"
 
@@ -64,5 +65,6 @@ __all__ = [
     "plot_history",
     "render",
     "run",
+    "sweep",
     "turing",
 ]

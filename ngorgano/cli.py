@@ -1,7 +1,8 @@
 """The ``ngorgano`` command: a thin renderer over the public API.
 
-Exit codes: 0 success, 2 invalid case (or geometry), 3 numerical failure, 4 the run
-directory could not be written (disk full, ...); 130 or 143 when
+Exit codes: 0 success, 2 invalid case (or geometry, or sweep file), 3 numerical failure, 4
+the run directory could not be written (disk full, ...) or some members of a sweep failed;
+130 or 143 when
 Ctrl-C or SIGTERM stopped a run (``run.json`` says so; ``--resume`` continues it).
 """
 
@@ -92,11 +93,39 @@ def _parser() -> argparse.ArgumentParser:
     )
     rd.add_argument("--size", default="1024x768", help="WIDTHxHEIGHT in pixels (default 1024x768)")
     rd.add_argument("--debug", action="store_true", help="show tracebacks")
-    pl = sub.add_parser("plot", help="PNG plots of history.csv: masses, volume and area, quality, step size")
-    pl.add_argument("run", type=Path, help="run directory")
-    pl.add_argument("--out", type=Path, help="PNG file (default: RUN/history.png)")
+    pl = sub.add_parser(
+        "plot",
+        help="PNG plots of a run's history.csv (masses, volume and area, quality, step size), "
+        "or of a sweep's metric over its varied keys",
+    )
+    pl.add_argument("run", type=Path, help="run directory, or sweep directory")
+    pl.add_argument("--out", type=Path, help="PNG file (default: RUN/history.png, or SWEEP/plot.png)")
+    pl.add_argument("--metric", help="a sweep: the column to draw (default: the sweep file's [plot])")
+    pl.add_argument("--x", help="a sweep: the varied key along x")
+    pl.add_argument("--y", help="a sweep: a second varied key (a map)")
     pl.add_argument("--size", default="1100x750", help="WIDTHxHEIGHT in pixels (default 1100x750)")
     pl.add_argument("--debug", action="store_true", help="show tracebacks")
+    sw = sub.add_parser("sweep", help="run a parameter sweep on Dask (needs ngorgano[sweep])")
+    sw.add_argument("sweep", type=Path, help="the sweep file (.toml)")
+    sw.add_argument("--out", type=Path, required=True, help="sweep directory (running again continues it)")
+    sw.add_argument(
+        "--workers",
+        type=int,
+        default=None,
+        help="worker processes of the local cluster (default: one per core)",
+    )
+    sw.add_argument("--scheduler", metavar="ADDRESS", help="a running Dask scheduler, e.g. tcp://host:8786")
+    sw.add_argument("--retry-failed", action="store_true", help="run members that failed before again")
+    sw.add_argument(
+        "--set",
+        dest="overrides",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="override a case key of every member, e.g. --set time.t_end=1",
+    )
+    sw.add_argument("--quiet", action="store_true", help="no progress line")
+    sw.add_argument("--debug", action="store_true", help="show tracebacks")
     ls = sub.add_parser("list", help="built-in cases and geometry kinds")
     ls.add_argument("--debug", action="store_true", help="show tracebacks")
     return p
@@ -362,8 +391,51 @@ def _cmd_render(args) -> int:
 def _cmd_plot(args) -> int:
     from .views import parse_size, plot_history
 
+    if (args.run / "sweep.json").is_file():
+        from .sweeps.plot import plot_sweep
+
+        print(f"wrote {plot_sweep(args.run, args.out, metric=args.metric, x=args.x, y=args.y)}")
+        return EXIT_OK
     print(f"wrote {plot_history(args.run, args.out, parse_size(args.size))}")
     return EXIT_OK
+
+
+def _cmd_sweep(args) -> int:
+    try:
+        from .sweeps import sweep
+    except ImportError as exc:
+        raise CaseError(
+            f'sweep: needs Dask ({exc.name} is not installed): pip install "ngorgano[sweep]"'
+        ) from None
+
+    def show(p) -> None:
+        eta = f"ETA {p.eta:.0f} s" if p.eta is not None else "ETA ?"
+        sys.stderr.write(
+            f"\r  {p.done} of {p.total} done ({p.skipped} from before), {p.running} running, "
+            f"{p.failed} failed, {p.elapsed:.0f} s, {eta}   "
+        )
+        sys.stderr.flush()
+
+    rows = sweep(
+        args.sweep,
+        args.out,
+        workers=args.workers,
+        scheduler=args.scheduler,
+        retry_failed=args.retry_failed,
+        overrides=tuple(args.overrides),
+        progress=None if args.quiet else show,
+    )
+    rows = rows.to_dict("records") if hasattr(rows, "to_dict") else rows
+    if not args.quiet:
+        sys.stderr.write("\n")
+    failed = [r for r in rows if r.get("status") != "completed"]
+    print(
+        f"sweep: {len(rows) - len(failed)} of {len(rows)} members completed; "
+        f"table in {args.out / 'results.csv'}"
+    )
+    for r in failed:
+        print(f"  failed: {r['member']}: {r.get('message') or 'no message'}")
+    return EXIT_OUTPUT if failed else EXIT_OK
 
 
 def _cmd_list(args) -> int:
@@ -393,6 +465,7 @@ COMMANDS = {
     "turing": _cmd_turing,
     "render": _cmd_render,
     "plot": _cmd_plot,
+    "sweep": _cmd_sweep,
     "list": _cmd_list,
 }
 

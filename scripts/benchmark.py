@@ -23,7 +23,7 @@ Run::
 
     python scripts/benchmark.py                 # everything, ~20-30 min on 2 cores
     python scripts/benchmark.py --only scaling  # one part (pattern, turing, newton, stiff, scaling, growth,
-                                                # remesh, network, ceiling)
+                                                # remesh, network, ceiling, sweep)
     python scripts/benchmark.py --json bench.json
 """
 
@@ -635,11 +635,83 @@ def remesh(maxh: float = 10.0, runs: int = 3):
     return {"one": row, "run": share}
 
 
+# ----------------------------------------------------------------------------- sweeps
+
+SWEEP_FILE = """\
+base = "turing_sphere"
+[set]
+geometry = {kind = "box", min = [0, 0, 0], max = [2, 2, 1], maxh = 0.2}
+"time.t_end" = 4.0
+"output.every" = 0.5
+[vary]
+"parameters.d" = [9, 10, 12, 14, 16, 18, 20, 25]
+[metrics]
+spread_R = "std(R)/mean(R)"
+"""
+
+
+def sweep(runs: int = 3):
+    """8 coarse members: ``ngorgano sweep`` with 2 workers (and 1) against the same 8 run one
+    after another in this process, each into its run directory as in the sweep; medians of
+    ``runs`` repetitions.
+
+    The per-member overhead of the cluster is (wall with 1 worker - sequential wall) / 8: task
+    shipping, worker import, the cluster's start and stop spread over the members.
+    """
+    import tempfile
+    from pathlib import Path
+
+    from ngorgano.sweeps import load_sweep
+    from ngorgano.sweeps import sweep as run_sweep
+
+    print("\n== sweep: 8 coarse turing members, 2 workers / 1 worker / one after another", flush=True)
+    with tempfile.TemporaryDirectory() as tmp:
+        path = Path(tmp) / "sweep.toml"
+        path.write_text(SWEEP_FILE, encoding="utf-8")
+        members = load_sweep(path).members
+        times = {"sequential": [], "workers_2": [], "workers_1": []}
+        for k in range(runs):
+            t0 = time.perf_counter()
+            for m in members:
+                ngorgano.run("turing_sphere", Path(tmp) / f"seq-{k}" / m.name, overrides=m.overrides)
+            times["sequential"].append(time.perf_counter() - t0)
+            for n in (2, 1):
+                t0 = time.perf_counter()
+                run_sweep(path, Path(tmp) / f"out{n}-{k}", workers=n, plot=False)
+                times[f"workers_{n}"].append(time.perf_counter() - t0)
+            print("  " + ", ".join(f"{key} {v[-1]:.1f} s" for key, v in times.items()), flush=True)
+    med = {key: statistics.median(v) for key, v in times.items()}
+    row = {
+        "members": len(members),
+        "median_s": med,
+        "ratio_2_workers": med["workers_2"] / med["sequential"],
+        "overhead_per_member_s": (med["workers_1"] - med["sequential"]) / len(members),
+        "runs": times,
+    }
+    print(
+        f"  2 workers / sequential: {row['ratio_2_workers']:.2f}; cluster overhead per member "
+        f"{row['overhead_per_member_s']:.2f} s (medians of {runs})",
+        flush=True,
+    )
+    return row
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument(
         "--only",
-        choices=["pattern", "turing", "newton", "stiff", "scaling", "growth", "remesh", "network", "ceiling"],
+        choices=[
+            "pattern",
+            "turing",
+            "newton",
+            "stiff",
+            "scaling",
+            "growth",
+            "remesh",
+            "network",
+            "ceiling",
+            "sweep",
+        ],
     )
     p.add_argument("--size", default="100k", help="the network run's mesh (100k, 250k, 500k, 1M)")
     p.add_argument("--network-worker", nargs=3, help=argparse.SUPPRESS)
@@ -690,6 +762,8 @@ def main() -> None:
         results["network"] = network(args.size)
     if args.only in (None, "ceiling"):
         results["ceiling"] = ceiling()
+    if args.only in (None, "sweep"):
+        results["sweep"] = sweep()
     results["peak_rss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     print(f"\npeak RSS of this process: {results['peak_rss_mb']:.0f} MB")
     if args.json:

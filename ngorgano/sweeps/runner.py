@@ -1,0 +1,370 @@
+"""Running a sweep on Dask: one task per member, one run directory each, one results table.
+
+Layout of ``--out DIR``::
+
+    DIR/sweep.json              the resolved sweep, versions, timings
+    DIR/results.csv             one row per member: varied values, metrics, status, message
+    DIR/runs/NNNN-k=v,.../      a normal run directory, plus member.json (digest, row)
+
+A member's ``member.json`` is written when its task starts (status ``running``, the digest
+of its resolved case) and when it ends. Running the sweep again skips a member whose
+``member.json`` says ``completed`` for the same digest, resumes one that has a checkpoint of
+the same digest (an interrupted driver or a killed worker), and reruns a ``failed`` one only
+with ``retry_failed``. A member that fails numerically, or whose worker dies (a crash inside
+Netgen), is a failed row with its message; the others go on.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import math
+import os
+import shutil
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from datetime import UTC, datetime
+from pathlib import Path
+from typing import Any
+
+from ..errors import CaseError, NgorganoError
+from ..io import atomic_write_text
+from .metrics import State, check_regions, evaluate, spot_count
+from .spec import BUILTIN_COLUMNS, Spots, Sweep, case_hash, format_value, load_sweep
+
+#: how long a member waits for a run directory another (orphaned) process still holds
+LOCK_WAIT = 600.0
+
+
+@dataclass(frozen=True)
+class Task:
+    """What a worker needs to run one member (plain data: it travels to the worker)."""
+
+    name: str
+    directory: str
+    base: str
+    overrides: tuple[str, ...]
+    digest: str
+    metrics: dict[str, str]
+    spots: Spots | None
+    species: tuple[str, ...]
+    parameters: tuple[str, ...]
+
+
+@dataclass
+class Progress:
+    """Where a sweep stands (passed to the progress callback)."""
+
+    total: int
+    done: int
+    failed: int
+    running: int
+    skipped: int
+    elapsed: float
+    eta: float | None
+
+
+def _read_json(path: Path) -> dict | None:
+    try:
+        return json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return None
+
+
+def _write_member(directory: Path, record: dict) -> None:
+    atomic_write_text(directory / "member.json", json.dumps(record, indent=1, default=str))
+
+
+def run_member(task: Task) -> dict[str, Any]:
+    """Run one member in this process and return its row (status, built-in metrics, metrics).
+
+    Resumes from the member directory's checkpoint when it holds one of the same case.
+    """
+    from ..api import run
+
+    directory = Path(task.directory)
+    old = _read_json(directory / "member.json")
+    if old is not None and old.get("digest") == task.digest and old.get("status") == "completed":
+        return old["row"]  # finished meanwhile (a rerun task of a worker that died late)
+    resume = (
+        old is not None
+        and old.get("digest") == task.digest
+        and (directory / "checkpoint").is_dir()
+        and (_read_json(directory / "run.json") or {}).get("status") != "completed"
+    )
+    if old is None or old.get("digest") != task.digest:
+        shutil.rmtree(directory, ignore_errors=True)
+    directory.mkdir(parents=True, exist_ok=True)
+    started = datetime.now(UTC).isoformat(timespec="seconds")
+    _write_member(
+        directory, {"digest": task.digest, "status": "running", "started": started, "pid": os.getpid()}
+    )
+    t0 = time.time()
+    row: dict[str, Any] = {"status": "failed", "message": ""}
+    deadline = time.monotonic() + LOCK_WAIT
+    while True:
+        try:
+            result = run(
+                task.base,
+                directory,
+                overrides=task.overrides,
+                resume=resume,
+                raise_errors=False,
+                threads=1,
+            )
+            break
+        except CaseError as exc:
+            if "in use by another run" in str(exc) and time.monotonic() < deadline:
+                time.sleep(2.0)  # an orphaned worker of an earlier driver still writes it
+                continue
+            row["message"] = str(exc)
+            result = None
+            break
+        except NgorganoError as exc:
+            row["message"] = str(exc)
+            result = None
+            break
+        except Exception as exc:  # resume of an unreadable checkpoint: start afresh once
+            if resume:
+                resume = False
+                continue
+            row["message"] = f"{type(exc).__name__}: {exc}"
+            result = None
+            break
+    if result is not None:
+        sim = result.simulation
+        row.update(
+            status=result.status,
+            message=result.message or "",
+            steps=result.steps_accepted,
+            remeshes=len(result.remesh_events),
+            volume=float(sim.disc.mass.sum()),
+        )
+        for name, mass in sim.masses().items():
+            row[f"mass_{name}"] = mass
+        if result.status == "completed":
+            state = State.of(sim)
+            from .metrics import parse_metric
+
+            for name, text in task.metrics.items():
+                metric = parse_metric(
+                    text, where=f"metrics.{name}", species=task.species, parameters=task.parameters
+                )
+                check_regions(metric, tuple(sim.disc.domains), f"metrics.{name}")
+                row[name] = evaluate(metric, state)
+            if task.spots is not None:
+                s = task.spots
+                row["spots"] = spot_count(state, s.field, s.boundary, s.threshold)
+    row["wall_time"] = time.time() - t0
+    _write_member(
+        directory,
+        {
+            "digest": task.digest,
+            "status": row["status"],
+            "started": started,
+            "finished": datetime.now(UTC).isoformat(timespec="seconds"),
+            "row": row,
+        },
+    )
+    return row
+
+
+def _columns(sweep: Sweep, rows: list[dict]) -> list[str]:
+    keys = list(sweep.vary)
+    masses = sorted({k for r in rows for k in r if k.startswith("mass_")})
+    return ["member", *keys, *BUILTIN_COLUMNS, *masses, *sweep.metrics, "message"]
+
+
+def _table_text(sweep: Sweep, rows: list[dict]) -> str:
+    cols = _columns(sweep, rows)
+    out = io.StringIO()
+    writer = csv.DictWriter(out, fieldnames=cols, extrasaction="ignore", lineterminator="\n")
+    writer.writeheader()
+    for r in rows:
+        writer.writerow({k: ("" if r.get(k) is None else r.get(k)) for k in cols})
+    return out.getvalue()
+
+
+def _client(workers: int | None, scheduler: str | None):
+    from distributed import Client, LocalCluster
+
+    if scheduler is not None:
+        return Client(scheduler), None
+    n = workers or max(1, os.cpu_count() or 1)
+    for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+        os.environ.setdefault(var, "1")  # inherited by the worker processes
+    cluster = LocalCluster(
+        n_workers=n,
+        threads_per_worker=1,
+        processes=True,
+        dashboard_address=None,
+        silence_logs=50,
+    )
+    return Client(cluster), cluster
+
+
+def sweep(
+    path: str | Path,
+    out: str | Path,
+    *,
+    workers: int | None = None,
+    scheduler: str | None = None,
+    retry_failed: bool = False,
+    overrides: tuple[str, ...] = (),
+    progress: Callable[[Progress], None] | None = None,
+    plot: bool = True,
+):
+    """Run every member of a sweep file and return the results table.
+
+    Parameters
+    ----------
+    path
+        The sweep file (see :mod:`ngorgano.sweeps.spec`).
+    out
+        The sweep directory (created; an earlier sweep there is continued).
+    workers
+        Worker processes of the local cluster, one NGSolve thread each (default: one per
+        core).
+    scheduler
+        Address of a running Dask scheduler (``tcp://host:8786``) instead of a local cluster.
+    retry_failed
+        Run members that failed before again (by default their row is kept).
+    progress
+        Called with a :class:`Progress` whenever a member starts or ends.
+
+    Returns
+    -------
+    list of dict, or a pandas DataFrame if pandas is installed
+        One row per member: the varied values, the built-in metrics, the metrics, status
+        and message.
+    """
+    sw = load_sweep(path, overrides)
+    out = Path(out)
+    runs = out / "runs"
+    runs.mkdir(parents=True, exist_ok=True)
+    names, params = sw.cases[0].species_names, tuple(sw.cases[0].parameters)
+    tasks, rows, pending = [], [], []
+    for member, case in zip(sw.members, sw.cases, strict=True):
+        digest = case_hash(case)
+        directory = runs / member.name
+        task = Task(
+            member.name,
+            str(directory),
+            sw.base,
+            member.overrides,
+            digest,
+            {k: m.text for k, m in sw.metrics.items()},
+            sw.spots,
+            names,
+            params,
+        )
+        tasks.append(task)
+        row = {"member": member.name, **{k: format_value(v) for k, v in member.values.items()}}
+        old = _read_json(directory / "member.json")
+        if old is not None and old.get("digest") == digest and old.get("status") in ("completed", "failed"):
+            if old["status"] == "completed" or not retry_failed:
+                row.update(old.get("row", {}))
+                rows.append(row)
+                continue
+        rows.append(row)
+        pending.append(len(rows) - 1)
+    skipped = len(rows) - len(pending)
+    started = time.time()
+    record = {
+        "sweep": sw.resolved(),
+        "versions": _versions(),
+        "start": datetime.now(UTC).isoformat(timespec="seconds"),
+        "members": len(rows),
+        "skipped": skipped,
+        "scheduler": scheduler or "local",
+    }
+    atomic_write_text(out / "sweep.json", json.dumps(record, indent=1, default=str))
+    atomic_write_text(out / "results.csv", _table_text(sw, rows))
+
+    slots = 1
+
+    def report(done: int, failed: int) -> None:
+        if progress is None:
+            return
+        elapsed = time.time() - started
+        finished = done + failed
+        left = len(pending) - finished
+        eta = elapsed / finished * left if finished else None
+        progress(Progress(len(rows), done + skipped, failed, min(slots, left), skipped, elapsed, eta))
+
+    if pending:
+        from distributed import as_completed
+
+        client, cluster = _client(workers, scheduler)
+        try:
+            slots = max(1, sum(w.get("nthreads", 1) for w in client.scheduler_info()["workers"].values()))
+            futures = {
+                client.submit(
+                    run_member, tasks[i], key=f"member-{tasks[i].name}-{tasks[i].digest}", pure=False
+                ): i
+                for i in pending
+            }
+            done = failed = 0
+            report(done, failed)
+            for fut in as_completed(futures):
+                i = futures[fut]
+                try:
+                    result = fut.result()
+                except Exception as exc:  # the worker died (KilledWorker) or the task raised
+                    result = {"status": "failed", "message": _death_message(exc)}
+                rows[i].update(result)
+                if result.get("status") == "completed":
+                    done += 1
+                else:
+                    failed += 1
+                atomic_write_text(out / "results.csv", _table_text(sw, rows))
+                report(done, failed)
+        finally:
+            client.close()
+            if cluster is not None:
+                cluster.close()
+    record.update(end=datetime.now(UTC).isoformat(timespec="seconds"), wall_time=time.time() - started)
+    record["failed"] = sum(r.get("status") != "completed" for r in rows)
+    atomic_write_text(out / "sweep.json", json.dumps(record, indent=1, default=str))
+    if plot and sw.plot is not None:
+        from .plot import plot_sweep
+
+        plot_sweep(out)
+    return _table(rows)
+
+
+def _death_message(exc: BaseException) -> str:
+    name = type(exc).__name__
+    if name == "KilledWorker":
+        return "the worker process died while running this member (a crash, or killed); see the run directory"
+    return f"{name}: {exc}"
+
+
+def _versions() -> dict[str, str]:
+    from importlib.metadata import PackageNotFoundError, version
+
+    out = {}
+    for pkg in ("ngorgano", "ngsolve", "dask", "distributed"):
+        try:
+            out[pkg] = version(pkg)
+        except PackageNotFoundError:
+            out[pkg] = "not installed"
+    return out
+
+
+def _table(rows: list[dict]):
+    try:
+        import pandas as pd
+    except ImportError:
+        return rows
+    return pd.DataFrame(rows)
+
+
+def numeric(value: Any) -> float:
+    """A table cell as a float (NaN when empty or not a number)."""
+    try:
+        return float(value)
+    except (TypeError, ValueError):
+        return math.nan

@@ -1,0 +1,363 @@
+r"""The sweep file: a base case, the keys it varies, and the metrics of every member.
+
+.. code-block:: toml
+
+    base = "turing_sphere"               # a built-in name, or a case file next to this one
+    mode = "grid"                        # grid | zip | sample (Latin hypercube)
+    [set]                                # fixed overrides of every member
+    "geometry.maxh" = 0.2
+    [vary]                               # dotted keys as in --set
+    "parameters.d" = [5, 10, 20]
+    "parameters.gamma" = {start = 50, stop = 200, num = 3, scale = "log"}
+    [metrics]                            # named reductions of the final state
+    spread_R = "std(R)/mean(R)"
+
+``grid`` runs every combination (the first key varies slowest), ``zip`` the i-th values of
+all keys together (the lists must have one length), ``sample`` ``samples`` points of a Latin
+hypercube over the ranges (``seed``: the draw; a key given as a list is sampled from it).
+A range is ``start``, ``stop``, ``num`` and ``scale = "linear" | "log"``; in ``sample`` mode
+``num`` is not needed.
+
+Every varied key is checked against the base case before anything runs: each member's case
+is loaded and validated (unknown keys get the case's did-you-mean), and so is every metric.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+import re
+import tomllib
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from ..errors import CaseError
+from ..spec.case import Case, apply_overrides, builtin_cases, check_keys, read_case_dict
+from .metrics import Metric, parse_metric
+
+MODES = ("grid", "zip", "sample")
+#: the built-in columns of every row of the results table (besides mass_<species>)
+BUILTIN_COLUMNS = ("status", "wall_time", "steps", "remeshes", "volume", "spots")
+TOP_KEYS = ("base", "mode", "seed", "samples", "set", "vary", "metrics", "spots", "plot")
+
+
+@dataclass(frozen=True)
+class Spots:
+    """The built-in spot count: connected patches of ``boundary`` where ``field`` exceeds
+    ``threshold`` (by default the mean of its minimum and maximum there)."""
+
+    field: str
+    boundary: str | None = None
+    threshold: float | None = None
+
+
+@dataclass(frozen=True)
+class Plot:
+    """The PNG of a sweep: ``metric`` over one varied key (a line) or two (a map)."""
+
+    metric: str
+    x: str
+    y: str | None = None
+
+
+@dataclass(frozen=True)
+class Member:
+    """One case of a sweep: its number, the varied values and the overrides that make it."""
+
+    index: int
+    values: dict[str, Any]
+    overrides: tuple[str, ...]
+
+    @property
+    def name(self) -> str:
+        """``NNNN-key=value,...`` with each key's last part (the run directory's name)."""
+        parts = ",".join(f"{key.split('.')[-1]}={format_value(v)}" for key, v in self.values.items())
+        return re.sub(r"[^A-Za-z0-9_.,=+-]", "_", f"{self.index:04d}-{parts}")
+
+
+@dataclass
+class Sweep:
+    """A validated sweep file (see the module)."""
+
+    source: Path
+    base: str
+    mode: str
+    fixed: tuple[str, ...]
+    vary: dict[str, list[Any]]
+    metrics: dict[str, Metric]
+    spots: Spots | None = None
+    plot: Plot | None = None
+    seed: int = 0
+    members: list[Member] = field(default_factory=list)
+    cases: list[Case] = field(default_factory=list)
+
+    def resolved(self) -> dict[str, Any]:
+        """The sweep as plain data (for ``sweep.json``)."""
+        return {
+            "source": str(self.source),
+            "base": self.base,
+            "mode": self.mode,
+            "seed": self.seed,
+            "set": list(self.fixed),
+            "vary": self.vary,
+            "metrics": {k: m.text for k, m in self.metrics.items()},
+            "spots": None if self.spots is None else vars(self.spots),
+            "plot": None if self.plot is None else vars(self.plot),
+            "members": [{"name": m.name, "values": m.values} for m in self.members],
+        }
+
+
+def format_value(value: Any) -> str:
+    """A varied value as it appears in a member's name and the results table."""
+    if isinstance(value, float):
+        return f"{value:.6g}"
+    return str(value)
+
+
+def toml_value(value: Any) -> str:
+    """A value as TOML text for ``--set`` (strings quoted, tables inline: a table given in
+    ``[set]`` replaces the base case's table of that name)."""
+    if isinstance(value, str):
+        return json.dumps(value)
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, float):
+        return repr(value)
+    if isinstance(value, Mapping):
+        return "{" + ", ".join(f"{json.dumps(str(k))} = {toml_value(v)}" for k, v in value.items()) + "}"
+    if isinstance(value, list | tuple):
+        return "[" + ", ".join(toml_value(v) for v in value) + "]"
+    return str(value)
+
+
+def case_hash(case: Case) -> str:
+    """A digest of the resolved case: two members with equal hashes run the same case."""
+    text = json.dumps(case.to_dict(), sort_keys=True, default=str)
+    return hashlib.sha256(text.encode()).hexdigest()[:16]
+
+
+def _values(key: str, spec: Any, mode: str, where: str) -> list[Any] | tuple[float, float, str]:
+    """A key's list of values, or for ``sample`` mode a range (start, stop, scale)."""
+    if isinstance(spec, list):
+        if not spec:
+            raise CaseError(f"{where}: empty list of values")
+        return spec
+    if not isinstance(spec, Mapping):
+        raise CaseError(f"{where}: expected a list of values or a range {{start, stop, num}}, got {spec!r}")
+    check_keys(spec, ("start", "stop", "num", "scale"), where)
+    missing = [k for k in ("start", "stop") if k not in spec]
+    if mode != "sample" and "num" not in spec:
+        missing.append("num")
+    if missing:
+        raise CaseError(f"{where}: a range needs {', '.join(missing)}")
+    start, stop = (float(spec[k]) for k in ("start", "stop"))
+    scale = spec.get("scale", "linear")
+    if scale not in ("linear", "log"):
+        raise CaseError(f"{where}.scale: expected 'linear' or 'log', got {scale!r}")
+    if scale == "log" and (start <= 0 or stop <= 0):
+        raise CaseError(f"{where}: a log range needs start and stop > 0, got {start:g} and {stop:g}")
+    if mode == "sample":
+        return (start, stop, scale)
+    num = spec["num"]
+    if not isinstance(num, int) or isinstance(num, bool) or num < 1:
+        raise CaseError(f"{where}.num: expected an integer >= 1, got {num!r}")
+    grid = np.geomspace(start, stop, num) if scale == "log" else np.linspace(start, stop, num)
+    return [float(v) for v in grid]
+
+
+def _latin_hypercube(ranges: dict[str, Any], samples: int, seed: int) -> list[dict[str, Any]]:
+    """``samples`` points, each key's range cut into ``samples`` strata, one point in each."""
+    rng = np.random.default_rng(seed)
+    columns = {}
+    for key, spec in ranges.items():
+        u = (rng.permutation(samples) + rng.random(samples)) / samples
+        if isinstance(spec, list):
+            columns[key] = [spec[min(int(p * len(spec)), len(spec) - 1)] for p in u]
+        else:
+            start, stop, scale = spec
+            if scale == "log":
+                columns[key] = [
+                    float(math.exp(math.log(start) + p * (math.log(stop) - math.log(start)))) for p in u
+                ]
+            else:
+                columns[key] = [float(start + p * (stop - start)) for p in u]
+    return [{k: columns[k][i] for k in ranges} for i in range(samples)]
+
+
+def _combinations(vary: dict[str, Any], mode: str, samples: int | None, seed: int, where: str) -> list[dict]:
+    keys = list(vary)
+    if mode == "grid":
+        grids = np.meshgrid(*[np.arange(len(vary[k])) for k in keys], indexing="ij")
+        idx = np.stack([g.ravel() for g in grids], axis=1)
+        return [{k: vary[k][int(i)] for k, i in zip(keys, row, strict=True)} for row in idx]
+    if mode == "zip":
+        lengths = {k: len(v) for k, v in vary.items()}
+        if len(set(lengths.values())) > 1:
+            listed = ", ".join(f"{k} has {n}" for k, n in lengths.items())
+            raise CaseError(f"{where}: mode = 'zip' needs lists of one length, got {listed}")
+        n = next(iter(lengths.values()))
+        return [{k: vary[k][i] for k in keys} for i in range(n)]
+    if samples is None:
+        raise CaseError(f"{where}: mode = 'sample' needs 'samples' (the number of members)")
+    return _latin_hypercube(vary, samples, seed)
+
+
+def load_sweep(path: str | Path, overrides: Sequence[str] = ()) -> Sweep:
+    """Read and validate a sweep file; every member's case is loaded (and so checked).
+
+    Raises
+    ------
+    CaseError
+        Naming the sweep file and the offending key: an unknown top-level key, an empty
+        list, ``zip`` lists of different lengths, a varied key the base case does not have,
+        a metric that names an unknown species.
+    """
+    path = Path(path)
+    try:
+        data = tomllib.loads(path.read_text(encoding="utf-8"))
+    except OSError as exc:
+        raise CaseError(f"{path}: cannot read the sweep file: {exc.strerror}") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise CaseError(f"{path}: invalid TOML: {exc}") from None
+    try:
+        return _build(path, data, overrides)
+    except CaseError as exc:
+        message = str(exc)
+        raise type(exc)(message if message.startswith(f"{path}:") else f"{path}: {message}") from None
+
+
+def _base_path(path: Path, base: Any) -> str:
+    if not isinstance(base, str) or not base:
+        raise CaseError(f"base: expected a built-in case name or a case file, got {base!r}")
+    local = path.parent / base
+    if local.is_file():
+        return str(local)
+    if base in builtin_cases() or Path(base).is_file():
+        return base
+    names = ", ".join(builtin_cases())
+    raise CaseError(
+        f"base: '{base}' is neither a case file next to the sweep file nor a built-in case ({names})"
+    )
+
+
+def _build(path: Path, data: dict[str, Any], overrides: Sequence[str]) -> Sweep:
+    check_keys(data, TOP_KEYS, "sweep file")
+    if "base" not in data:
+        raise CaseError("base: missing (the case every member starts from)")
+    base = _base_path(path, data["base"])
+    mode = data.get("mode", "grid")
+    if mode not in MODES:
+        raise CaseError(f"mode: expected one of {', '.join(MODES)}, got {mode!r}")
+    seed = data.get("seed", 0)
+    samples = data.get("samples")
+    if samples is not None and (not isinstance(samples, int) or isinstance(samples, bool) or samples < 1):
+        raise CaseError(f"samples: expected an integer >= 1, got {samples!r}")
+    fixed_table = data.get("set", {})
+    if not isinstance(fixed_table, Mapping):
+        raise CaseError(f"set: expected a table of key = value, got {fixed_table!r}")
+    fixed = tuple(f"{k}={toml_value(v)}" for k, v in fixed_table.items()) + tuple(overrides)
+    vary_table = data.get("vary")
+    if not isinstance(vary_table, Mapping) or not vary_table:
+        raise CaseError("vary: expected a table of at least one dotted key = list of values or range")
+    vary = {k: _values(k, v, mode, f"vary.{k}") for k, v in vary_table.items()}
+    combos = _combinations(vary, mode, samples, int(seed), "vary")
+    members = [
+        Member(i, combo, fixed + tuple(f"{k}={toml_value(v)}" for k, v in combo.items()))
+        for i, combo in enumerate(combos)
+    ]
+    # every member's case: unknown keys and invalid values fail here, before anything runs
+    base_dict, base_source = read_case_dict(base)
+    cases = []
+    for m in members:
+        for key in m.values:
+            _check_key(base_dict, key, f"vary.{key}")
+        try:
+            cases.append(Case.from_dict(apply_overrides(base_dict, m.overrides), source=base_source))
+        except CaseError as exc:
+            raise CaseError(f"member {m.name} ({base_source.name}): {exc}") from None
+    case = cases[0]
+    names = case.species_names
+    params = tuple(case.parameters)
+    metrics_table = data.get("metrics", {})
+    if not isinstance(metrics_table, Mapping):
+        raise CaseError(f'metrics: expected a table of name = "expression", got {metrics_table!r}')
+    reserved = {"member", "message", *vary, *BUILTIN_COLUMNS, *(f"mass_{n}" for n in names)}
+    for name in metrics_table:
+        if name in reserved:
+            raise CaseError(f"metrics.{name}: the name of a built-in column; give the metric another name")
+    metrics = {
+        name: parse_metric(text, where=f"metrics.{name}", species=names, parameters=params)
+        for name, text in metrics_table.items()
+    }
+    spots = _spots(data.get("spots"), names)
+    plot = _plot(data.get("plot"), list(vary), list(metrics))
+    resolved_vary = {k: v if isinstance(v, list) else [m.values[k] for m in members] for k, v in vary.items()}
+    return Sweep(path, base, mode, fixed, resolved_vary, metrics, spots, plot, int(seed), members, cases)
+
+
+def _check_key(base: dict[str, Any], key: str, where: str) -> None:
+    """A varied key must name a value the base case has, or a species' or a parameter's."""
+    parts = key.split(".")
+    node: Any = base
+    for depth, part in enumerate(parts):
+        if not isinstance(node, Mapping):
+            raise CaseError(f"{where}: '{'.'.join(parts[:depth])}' is a value, not a table")
+        if part not in node:
+            # a new parameter, species setting or section key is validated by the case itself
+            if depth == len(parts) - 1 and parts[0] in (
+                "time",
+                "solver",
+                "output",
+                "remesh",
+                "geometry",
+                "species",
+            ):
+                return
+            from ..spec.case import suggest
+
+            raise CaseError(
+                f"{where}: the base case has no '{'.'.join(parts[: depth + 1])}'{suggest(part, node)}"
+            )
+        node = node[part]
+
+
+def _spots(table: Any, names: tuple[str, ...]) -> Spots | None:
+    if table is None:
+        return None
+    if not isinstance(table, Mapping):
+        raise CaseError(f"spots: expected a table with field (and boundary, threshold), got {table!r}")
+    check_keys(table, ("field", "boundary", "threshold"), "spots")
+    name = table.get("field")
+    if name not in names:
+        from ..spec.case import suggest
+
+        raise CaseError(
+            f"spots.field: unknown species {name!r}{suggest(str(name), names)} (species: {', '.join(names)})"
+        )
+    threshold = table.get("threshold")
+    return Spots(name, table.get("boundary"), None if threshold is None else float(threshold))
+
+
+def _plot(table: Any, keys: list[str], metrics: list[str]) -> Plot | None:
+    if table is None:
+        return None
+    if not isinstance(table, Mapping):
+        raise CaseError(f"plot: expected a table with metric, x (and y), got {table!r}")
+    check_keys(table, ("metric", "x", "y"), "plot")
+    builtin = BUILTIN_COLUMNS[1:]
+    metric = table.get("metric")
+    if metric not in (*metrics, *builtin):
+        raise CaseError(
+            f"plot.metric: {metric!r} is not a metric (metrics: {', '.join([*metrics, *builtin])})"
+        )
+    for axis in ("x", "y"):
+        if axis in table and table[axis] not in keys:
+            raise CaseError(f"plot.{axis}: {table[axis]!r} is not a varied key (varied: {', '.join(keys)})")
+    if "x" not in table:
+        raise CaseError("plot.x: missing (a varied key)")
+    return Plot(metric, table["x"], table.get("y"))
