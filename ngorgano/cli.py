@@ -31,16 +31,14 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--version", action="version", version=f"ngorgano {__version__}")
     sub = p.add_subparsers(dest="command", title="commands", metavar="COMMAND")
 
+    def set_arg(sp, help: str) -> None:
+        sp.add_argument(
+            "--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE", help=help
+        )
+
     def case_args(sp):
         sp.add_argument("case", help="a case file (.toml) or a built-in case name (see 'ngorgano list')")
-        sp.add_argument(
-            "--set",
-            dest="overrides",
-            action="append",
-            default=[],
-            metavar="KEY=VALUE",
-            help="override a case key, e.g. --set parameters.gamma=30 --set time.t_end=2",
-        )
+        set_arg(sp, "override a case key, e.g. --set parameters.gamma=30 --set time.t_end=2")
         sp.add_argument("--debug", action="store_true", help="show tracebacks")
 
     r = sub.add_parser("run", help="run a case")
@@ -116,14 +114,7 @@ def _parser() -> argparse.ArgumentParser:
     )
     sw.add_argument("--scheduler", metavar="ADDRESS", help="a running Dask scheduler, e.g. tcp://host:8786")
     sw.add_argument("--retry-failed", action="store_true", help="run members that failed before again")
-    sw.add_argument(
-        "--set",
-        dest="overrides",
-        action="append",
-        default=[],
-        metavar="KEY=VALUE",
-        help="override a case key of every member, e.g. --set time.t_end=1",
-    )
+    set_arg(sw, "override a case key of every member, e.g. --set time.t_end=1")
     sw.add_argument("--quiet", action="store_true", help="no progress line")
     sw.add_argument("--debug", action="store_true", help="show tracebacks")
     ls = sub.add_parser("list", help="built-in cases and geometry kinds")
