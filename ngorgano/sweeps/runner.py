@@ -88,13 +88,16 @@ def run_member(task: Task) -> dict[str, Any]:
     old = _read_json(directory / "member.json")
     if old is not None and old.get("digest") == task.digest and old.get("status") == "completed":
         return old["row"]  # finished meanwhile (a rerun task of a worker that died late)
+    # an interrupted run of this case (a killed driver or worker) continues from its checkpoint;
+    # a failed one (--retry-failed) or one of another case starts afresh
     resume = (
         old is not None
         and old.get("digest") == task.digest
+        and old.get("status") == "running"
         and (directory / "checkpoint").is_dir()
         and (_read_json(directory / "run.json") or {}).get("status") != "completed"
     )
-    if old is None or old.get("digest") != task.digest:
+    if not resume:
         shutil.rmtree(directory, ignore_errors=True)
     directory.mkdir(parents=True, exist_ok=True)
     started = datetime.now(UTC).isoformat(timespec="seconds")
