@@ -599,7 +599,6 @@ class VertexKinetics:
                 if not d.is_zero():
                     self.jac_terms.append((i, j, d, k))
         self.empty = not self.terms
-        self.diagonal = all(i == j for i, j, _, _ in self.jac_terms)
         #: where the Jacobian can be non-zero, and the blocks of species that depend on
         #: each other (see :func:`dependency_blocks`)
         self.pattern = np.zeros((ns, ns), bool)
@@ -671,14 +670,4 @@ class VertexKinetics:
         for i, dofs in enumerate(self.masks):
             if len(dofs):
                 jac[dofs if vertices is None else np.isin(vertices, dofs), i, :] = 0.0
-        return jac
-        env = self._env(t, u)
-        with np.errstate(all="ignore"):
-            for i, j, d, k in self.jac_terms:
-                w = self.weights[k]
-                val = d.numpy(env, self.region_values[i])
-                jac[:, i, j] += val if w is None else w * val
-        for i, dofs in enumerate(self.masks):
-            if len(dofs):
-                jac[dofs, i, :] = 0.0
         return jac

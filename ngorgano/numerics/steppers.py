@@ -217,8 +217,9 @@ class ReactionFactor:
 
     .. math:: (I - \gamma h J_{BB})\, z_B = r_B + \gamma h \sum_{C \prec B} J_{BC}\, z_C
 
-    needs only the inverses of the diagonal blocks: for ``limb_network`` one of 8 species, one
-    of 3 and four single ones instead of one of 15 (at 22k vertices 0.04 s instead of 0.12 s).
+    needs only the inverses of the diagonal blocks: for ``limb_network`` one of 11 species and
+    four single ones instead of one of 15 (at 22.6k vertices 0.13 s instead of 0.31 s). With
+    diagonal kinetics every block is a single species.
 
     Parameters
     ----------

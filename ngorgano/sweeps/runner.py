@@ -19,7 +19,6 @@ from __future__ import annotations
 import csv
 import io
 import json
-import math
 import os
 import shutil
 import time
@@ -31,7 +30,7 @@ from typing import Any
 
 from ..errors import CaseError, NgorganoError
 from ..io import atomic_write_text
-from .metrics import State, check_regions, evaluate, spot_count
+from .metrics import State, check_regions, evaluate, parse_metric, spot_count
 from .spec import BUILTIN_COLUMNS, Spots, Sweep, case_hash, format_value, load_sweep
 
 #: how long a member waits for a run directory another (orphaned) process still holds
@@ -122,18 +121,15 @@ def run_member(task: Task) -> dict[str, Any]:
             if "in use by another run" in str(exc) and time.monotonic() < deadline:
                 time.sleep(2.0)  # an orphaned worker of an earlier driver still writes it
                 continue
-            row["message"] = str(exc)
-            result = None
-            break
-        except NgorganoError as exc:
-            row["message"] = str(exc)
-            result = None
-            break
-        except Exception as exc:  # resume of an unreadable checkpoint: start afresh once
-            if resume:
+            if resume:  # an unreadable checkpoint: start afresh once
                 resume = False
+                shutil.rmtree(directory / "checkpoint", ignore_errors=True)
                 continue
-            row["message"] = f"{type(exc).__name__}: {exc}"
+            row["message"] = str(exc)
+            result = None
+            break
+        except Exception as exc:  # any other error is this member's, not the sweep's
+            row["message"] = str(exc) if isinstance(exc, NgorganoError) else f"{type(exc).__name__}: {exc}"
             result = None
             break
     if result is not None:
@@ -149,8 +145,6 @@ def run_member(task: Task) -> dict[str, Any]:
             row[f"mass_{name}"] = mass
         if result.status == "completed":
             state = State.of(sim)
-            from .metrics import parse_metric
-
             for name, text in task.metrics.items():
                 metric = parse_metric(
                     text, where=f"metrics.{name}", species=task.species, parameters=task.parameters
@@ -363,11 +357,3 @@ def _table(rows: list[dict]):
     except ImportError:
         return rows
     return pd.DataFrame(rows)
-
-
-def numeric(value: Any) -> float:
-    """A table cell as a float (NaN when empty or not a number)."""
-    try:
-        return float(value)
-    except (TypeError, ValueError):
-        return math.nan

@@ -37,7 +37,7 @@ from typing import Any
 import numpy as np
 
 from ..errors import CaseError
-from ..spec.case import Case, apply_overrides, builtin_cases, check_keys, read_case_dict
+from ..spec.case import Case, apply_overrides, builtin_cases, check_keys, read_case_dict, suggest
 from .metrics import Metric, parse_metric
 
 MODES = ("grid", "zip", "sample")
@@ -318,8 +318,6 @@ def _check_key(base: dict[str, Any], key: str, where: str) -> None:
                 "species",
             ):
                 return
-            from ..spec.case import suggest
-
             raise CaseError(
                 f"{where}: the base case has no '{'.'.join(parts[: depth + 1])}'{suggest(part, node)}"
             )
@@ -334,8 +332,6 @@ def _spots(table: Any, names: tuple[str, ...]) -> Spots | None:
     check_keys(table, ("field", "boundary", "threshold"), "spots")
     name = table.get("field")
     if name not in names:
-        from ..spec.case import suggest
-
         raise CaseError(
             f"spots.field: unknown species {name!r}{suggest(str(name), names)} (species: {', '.join(names)})"
         )
