@@ -9,7 +9,8 @@ Grammar
 -------
 ::
 
-    expression := term (("+" | "-") term)*
+    expression := sum (COMPARE sum)?
+    sum        := term (("+" | "-") term)*
     term       := unary (("*" | "/") unary)*
     unary      := ("+" | "-") unary | power
     power      := primary (("^" | "**") unary)?
@@ -19,15 +20,24 @@ Grammar
     NUMBER     := 12 | 1.5 | .5 | 1. | 1e-3 | 2.5E+4
     NAME       := [A-Za-z_][A-Za-z0-9_]*   (not a Python keyword, not a function)
     STRING     := "..." | '...'            (only as the argument of region())
+    COMPARE    := "<" | "<=" | ">" | ">=" | "==" | "!="
 
 ``^`` and ``**`` both mean power. Power is right-associative and binds tighter
 than unary minus: ``-x^2 == -(x^2)``, ``2^3^2 == 2^9`` and ``2^-1 == 0.5``.
-Whitespace is free.
+Whitespace is free. A comparison is 1 where it holds and 0 elsewhere (so
+``(x < 0.5)*k`` is ``k`` on one side); comparisons do not chain (``a < b < c`` is an
+error: write ``min(a < b, b < c)``), and ``min``/``max``/``1 - c`` combine them as and,
+or and not.
 
 Functions
 ---------
-``exp log sqrt abs sin cos tanh``
-    one argument each.
+``exp log ln sqrt abs sin cos tan asin acos atan sinh cosh tanh floor ceil``
+    one argument each (``ln`` is ``log``, the natural logarithm).
+``pow(a, b)``
+    ``a^b``.
+``piecewise(v1, c1, v2, c2, ..., otherwise)``
+    ``v1`` where ``c1`` holds (is > 0; comparisons give 1 or 0), else ``v2`` where
+    ``c2`` holds, ..., else ``otherwise``: an odd number of arguments, at least three.
 ``min(a, b, ...)``, ``max(a, b, ...)``
     two or more arguments.
 ``hill(X, K, n)``
@@ -46,8 +56,10 @@ Functions
     the indicator (0/1) of a named region; its values are supplied by the
     caller of :meth:`Expression.numpy` / :meth:`Expression.coefficient`.
 
-Derivatives may contain two internal functions users cannot type:
-``sign(u)`` and ``ifpos(c, a, b)`` (``a`` where ``c > 0``, else ``b``).
+Derivatives may contain the internal function ``sign(u)``, which users cannot type;
+``piecewise`` is stored as nested ``ifpos(c, a, b)`` (``a`` where ``c > 0``, else ``b``)
+and written back as ``piecewise``. Comparisons, ``floor`` and ``ceil`` are piecewise
+constant: their derivative is 0.
 
 Error messages name the place, what was expected, what was found and the
 column (a 0-based character offset), e.g.
@@ -318,6 +330,46 @@ def _cf_noise(length: Any, stream: Any, x: Any, y: Any, z: Any, seed: Any) -> An
     return _erf_like(math.sqrt(2.0 / NOISE_MODES) * g, _cf_tanh)
 
 
+#: comparison operators: node kind -> symbol
+_COMPARE = {"lt": " < ", "le": " <= ", "gt": " > ", "ge": " >= ", "eq": " == ", "ne": " != "}
+_COMPARE_NUMPY = {
+    "lt": operator.lt,
+    "le": operator.le,
+    "gt": operator.gt,
+    "ge": operator.ge,
+    "eq": operator.eq,
+    "ne": operator.ne,
+}
+
+
+def _np_compare(kind: str) -> Callable[[Any, Any], Any]:
+    test = _COMPARE_NUMPY[kind]
+    return lambda a, b: _where(test(a, b), 1.0, 0.0)
+
+
+def _cf_compare(kind: str) -> Callable[[Any, Any], Any]:
+    """1 where the comparison holds, else 0, through ``IfPos`` of the difference."""
+
+    def lt(a: Any, b: Any) -> Any:
+        return _cf_if_pos(_as_cf(b) - a, 1.0, 0.0)
+
+    def gt(a: Any, b: Any) -> Any:
+        return _cf_if_pos(_as_cf(a) - b, 1.0, 0.0)
+
+    def eq(a: Any, b: Any) -> Any:
+        return _cf_if_pos(_as_cf(a) - b, 0.0, _cf_if_pos(_as_cf(b) - a, 0.0, 1.0))
+
+    forms = {
+        "lt": lt,
+        "gt": gt,
+        "le": lambda a, b: 1.0 - gt(a, b),
+        "ge": lambda a, b: 1.0 - lt(a, b),
+        "eq": eq,
+        "ne": lambda a, b: 1.0 - eq(a, b),
+    }
+    return forms[kind]
+
+
 def _fold(kind: str, args: tuple[_Node, ...]) -> _Node:
     with np.errstate(all="ignore"):
         value = _TABLE[kind].numpy(*(np.float64(a.data) for a in args))
@@ -424,6 +476,8 @@ def _pow(a: _Node, b: _Node) -> _Node:
 
 
 def _ifpos(c: _Node, a: _Node, b: _Node) -> _Node:
+    if c.kind == "gt" and c.args[1].is_num(0.0):  # ifpos(c > 0, ...) is ifpos(c, ...)
+        c = c.args[0]
     if c.kind == "num":
         return a if c.data > 0 else b
     if a == b:
@@ -622,6 +676,35 @@ _TABLE: dict[str, _Function] = {
         _Function("sin", 1, np.sin, _cf_elementwise("sin"), _chain(lambda n, a: _call("cos", a))),
         _Function("cos", 1, np.cos, _cf_elementwise("cos"), _chain(lambda n, a: _neg(_call("sin", a)))),
         _Function("tanh", 1, np.tanh, _cf_tanh, _chain(lambda n, a: _sub(_ONE, _pow(n, _num(2.0))))),
+        _Function(
+            "tan", 1, np.tan, _cf_elementwise("tan"), _chain(lambda n, a: _add(_ONE, _pow(n, _num(2.0))))
+        ),
+        _Function("sinh", 1, np.sinh, _cf_elementwise("sinh"), _chain(lambda n, a: _call("cosh", a))),
+        _Function("cosh", 1, np.cosh, _cf_elementwise("cosh"), _chain(lambda n, a: _call("sinh", a))),
+        _Function(
+            "asin",
+            1,
+            np.arcsin,
+            _cf_elementwise("asin"),
+            _chain(lambda n, a: _div(_ONE, _call("sqrt", _sub(_ONE, _pow(a, _num(2.0)))))),
+        ),
+        _Function(
+            "acos",
+            1,
+            np.arccos,
+            _cf_elementwise("acos"),
+            _chain(lambda n, a: _neg(_div(_ONE, _call("sqrt", _sub(_ONE, _pow(a, _num(2.0))))))),
+        ),
+        _Function(
+            "atan",
+            1,
+            np.arctan,
+            _cf_elementwise("atan"),
+            _chain(lambda n, a: _div(_ONE, _add(_ONE, _pow(a, _num(2.0))))),
+        ),
+        # piecewise constant: derivative 0
+        _Function("floor", 1, np.floor, _cf_elementwise("floor"), lambda n, d: _ZERO),
+        _Function("ceil", 1, np.ceil, _cf_elementwise("ceil"), lambda n, d: _ZERO),
         _Function("min", None, _np_min, _cf_min, functools.partial(_d_extremum, larger=False)),
         _Function("max", None, _np_max, _cf_max, functools.partial(_d_extremum, larger=True)),
         _Function("hill", 3, _np_hill, _cf_hill, functools.partial(_d_hill, inhibiting=False)),
@@ -632,12 +715,24 @@ _TABLE: dict[str, _Function] = {
         # internal functions of derivatives
         _Function("sign", 1, np.sign, _cf_sign, lambda n, d: _ZERO, public=False),
         _Function("ifpos", 3, _np_ifpos, _cf_if_pos, _d_ifpos, public=False),
+        # comparisons: 1 or 0, derivative 0
+        *(
+            _Function(k, 2, _np_compare(k), _cf_compare(k), lambda n, d: _ZERO, public=False)
+            for k in _COMPARE
+        ),
     )
 }
 
+#: functions users may call that the parser writes with other nodes: pow(a, b) is a^b,
+#: ln is log, piecewise(v1, c1, ..., otherwise) nested ifpos (arity None: 3, 5, 7, ...)
+_MACROS: dict[str, int | None] = {"pow": 2, "ln": 1, "piecewise": None}
+
 #: Functions users may call, with their number of arguments (``None``: two or more;
 #: ``noise`` takes 1 or 2: ``noise(length, stream)``).
-FUNCTIONS: dict[str, int | None] = {f.name: f.arity for f in _TABLE.values() if f.public}
+FUNCTIONS: dict[str, int | None] = {
+    **{f.name: f.arity for f in _TABLE.values() if f.public},
+    **_MACROS,
+}
 
 
 def _derivative(root: _Node, name: str) -> _Node:
@@ -675,7 +770,7 @@ def _quote(name: str) -> str:
     return f"'{name}'" if '"' in name else f'"{name}"'
 
 
-_LEVEL = {"add": 1, "sub": 1, "mul": 2, "div": 2, "neg": 3, "pow": 4}
+_LEVEL = {"add": 1, "sub": 1, "mul": 2, "div": 2, "neg": 3, "pow": 4, **dict.fromkeys(_COMPARE, 0)}
 _SYMBOL = {"add": " + ", "sub": " - ", "mul": "*", "div": "/", "pow": "^"}
 
 
@@ -709,6 +804,14 @@ def _render(node: _Node) -> str:
             return wrap(args[0], 2) + _SYMBOL[k] + wrap(args[1], 4)
         if k == "pow":
             return wrap(args[0], 5) + "^" + wrap(args[1], 4)
+        if k in _COMPARE:
+            return wrap(args[0], 1) + _COMPARE[k] + wrap(args[1], 1)
+        if k == "ifpos":  # as piecewise(v1, c1, v2, c2, ..., otherwise)
+            parts = []
+            while n.kind == "ifpos":
+                c, a, n = n.args
+                parts += [render(a), render(c) if c.kind in _COMPARE else wrap(c, 1) + " > 0"]
+            return f"piecewise({', '.join(parts)}, {render(n)})"
         return f"{k}({', '.join(render(a) for a in args)})"
 
     return render(node)
@@ -1048,15 +1151,14 @@ def _as_float(value: Any) -> Any:
 # ---------------------------------------------------------------------------
 
 _NUM, _NAME, _STR, _OP, _END, _BAD = "number", "name", "string", "op", "end", "bad"
-_OPERATORS = ("**", "+", "-", "*", "/", "^", "(", ")", ",")
+_OPERATORS = ("**", "<=", ">=", "==", "!=", "<", ">", "+", "-", "*", "/", "^", "(", ")", ",")
+_COMPARE_KIND = {sym.strip(): kind for kind, sym in _COMPARE.items()}
 _HINTS = {
     ".": "attribute access is not allowed",
     "[": "indexing is not allowed",
     "]": "indexing is not allowed",
-    "<": "comparisons are not allowed",
-    ">": "comparisons are not allowed",
-    "=": "comparisons and assignments are not allowed",
-    "!": "comparisons are not allowed",
+    "=": "assignments are not allowed; compare with ==",
+    "!": "write != for 'not equal' and 1 - c for 'not c'",
 }
 _IDENT_START = frozenset("abcdefghijklmnopqrstuvwxyzABCDEFGHIJKLMNOPQRSTUVWXYZ_")
 _IDENT_CHARS = _IDENT_START | frozenset("0123456789")
@@ -1197,6 +1299,20 @@ class _Parser:
         return node
 
     def expression(self) -> _Node:
+        node = self.sum()
+        if self.at_op(*_COMPARE_KIND):
+            kind = _COMPARE_KIND[self.take().text]
+            node = _Node(kind, (node, self.sum()))
+            if self.at_op(*_COMPARE_KIND):
+                tok = self.peek()
+                raise self.fail(
+                    f"comparisons do not chain: '{tok.text}'",
+                    tok.pos,
+                    "write min(a < b, b < c) for a < b < c",
+                )
+        return node
+
+    def sum(self) -> _Node:
         node = self.term()
         while self.at_op("+", "-"):
             kind = "add" if self.take().text == "+" else "sub"
@@ -1291,13 +1407,24 @@ class _Parser:
             stream = args[1] if len(args) == 2 else _num(0.0)
             coords = tuple(_Node("name", data=c) for c in ("X0", "Y0", "Z0"))
             return _Node(name, (args[0], stream, *coords, _num(0.0)))
+        if name == "piecewise":
+            if len(args) < 3 or len(args) % 2 == 0:
+                raise self.fail(
+                    f"piecewise() takes value, condition pairs and a last 'otherwise' value "
+                    f"(3, 5, 7, ... arguments), got {len(args)}",
+                    name_tok.pos,
+                )
+            node = args[-1]
+            for i in range(len(args) - 3, -1, -2):
+                node = _Node("ifpos", (args[i + 1], args[i], node))
+            return node
         arity = FUNCTIONS[name]
         if arity is None and len(args) < 2:
             raise self.fail(f"{name}() takes 2 or more arguments, got {len(args)}", name_tok.pos)
         if arity is not None and len(args) != arity:
             plural = "argument" if arity == 1 else "arguments"
             raise self.fail(f"{name}() takes {arity} {plural}, got {len(args)}", name_tok.pos)
-        return _Node(name, tuple(args))
+        return _Node({"ln": "log"}.get(name, name), tuple(args))
 
     def region_call(self) -> _Node:
         self.take()  # '('

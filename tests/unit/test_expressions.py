@@ -113,6 +113,21 @@ def test_bool_is_rejected() -> None:
         ("smoothstep(-1, 0, 1)", 0.0),
         ("smoothstep(2, 0, 1)", 1.0),
         ("smoothstep(3, 2, 4)", 0.5),
+        ("tan(0.3)", math.tan(0.3)),
+        ("sinh(0.3)", math.sinh(0.3)),
+        ("cosh(0.3)", math.cosh(0.3)),
+        ("asin(0.3)", math.asin(0.3)),
+        ("acos(0.3)", math.acos(0.3)),
+        ("atan(0.3)", math.atan(0.3)),
+        ("floor(-1.5)", -2.0),
+        ("ceil(-1.5)", -1.0),
+        ("pow(2, 10)", 1024.0),
+        ("ln(10)", math.log(10)),
+        ("(1 < 2) + (2 < 1) + (2 <= 2) + (3 >= 4) + (1 == 1) + (1 != 1) + 10*(3 > 2)", 13.0),
+        ("piecewise(5, 1 > 2, 6, 2 > 1, 7)", 6.0),
+        ("piecewise(5, 1 > 2, 7)", 7.0),
+        ("piecewise(5, 3 > 2, 7)", 5.0),
+        ("2*1 < 3 - 1", 0.0),
     ],
 )
 def test_function_values(text: str, expected: float) -> None:
@@ -120,6 +135,10 @@ def test_function_values(text: str, expected: float) -> None:
 
 
 def test_functions_with_variables() -> None:
+    assert ev("piecewise(1, x < a, 2, x < y, 3)", x=0.3, a=0.5, y=1.0) == 1.0
+    assert ev("piecewise(1, x < a, 2, x < y, 3)", x=0.7, a=0.5, y=1.0) == 2.0
+    assert ev("piecewise(1, x < a, 2, x < y, 3)", x=1.0, a=0.5, y=1.0) == 3.0
+    assert ev("(x == y)*2 + (x != y)", x=1.0, y=1.0) == 2.0
     assert ev("hill(x, K, n)", x=2.0, K=1.0, n=2.0) == pytest.approx(0.8)
     assert ev("hill_inh(x, K, n)", x=2.0, K=1.0, n=2.0) == pytest.approx(0.2)
     assert ev("smoothstep(x, a, y)", x=0.75, a=0.5, y=1.0) == pytest.approx(0.5)
@@ -161,6 +180,9 @@ DERIVATIVE_CASES = [
     "gamma*(a - R + R^2*L)",
     "(x - y)/(x + y)^2",
     "-x^3 + 1/sqrt(x)",
+    "tan(x) + sinh(L) + cosh(R) + atan(y) + asin(a) + acos(n/10)",
+    "piecewise(x^2, x < y, L*R, R > a, 3*x) + floor(L) + ceil(x)*L",
+    "pow(x, 3)*(L >= 1) + ln(y)",
 ]
 
 
@@ -262,6 +284,9 @@ def test_value_of_non_constant_raises() -> None:
         "2^-x",
         "min(x, y, -z)*hill(x, K, n) + smoothstep(x, a, y)",
         "x*1e-10 + 1.5e20*y",
+        "piecewise(x, y < z, 2, x >= 1, z) + (x == y)*(x != z)",
+        "piecewise(x, y, z) - (x + 1 <= y - 1)",
+        "ln(x) + pow(x, y) + floor(x)/ceil(y) + tan(x)",
     ],
 )
 def test_str_roundtrip(text: str) -> None:
@@ -379,15 +404,16 @@ def test_syntax_error_messages(text: str, expected: str) -> None:
             r"expected an operator or end of expression at column 2 .* found keyword 'if'",
         ),
         ("lambda: x", r"keyword 'lambda' is not allowed at column 0"),
-        (
-            "x < y",
-            r"unexpected character '<' at column 2 .*comparisons are not allowed",
-        ),
-        ("x == y", r"unexpected character '='"),
+        ("x < y < z", r"comparisons do not chain: '<' at column 6 .*write min\(a < b, b < c\)"),
+        ("x = y", r"unexpected character '=' at column 2 .*assignments are not allowed; compare with =="),
+        ("!x", r"unexpected character '!' at column 0 .*write != for 'not equal' and 1 - c for 'not c'"),
+        ("piecewise(1, x)", r"piecewise\(\) takes value, condition pairs .* got 2"),
+        ("piecewise(1, x, 2, y)", r"piecewise\(\) .*\(3, 5, 7, ... arguments\), got 4"),
+        ("pow(x)", r"pow\(\) takes 2 arguments, got 1"),
         ("not x", r"keyword 'not' is not allowed"),
         (
-            "foo(x)",
-            r"unknown function 'foo' at column 0 in 'foo\(x\)'; allowed functions: abs, cos,",
+            "qq(x)",
+            r"unknown function 'qq' at column 0 in 'qq\(x\)'; allowed functions: abs, acos, asin, atan, ceil, cos, cosh,",
         ),
         ("expp(x)", r"unknown function 'expp' .*; did you mean 'exp'\?"),
         ("x(2)", r"unknown function 'x'"),
@@ -488,6 +514,8 @@ CF_CASES = [
     "tanh(40*x) - tanh(-40*y)",
     "2*region('core')*x + 1",
     "3",
+    "tan(x) + sinh(y) + cosh(z) + asin(x) + acos(y) + atan(z) + floor(4*x) + ceil(3*y)",
+    "piecewise(x, y < 0.5, 2*z, x >= 0.3, -1) + (x > y) + (x <= z) + (x == 0.5) + (y != 0.5)",
 ]
 
 
