@@ -174,11 +174,25 @@ class Simulation:
     # ------------------------------------------------------------------ queries
 
     def field(self, name: str) -> np.ndarray:
-        """Current vertex values of a species (0 outside the domain of a restricted species)."""
+        """Current vertex values of a species (0 outside the domain of a restricted species)
+        or of a derived field (``[fields]``)."""
+        if name in self.case.derived:
+            return self.derived_field(name)
         return self.u[self.names.index(name)]
+
+    def derived_field(self, name: str) -> np.ndarray:
+        """Vertex values of the derived field ``name``: its expression of the current species
+        values (0 outside a restricted species' domain), coordinates, t and parameters."""
+        expr = self.case.derived[name].substitute(self.case.parameters).seeded(self.case.random.seed)
+        disc = self.disc
+        env = {**dict(zip(self.names, self.u, strict=True)), **disc.env(self.t)}
+        regions = {r: disc.domain_mass[r] / disc.mass for r in disc.domains}
+        return np.broadcast_to(expr.numpy(env, regions), (disc.nv,)).astype(float)
 
     def output_field(self, name: str) -> np.ndarray:
         """Vertex values as written to frames: NaN where a restricted species is undefined."""
+        if name in self.case.derived:
+            return self.derived_field(name)
         i = self.names.index(name)
         inactive = self.disc.inactive[i]
         if len(inactive) == 0:
@@ -188,8 +202,11 @@ class Simulation:
         return out
 
     def masses(self) -> dict[str, float]:
-        """∫ X dx of every species."""
-        return self.disc.masses(self.u)
+        """∫ X dx of every species and derived field (lumped: the vertex masses' sum)."""
+        out = self.disc.masses(self.u)
+        for name in self.case.derived:
+            out[name] = float(self.derived_field(name) @ self.disc.mass)
+        return out
 
     # ------------------------------------------------------------------ loop
 

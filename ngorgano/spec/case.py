@@ -75,14 +75,19 @@ def check_number(value: Any, where: str, *, minimum: float | None = None, strict
     return value
 
 
-def _expression(value: Any, where: str, allowed: Iterable[str]) -> Expression:
+def _expression(
+    value: Any, where: str, allowed: Iterable[str], fields: Mapping[str, Expression] | None = None
+) -> Expression:
+    """Parse a case expression; with ``fields``, it may use the derived fields, written out."""
     if isinstance(value, bool) or not isinstance(value, str | int | float):
         raise CaseError(
             f"{where}: expected a number or an expression string, got {type(value).__name__} {value!r}"
         )
     if isinstance(value, float) and not math.isfinite(value):
         raise CaseError(f"{where}: must be a finite number, got {value}")
-    return parse(value, where=where, allowed=allowed)
+    if not fields:
+        return parse(value, where=where, allowed=allowed)
+    return parse(value, where=where, allowed=(*allowed, *fields)).inline(fields)
 
 
 def _name(value: Any, where: str) -> str:
@@ -278,6 +283,8 @@ class Case:
     geometry: Geometry = field(default_factory=lambda: Geometry(kind="sphere"))
     species: Mapping[str, Species] = field(default_factory=dict)
     reactions: Mapping[str, str | float | Expression] = field(default_factory=dict)
+    #: derived fields: name -> expression of the species, coordinates, t and parameters
+    fields: Mapping[str, str | float] = field(default_factory=dict)
     time: TimeSettings = field(default_factory=TimeSettings)
     output: OutputSettings = field(default_factory=OutputSettings)
     solver: SolverSettings = field(default_factory=SolverSettings)
@@ -298,6 +305,8 @@ class Case:
     initial: Mapping[str, Expression] = field(init=False, repr=False, default_factory=dict)
     flux: Mapping[tuple[str, str], Expression] = field(init=False, repr=False, default_factory=dict)
     value: Mapping[tuple[str, str], Expression] = field(init=False, repr=False, default_factory=dict)
+    #: the derived fields with every other field they use written out
+    derived: Mapping[str, Expression] = field(init=False, repr=False, default_factory=dict)
 
     @property
     def species_names(self) -> tuple[str, ...]:
@@ -309,7 +318,10 @@ class Case:
 
     @property
     def output_fields(self) -> tuple[str, ...]:
-        return self.output.fields if self.output.fields is not None else self.species_names
+        """The fields written to frames: ``output.fields``, or every species and derived field."""
+        if self.output.fields is not None:
+            return self.output.fields
+        return (*self.species_names, *self.derived)
 
     @classmethod
     def from_dict(cls, data: Mapping[str, Any], *, source: Path | None = None) -> Case:
@@ -344,6 +356,8 @@ class Case:
                 }
             out["species"][name] = entry
         out["reactions"] = {k: str(v.text) for k, v in self.reactions.items()}
+        if self.fields:
+            out["fields"] = dict(self.fields)
         out["time"] = {k: v for k, v in _plain(self.time).items() if v is not None}
         out["output"] = {
             **_plain(self.output),
@@ -418,6 +432,8 @@ def _validate(case: Case) -> None:
             raise CaseError(f"species.{name}: the name is already used by a parameter or is reserved")
 
     space = (*COORDINATES, *MATERIAL_COORDINATES, "t")
+    derived = _derived_fields(case, params, names, space)
+    setattr_(case, "derived", derived)
     used: set[str] = set()  # names the expressions refer to
     diffusivity: dict[str, float] = {}
     initial: dict[str, Expression] = {}
@@ -439,7 +455,9 @@ def _validate(case: Case) -> None:
             if (bc.flux is None) == (bc.value is None):
                 raise CaseError(f"{where}: give exactly one of 'flux' or 'value'")
             if bc.flux is not None:
-                flux[(name, bname)] = _expression(bc.flux, f"{where}.flux", (*params, *names, *space))
+                flux[(name, bname)] = _expression(
+                    bc.flux, f"{where}.flux", (*params, *names, *space), derived
+                )
             else:
                 if D == 0:
                     raise CaseError(
@@ -456,7 +474,7 @@ def _validate(case: Case) -> None:
             )
         if isinstance(text, Expression):
             text = text.text
-        reactions[name] = _expression(text, where, (*params, *names, *space))
+        reactions[name] = _expression(text, where, (*params, *names, *space), derived)
     setattr_(case, "reactions", reactions)
     setattr_(case, "diffusivity", diffusivity)
     setattr_(case, "initial", initial)
@@ -467,6 +485,36 @@ def _validate(case: Case) -> None:
     _validate_growth(case, params, names, space)
     _check_unused(case, params, used)
     _validate_shape(case)
+
+
+def _derived_fields(
+    case: Case, params: dict[str, float], names: list[str], space: tuple[str, ...]
+) -> dict[str, Expression]:
+    """``[fields]``: each parsed, the fields it uses written out (in any order; no cycles)."""
+    texts = dict(_table(case.fields, "fields"))
+    for key in texts:
+        _name(key, f"fields.{key}")
+        if key in RESERVED or key in params or key in case.species:
+            raise CaseError(
+                f"fields.{key}: the name is already used by a parameter or species or is reserved"
+            )
+    raw = {
+        key: _expression(text, f"fields.{key}", (*params, *names, *space, *texts))
+        for key, text in texts.items()
+    }
+    done: dict[str, Expression] = {}
+
+    def resolve(key: str, chain: tuple[str, ...]) -> Expression:
+        if key in done:
+            return done[key]
+        if key in chain:
+            cycle = " -> ".join((*chain[chain.index(key) :], key))
+            raise CaseError(f"fields.{key}: the fields refer to each other in a cycle: {cycle}")
+        uses = {f: resolve(f, (*chain, key)) for f in sorted(raw[key].names & set(raw))}
+        done[key] = raw[key].inline(uses) if uses else raw[key]
+        return done[key]
+
+    return {key: resolve(key, ()) for key in raw}
 
 
 def _validate_settings(case: Case, names: list[str]) -> None:
@@ -494,11 +542,13 @@ def _validate_settings(case: Case, names: list[str]) -> None:
     if o.fields is not None:
         fields = tuple(o.fields) if not isinstance(o.fields, str) else None
         if fields is None:
-            raise CaseError(f"output.fields: expected a list of species names, got {o.fields!r}")
+            raise CaseError(f"output.fields: expected a list of species or field names, got {o.fields!r}")
+        known = [*names, *case.derived]
         for f in fields:
-            if f not in case.species:
+            if f not in known:
                 raise CaseError(
-                    f"output.fields: unknown species '{f}'{suggest(str(f), names)} (species: {', '.join(names)})"
+                    f"output.fields: unknown field '{f}'{suggest(str(f), known)} "
+                    f"(species and derived fields: {', '.join(known)})"
                 )
         object.__setattr__(o, "fields", fields)
 
@@ -520,7 +570,7 @@ def _check_unused(case: Case, params: dict[str, float], used: set[str]) -> None:
     """A parameter that no expression uses is a typo until its name says otherwise."""
     exprs = [*case.initial.values(), *case.flux.values(), *case.value.values(), *case.reactions.values()]
     exprs += [*(case.growth_velocity or ()), *([case.growth_speed] if case.growth_speed else [])]
-    exprs += [*(case.growth_flow or ())]
+    exprs += [*(case.growth_flow or ()), *case.derived.values()]
     for e in exprs:
         used.update(e.names)
     unused = [p for p in params if p not in used and not p.startswith("_")]
@@ -604,7 +654,7 @@ def _validate_growth(case: Case, params: dict[str, float], names: list[str], spa
         if not isinstance(v, list | tuple) or len(v) != 3:
             shown = list(v) if isinstance(v, tuple) else v
             raise CaseError(f"growth.velocity: expected a list of three expressions, got {shown!r}")
-        exprs = tuple(_expression(e, f"growth.velocity[{i}]", allowed) for i, e in enumerate(v))
+        exprs = tuple(_expression(e, f"growth.velocity[{i}]", allowed, case.derived) for i, e in enumerate(v))
         object.__setattr__(case, "growth_velocity", exprs)
         return
     if g.velocity is not None:
@@ -613,7 +663,7 @@ def _validate_growth(case: Case, params: dict[str, float], names: list[str], spa
         raise CaseError(f"growth.boundary: expected the name of the moving boundary, got {g.boundary!r}")
     if g.speed is None:
         raise CaseError("growth.speed: required for growth.kind = 'normal' (an expression, e.g. \"k*R^2*L\")")
-    object.__setattr__(case, "growth_speed", _expression(g.speed, "growth.speed", allowed))
+    object.__setattr__(case, "growth_speed", _expression(g.speed, "growth.speed", allowed, case.derived))
     fixed = g.fixed
     if isinstance(fixed, str) or not all(isinstance(f, str) for f in fixed):
         raise CaseError(f"growth.fixed: expected a list of boundary names, got {fixed!r}")
@@ -650,8 +700,8 @@ def _validate_flow(case: Case, allowed: tuple[str, ...]) -> None:
             'e.g. "rho*hill(C, K, 2)")'
         )
     exprs = [
-        _expression(g.source, "growth.source", allowed),
-        _expression(g.viscosity, "growth.viscosity", allowed),
+        _expression(g.source, "growth.source", allowed, case.derived),
+        _expression(g.viscosity, "growth.viscosity", allowed, case.derived),
     ]
     for key in ("walls", "slip"):
         names = getattr(g, key)
@@ -671,7 +721,7 @@ def _validate_flow(case: Case, allowed: tuple[str, ...]) -> None:
                 "growth.force: a body force on a tissue with no wall has no steady creeping flow; "
                 "give growth.walls (the faces held in place)"
             )
-        exprs += [_expression(e, f"growth.force[{i}]", allowed) for i, e in enumerate(f)]
+        exprs += [_expression(e, f"growth.force[{i}]", allowed, case.derived) for i, e in enumerate(f)]
     object.__setattr__(case, "growth_flow", tuple(exprs))
 
 
@@ -724,6 +774,7 @@ def _from_dict(data: Mapping[str, Any], source: Path | None) -> Case:
         )
 
     reactions = dict(_table(data.get("reactions", {}), "reactions"))
+    derived = dict(_table(data.get("fields", {}), "fields"))
 
     tt = _table(data.get("time", {}), "time")
     check_keys(tt, SECTION_KEYS["time"], "time")
@@ -762,6 +813,7 @@ def _from_dict(data: Mapping[str, Any], source: Path | None) -> Case:
         geometry=geometry,
         species=species,
         reactions=reactions,
+        fields=derived,
         time=time,
         output=output,
         solver=solver,

@@ -1039,6 +1039,22 @@ class Expression:
         node = _rebuild(self._node, leaf)
         return Expression(node, _render(node), self._where)
 
+    def inline(self, definitions: dict[str, Expression]) -> Expression:
+        """Replace names by expressions (derived fields written out) and simplify.
+
+        Parameters
+        ----------
+        definitions : dict of str to Expression
+            An expression for some names; other names stay. The result keeps this
+            expression's text and label: it means the same as what the user wrote.
+        """
+        nodes = {key: e._node for key, e in definitions.items()}  # noqa: SLF001 - same class
+
+        def leaf(n: _Node) -> _Node:
+            return nodes.get(n.data, n) if n.kind == "name" else n
+
+        return Expression(_rebuild(self._node, leaf), self._text, self._where)
+
     def value(self) -> float:
         """The value of a constant expression.
 

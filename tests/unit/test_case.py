@@ -31,7 +31,7 @@ from ngorgano.spec.case import (
 )
 from ngorgano.spec.expressions import Expression
 
-TOP_KEYS = "name, parameters, geometry, species, reactions, time, output, solver, growth, remesh, random"
+TOP_KEYS = "name, parameters, geometry, species, reactions, fields, time, output, solver, growth, remesh, random"
 SPECIES_KEYS = "D, initial, region, boundary, atol"
 TIME_KEYS = "t_end, dt, rtol, atol, dt_min, dt_max, adaptive, resolve_instabilities"
 
@@ -229,7 +229,7 @@ def parse_expression_for_test() -> Expression:
         ),
         (
             {"species": {"u": Species()}, "output": OutputSettings(fields=("v",))},
-            "output.fields: unknown species 'v' (species: u)",
+            "output.fields: unknown field 'v' (species and derived fields: u)",
         ),
         (
             {"species": {"u": Species()}, "geometry": Geometry()},
@@ -384,14 +384,14 @@ INVALID = [
     ("adaptive-str", "time.adaptive", "yes", "time.adaptive: expected true or false, got 'yes'"),
     # output
     ("every-zero", "output.every", 0, "output.every: must be > 0, got 0"),
-    ("fields-unknown", "output.fields", ["w"], "output.fields: unknown species 'w' (species: u, v)"),
+    ("fields-unknown", "output.fields", ["w"], "output.fields: unknown field 'w' (species and derived fields: u, v)"),
     (
         "fields-unknown-suggest",
         "output.fields",
         ["uu"],
-        "output.fields: unknown species 'uu'; did you mean 'u'? (species: u, v)",
+        "output.fields: unknown field 'uu'; did you mean 'u'? (species and derived fields: u, v)",
     ),
-    ("fields-str", "output.fields", "u", "output.fields: expected a list of species names, got 'u'"),
+    ("fields-str", "output.fields", "u", "output.fields: expected a list of species or field names, got 'u'"),
     # solver
     (
         "linear-unknown",

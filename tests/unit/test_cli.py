@@ -206,7 +206,7 @@ INVALID = [
         "unknown-output-field",
         edit(TINY, "every = 0.025", 'every = 0.025\nfields = ["v"]'),
         "run",
-        ["output.fields", "unknown species 'v'", "species: u"],
+        ["output.fields", "unknown field 'v'", "species and derived fields: u"],
     ),
     (
         "reaction-for-missing-species",
