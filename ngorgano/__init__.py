@@ -37,6 +37,7 @@ from .runs.observers import Snapshots
 from .runs.simulation import Observer, Simulation
 from .views import plot_history, render
 from .sweeps import sweep  # Dask is imported only when a sweep runs
+from .spec.sbml import import_sbml  # libsbml is imported only when a model is read
 
 __version__ = "0.1.0"
 
@@ -62,6 +63,7 @@ __all__ = [
     "TuringReport",
     "build_mesh",
     "builtin_cases",
+    "import_sbml",
     "load_case",
     "plot_history",
     "render",

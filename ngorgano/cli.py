@@ -117,6 +117,19 @@ def _parser() -> argparse.ArgumentParser:
     set_arg(sw, "override a case key of every member, e.g. --set time.t_end=1")
     sw.add_argument("--quiet", action="store_true", help="no progress line")
     sw.add_argument("--debug", action="store_true", help="show tracebacks")
+    im = sub.add_parser(
+        "import-sbml", help="write a case file from an SBML model's kinetics (needs ngorgano[sbml])"
+    )
+    im.add_argument("model", type=Path, help="the SBML file (.xml)")
+    im.add_argument("--out", type=Path, required=True, help="the case file to write (.toml)")
+    im.add_argument(
+        "--compartment",
+        action="append",
+        default=[],
+        metavar="ID=TISSUE",
+        help="put the species of SBML compartment ID in TISSUE ('all': the whole domain); repeatable",
+    )
+    im.add_argument("--debug", action="store_true", help="show tracebacks")
     ls = sub.add_parser("list", help="built-in cases and geometry kinds")
     ls.add_argument("--debug", action="store_true", help="show tracebacks")
     return p
@@ -429,6 +442,28 @@ def _cmd_sweep(args) -> int:
     return EXIT_OUTPUT if failed else EXIT_OK
 
 
+def _cmd_import_sbml(args) -> int:
+    from .spec.case import load_case
+    from .spec.sbml import import_sbml
+
+    mapping = {}
+    for item in args.compartment:
+        cid, sep, tissue = item.partition("=")
+        if not sep or not cid.strip() or not tissue.strip():
+            raise CaseError(f"--compartment {item}: expected ID=TISSUE")
+        mapping[cid.strip()] = tissue.strip()
+    text = import_sbml(args.model, args.out, mapping)
+    case = load_case(args.out)
+    print(
+        f"wrote {args.out}: {len(case.species)} species, {len(case.reactions)} rates, "
+        f"{len(case.derived)} derived fields, {len(case.parameters)} parameters from {args.model}"
+    )
+    for line in text.splitlines():
+        if line.startswith("# Note: "):
+            print(f"  {line[2:]}")
+    return EXIT_OK
+
+
 def _cmd_list(args) -> int:
     from .shapes.geometry import BUILDERS, presets
     from .spec.case import builtin_cases
@@ -457,6 +492,7 @@ COMMANDS = {
     "render": _cmd_render,
     "plot": _cmd_plot,
     "sweep": _cmd_sweep,
+    "import-sbml": _cmd_import_sbml,
     "list": _cmd_list,
 }
 

@@ -397,7 +397,9 @@ def _plain(section) -> dict[str, Any]:
 
 #: the keys of each section of a case file: the fields of its dataclass (one list to keep)
 SECTION_KEYS = {
-    "": tuple(k for k in _keys(Case) if k != "source"),
+    # [kinetics] is read into parameters, species, reactions and fields before the case is built
+    "": (*(k for k in _keys(Case) if k != "source"), "kinetics"),
+    "kinetics": ("sbml", "compartments"),
     "growth": _keys(GrowthSettings),
     "remesh": _keys(RemeshSettings),
     "random": _keys(RandomSettings),
@@ -730,6 +732,8 @@ def _from_dict(data: Mapping[str, Any], source: Path | None) -> Case:
     # before building its dataclass.
     data = _table(data, "case")
     check_keys(data, SECTION_KEYS[""], "")
+    if "kinetics" in data:
+        data = _with_sbml(data, source)
     name = data.get("name", source.stem if source else "case")
     if not isinstance(name, str) or not name:
         raise CaseError(f"name: expected a non-empty string, got {name!r}")
@@ -822,6 +826,32 @@ def _from_dict(data: Mapping[str, Any], source: Path | None) -> Case:
         random=random,
         source=source,
     )
+
+
+def _with_sbml(data: Mapping[str, Any], source: Path | None) -> dict[str, Any]:
+    """``[kinetics] sbml``: the model's parameters, species, reactions and fields, with the
+    case's own tables over them (a species table key by key)."""
+    from .sbml import read_sbml  # noqa: PLC0415 - libsbml is an optional extra
+
+    kin = _table(data["kinetics"], "kinetics")
+    check_keys(kin, SECTION_KEYS["kinetics"], "kinetics")
+    file = kin.get("sbml")
+    if not isinstance(file, str) or not file:
+        raise CaseError(f"kinetics.sbml: expected the path of an SBML file, got {file!r}")
+    path = Path(file)
+    if source is not None and source.is_file() and not path.is_absolute():
+        path = source.parent / path  # found next to the case file
+    compartments = dict(_table(kin.get("compartments", {}), "kinetics.compartments"))
+    model = read_sbml(path, compartments)
+    out = {k: v for k, v in data.items() if k != "kinetics"}
+    out.setdefault("name", model["name"])
+    for key in ("parameters", "reactions", "fields"):
+        out[key] = {**model[key], **_table(data.get(key, {}), key)}
+    species = {name: dict(entry) for name, entry in model["species"].items()}
+    for name, table in _table(data.get("species", {}), "species").items():
+        species[name] = {**species.get(name, {}), **_table(table, f"species.{name}")}
+    out["species"] = species
+    return out
 
 
 # --------------------------------------------------------------------------- loading

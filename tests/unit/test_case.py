@@ -31,7 +31,9 @@ from ngorgano.spec.case import (
 )
 from ngorgano.spec.expressions import Expression
 
-TOP_KEYS = "name, parameters, geometry, species, reactions, fields, time, output, solver, growth, remesh, random"
+TOP_KEYS = (
+    "name, parameters, geometry, species, reactions, fields, time, output, solver, growth, remesh, random"
+)
 SPECIES_KEYS = "D, initial, region, boundary, atol"
 TIME_KEYS = "t_end, dt, rtol, atol, dt_min, dt_max, adaptive, resolve_instabilities"
 
@@ -384,7 +386,12 @@ INVALID = [
     ("adaptive-str", "time.adaptive", "yes", "time.adaptive: expected true or false, got 'yes'"),
     # output
     ("every-zero", "output.every", 0, "output.every: must be > 0, got 0"),
-    ("fields-unknown", "output.fields", ["w"], "output.fields: unknown field 'w' (species and derived fields: u, v)"),
+    (
+        "fields-unknown",
+        "output.fields",
+        ["w"],
+        "output.fields: unknown field 'w' (species and derived fields: u, v)",
+    ),
     (
         "fields-unknown-suggest",
         "output.fields",

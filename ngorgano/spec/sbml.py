@@ -1,0 +1,713 @@
+r"""SBML kinetics as a case: species, parameters, reactions and rules from an SBML file.
+
+A model from the systems-biology ecosystem (BioModels, COPASI, VCell, tellurium) becomes
+the kinetic part of a case: ``ngorgano import-sbml MODEL.xml --out CASE.toml`` writes a case
+file that runs as written, and ``[kinetics] sbml = "MODEL.xml"`` in a case reads the model
+when the case is loaded (the case's own tables override it). Reading needs the optional
+extra ``ngorgano[sbml]`` (python-libsbml).
+
+What becomes what
+-----------------
+- A **species** becomes a species of the case (``D = 0`` until the user gives it one). With
+  ``hasOnlySubstanceUnits = false`` (the usual case) its field is its concentration and its
+  rate is
+
+  .. math:: \frac{d[X]}{dt} = \frac{c_X}{V_{C(X)}} \sum_r s_{X,r}\, v_r ,
+
+  where :math:`v_r` is the kinetic law of reaction r (an amount per time), :math:`s_{X,r}`
+  its net stoichiometry, :math:`V_{C(X)}` the size of the species' SBML compartment (never
+  the mesh volume) and :math:`c_X` its conversion factor (1 by default). A species with
+  ``hasOnlySubstanceUnits = true`` is its amount and its rate is not divided. In the math
+  a species means what its field is; a compartment means its size; a reaction id means
+  its kinetic law.
+- Boundary and constant species are species with zero reaction rate (a rate rule still
+  moves a boundary species). A species set by an assignment rule is a derived field.
+- **Parameters**: constant ones (and compartment sizes, under the compartment's id) become
+  parameters; a parameter with a rate rule becomes a species (its rate the rule); one with
+  an assignment rule a derived field. Local parameters keep their names unless another
+  reaction or a global id uses the same name; then they become ``<reaction>_<name>``.
+  Parameters that no expression uses are left out and listed in a comment.
+- **Function definitions** are written out where they are called. **Initial assignments**
+  give initial values (they may use parameters, compartments and coordinates).
+- An id that is reserved in cases (``x y z t X0 Y0 Z0 pi``, a function name) gets a ``_``
+  appended.
+- One compartment with species fills the whole domain. Several need each mapped to a
+  tissue (``compartments = {cyt = "mesenchyme", ...}``, ``"all"`` for the whole domain); a
+  species then lives in its compartment's tissue.
+
+What cannot be represented (events, delays, ``rateOf``, algebraic rules, fast reactions,
+non-constant compartments, variable stoichiometry, reactions without a kinetic law,
+constraints) is an error that lists each construct with its id; nothing is dropped
+silently. Units are not converted: the model's numbers are used as they are.
+"""
+
+from __future__ import annotations
+
+import keyword
+import math
+import tomllib
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+from ..errors import CaseError
+from .expressions import FUNCTIONS, parse
+
+#: the tissue name that maps a compartment to the whole domain
+WHOLE_DOMAIN = "all"
+#: the geometry of an imported case: a small box, for the user to replace
+DEFAULT_GEOMETRY = {"kind": "box", "maxh": 0.25}
+#: the end time of an imported case when the model has none (SBML core has none)
+DEFAULT_T_END = 10.0
+
+_TAKEN = frozenset({"x", "y", "z", "t", "X0", "Y0", "Z0", "pi", "region", *FUNCTIONS})
+
+
+def _libsbml():
+    try:
+        import libsbml
+    except ImportError:  # pragma: no cover - the test extra installs it
+        raise CaseError('reading SBML needs python-libsbml: pip install "ngorgano[sbml]"') from None
+    return libsbml
+
+
+def _num(value: float) -> str:
+    value = float(value)
+    if value.is_integer() and abs(value) < 1e15:
+        return str(int(value))
+    return repr(value)
+
+
+class _Model:
+    """One SBML model read into the pieces of a case (plain data, as in a case file)."""
+
+    def __init__(self, path: Path, compartments: Mapping[str, str] | None):
+        libsbml = _libsbml()
+        self.lib = libsbml
+        self.path = path
+        if not path.is_file():
+            raise CaseError(f"{path}: no such SBML file")
+        doc = libsbml.readSBMLFromFile(str(path))
+        errors = [
+            doc.getError(i)
+            for i in range(doc.getNumErrors())
+            if doc.getError(i).getSeverity() >= libsbml.LIBSBML_SEV_ERROR
+        ]
+        if errors:
+            first = errors[0]
+            raise CaseError(
+                f"{path}: not valid SBML: line {first.getLine()}: {first.getMessage().strip()}"
+                + (f" (and {len(errors) - 1} more errors)" if len(errors) > 1 else "")
+            )
+        model = doc.getModel()
+        if model is None:
+            raise CaseError(f"{path}: the SBML document has no model")
+        self.model = model
+        self.unsupported: list[str] = []
+        self._names: dict[str, str] = {}
+        used = set()
+        for sid in self._ids():
+            name = sid
+            while name in _TAKEN or keyword.iskeyword(name) or name in used:
+                name += "_"
+            used.add(name)
+            self._names[sid] = name
+        self.functions = {
+            f.getId(): f
+            for f in (model.getFunctionDefinition(i) for i in range(model.getNumFunctionDefinitions()))
+        }
+        self._check_constructs()
+        self.compartment_of_species = {}
+        self._read(compartments)
+
+    # ---------------------------------------------------------------- reading
+
+    def _ids(self) -> list[str]:
+        m = self.model
+        ids = [m.getCompartment(i).getId() for i in range(m.getNumCompartments())]
+        ids += [m.getSpecies(i).getId() for i in range(m.getNumSpecies())]
+        ids += [m.getParameter(i).getId() for i in range(m.getNumParameters())]
+        ids += [m.getReaction(i).getId() for i in range(m.getNumReactions())]
+        return ids
+
+    def name(self, sid: str) -> str:
+        return self._names.get(sid, sid)
+
+    def _check_constructs(self) -> None:
+        m, lib = self.model, self.lib
+        bad = self.unsupported
+        for i in range(m.getNumEvents()):
+            bad.append(f"event '{m.getEvent(i).getId() or f'#{i + 1}'}'")
+        for i in range(m.getNumRules()):
+            rule = m.getRule(i)
+            if rule.isAlgebraic():
+                bad.append(f"algebraic rule '{lib.formulaToL3String(rule.getMath())}'")
+        for i in range(m.getNumConstraints()):
+            bad.append(f"constraint '{lib.formulaToL3String(m.getConstraint(i).getMath())}'")
+        for i in range(m.getNumCompartments()):
+            c = m.getCompartment(i)
+            if not c.getConstant():
+                bad.append(f"non-constant compartment '{c.getId()}'")
+        for i in range(m.getNumReactions()):
+            r = m.getReaction(i)
+            if r.isSetFast() and r.getFast():
+                bad.append(f"fast reaction '{r.getId()}'")
+            if not r.isSetKineticLaw() or r.getKineticLaw().getMath() is None:
+                bad.append(f"reaction '{r.getId()}' without a kinetic law")
+            for ref in [
+                *(r.getReactant(k) for k in range(r.getNumReactants())),
+                *(r.getProduct(k) for k in range(r.getNumProducts())),
+            ]:
+                variable = (
+                    ref.isSetStoichiometryMath() if hasattr(ref, "isSetStoichiometryMath") else False
+                ) or (m.getLevel() >= 3 and not ref.getConstant())
+                if variable:
+                    bad.append(f"variable stoichiometry of '{ref.getSpecies()}' in reaction '{r.getId()}'")
+        # csymbols no case can express, wherever math appears
+        for where, ast in self._all_math():
+            for kind, label in ((lib.AST_FUNCTION_DELAY, "delay()"), (lib.AST_FUNCTION_RATE_OF, "rateOf()")):
+                if _contains(ast, kind):
+                    bad.append(f"{label} in {where}")
+
+    def _all_math(self):
+        m = self.model
+        for i in range(m.getNumReactions()):
+            r = m.getReaction(i)
+            if r.isSetKineticLaw() and r.getKineticLaw().getMath() is not None:
+                yield f"reaction '{r.getId()}'", r.getKineticLaw().getMath()
+        for i in range(m.getNumRules()):
+            rule = m.getRule(i)
+            if rule.getMath() is not None:
+                yield f"the rule for '{rule.getVariable() or '#' + str(i + 1)}'", rule.getMath()
+        for i in range(m.getNumInitialAssignments()):
+            a = m.getInitialAssignment(i)
+            if a.getMath() is not None:
+                yield f"the initial assignment to '{a.getSymbol()}'", a.getMath()
+        for fid, f in self.functions.items():
+            if f.getMath() is not None:
+                yield f"function '{fid}'", f.getMath()
+
+    def _read(self, compartments: Mapping[str, str] | None) -> None:
+        m = self.model
+        if self.unsupported:
+            return
+        rules = {m.getRule(i).getVariable(): m.getRule(i) for i in range(m.getNumRules())}
+        self.assigned = {v for v, r in rules.items() if r.isAssignment()}
+        self.rated = {v: r for v, r in rules.items() if r.isRate()}
+        initial = {
+            m.getInitialAssignment(i).getSymbol(): m.getInitialAssignment(i).getMath()
+            for i in range(m.getNumInitialAssignments())
+        }
+        self.parameters: dict[str, float] = {}
+        self.species: dict[str, dict[str, Any]] = {}
+        self.reactions: dict[str, str] = {}
+        self.fields: dict[str, str] = {}
+        self.notes: list[str] = []
+        # local parameters: renamed where the name is used twice
+        counts: dict[str, int] = {}
+        for i in range(m.getNumReactions()):
+            law = m.getReaction(i).getKineticLaw()
+            for k in range(law.getNumLocalParameters() if law else 0):
+                counts[law.getLocalParameter(k).getId()] = counts.get(law.getLocalParameter(k).getId(), 0) + 1
+        self.locals: dict[str, dict[str, str]] = {}
+        taken = set(self._names.values())
+        for i in range(m.getNumReactions()):
+            r = m.getReaction(i)
+            law = r.getKineticLaw()
+            mine = self.locals.setdefault(r.getId(), {})
+            for k in range(law.getNumLocalParameters() if law else 0):
+                p = law.getLocalParameter(k)
+                pid = p.getId()
+                name = pid
+                if counts[pid] > 1 or pid in self._names or name in _TAKEN or keyword.iskeyword(name):
+                    name = f"{self.name(r.getId())}_{pid}"
+                while name in taken or name in _TAKEN:
+                    name += "_"
+                taken.add(name)
+                mine[pid] = name
+                if not p.isSetValue():
+                    raise CaseError(
+                        f"{self.path}: local parameter '{pid}' of reaction '{r.getId()}' has no value"
+                    )
+                self.parameters[name] = float(p.getValue())
+
+        # compartments: sizes as parameters, and where their species live
+        sizes = {}
+        for i in range(m.getNumCompartments()):
+            c = m.getCompartment(i)
+            size = float(c.getSize()) if c.isSetSize() else None
+            if c.getId() in initial:
+                size = self._constant(initial[c.getId()], f"the initial assignment to '{c.getId()}'")
+            if size is None:
+                raise CaseError(f"{self.path}: compartment '{c.getId()}' has no size")
+            sizes[c.getId()] = size
+            self.parameters[self.name(c.getId())] = size
+        self.regions = self._tissues(compartments)
+
+        for i in range(m.getNumParameters()):
+            p = m.getParameter(i)
+            pid, name = p.getId(), self.name(p.getId())
+            if pid in self.assigned:
+                continue
+            value = float(p.getValue()) if p.isSetValue() else None
+            if pid in initial:
+                value = None
+            if pid in self.rated:
+                start = self.math(initial[pid]) if pid in initial else value
+                if start is None:
+                    raise CaseError(f"{self.path}: parameter '{pid}' with a rate rule has no value")
+                self.species[name] = {"D": 0.0, "initial": start}
+                self.reactions[name] = self.math(self.rated[pid].getMath())
+                continue
+            if value is None and pid in initial:
+                value = self._constant(initial[pid], f"the initial assignment to '{pid}'")
+            if value is None:
+                raise CaseError(f"{self.path}: parameter '{pid}' has no value")
+            self.parameters[name] = value
+
+        # species: fields, initial values and the sum over the reactions
+        rates: dict[str, list[str] | None] = {}  # None: set by a rate rule
+        scale: dict[str, tuple[str | None, str | None]] = {}  # the compartment size, the conversion factor
+        conversion = m.getConversionFactor() if m.getLevel() >= 3 and m.isSetConversionFactor() else None
+        for i in range(m.getNumSpecies()):
+            s = m.getSpecies(i)
+            sid, name, comp = s.getId(), self.name(s.getId()), s.getCompartment()
+            self.compartment_of_species[sid] = comp
+            if sid in self.assigned:
+                continue
+            amount = s.getHasOnlySubstanceUnits()
+            size = self.name(comp)
+            if sid in initial:
+                start: str | float = self.math(initial[sid])
+            elif s.isSetInitialConcentration():
+                c0 = float(s.getInitialConcentration())
+                start = c0 * sizes[comp] if amount else c0
+            elif s.isSetInitialAmount():
+                a0 = float(s.getInitialAmount())
+                start = a0 if amount else a0 / sizes[comp]
+            else:
+                start = 0.0
+                self.notes.append(f"species '{sid}' has no initial value in the model: 0")
+            entry: dict[str, Any] = {"D": 0.0, "initial": start}
+            if self.regions.get(comp) not in (None, WHOLE_DOMAIN):
+                entry["region"] = self.regions[comp]
+            self.species[name] = entry
+            if sid in self.rated:
+                self.reactions[name] = self.math(self.rated[sid].getMath())
+                rates[sid] = None
+                continue
+            if s.getBoundaryCondition() or s.getConstant():
+                continue
+            factor = (
+                s.getConversionFactor() if m.getLevel() >= 3 and s.isSetConversionFactor() else conversion
+            )
+            rates[sid] = []
+            scale[sid] = (None if amount else size, self.name(factor) if factor else None)
+
+        for i in range(m.getNumReactions()):
+            r = m.getReaction(i)
+            law = self.math(r.getKineticLaw().getMath(), reaction=r.getId())
+            net: dict[str, float] = {}
+            for k in range(r.getNumReactants()):
+                ref = r.getReactant(k)
+                net[ref.getSpecies()] = net.get(ref.getSpecies(), 0.0) - _stoichiometry(ref)
+            for k in range(r.getNumProducts()):
+                ref = r.getProduct(k)
+                net[ref.getSpecies()] = net.get(ref.getSpecies(), 0.0) + _stoichiometry(ref)
+            for sid, stoich in net.items():
+                if sid not in rates or stoich == 0.0:
+                    continue
+                if rates[sid] is None:
+                    raise CaseError(
+                        f"{self.path}: species '{sid}' has a rate rule and is changed by reaction '{r.getId()}'"
+                    )
+                term = (
+                    f"({law})"
+                    if stoich == 1.0
+                    else f"-({law})"
+                    if stoich == -1.0
+                    else f"{_num(stoich)}*({law})"
+                )
+                rates[sid].append(term)
+        for sid, terms in rates.items():
+            if not terms:
+                continue
+            size, factor = scale[sid]
+            total = " + ".join(terms)
+            if factor:
+                total = f"{factor}*({total})"
+            if size:
+                total = f"({total})/{size}"
+            self.reactions[self.name(sid)] = total
+
+        for var in sorted(self.assigned):
+            self.fields[self.name(var)] = self.math(rules[var].getMath())
+        self._tidy()
+
+    def _tissues(self, compartments: Mapping[str, str] | None) -> dict[str, str]:
+        """Compartment id -> tissue (or "all"); an error when a mapping is needed and missing."""
+        m = self.model
+        ids = [m.getCompartment(i).getId() for i in range(m.getNumCompartments())]
+        given = dict(compartments or {})
+        for cid, tissue in given.items():
+            if cid not in ids:
+                from .case import suggest
+
+                raise CaseError(
+                    f"{self.path}: compartments: '{cid}' is not a compartment of the model"
+                    f"{suggest(cid, ids)} (compartments: {', '.join(ids)})"
+                )
+            if not isinstance(tissue, str) or not tissue:
+                raise CaseError(
+                    f"{self.path}: compartments.{cid}: expected a tissue name or 'all', got {tissue!r}"
+                )
+        with_species = sorted(
+            {m.getSpecies(i).getCompartment() for i in range(m.getNumSpecies())}, key=ids.index
+        )
+        if len(with_species) > 1:
+            missing = [c for c in with_species if c not in given]
+            if missing:
+                raise CaseError(
+                    f"{self.path}: the model has {len(with_species)} compartments with species "
+                    f"({', '.join(with_species)}); map {'each' if len(missing) > 1 else 'it'} to a tissue of the "
+                    f"geometry ({', '.join(missing)} unmapped): --compartment ID=TISSUE for import-sbml, "
+                    f'[kinetics] compartments = {{ID = "TISSUE"}} in a case, "{WHOLE_DOMAIN}" for the whole domain'
+                )
+        return given
+
+    def _constant(self, ast, where: str) -> float:
+        text = self.math(ast)
+        expr = parse(text, where=f"{self.path}: {where}", allowed=self.parameters)
+        return expr.substitute(self.parameters).value()
+
+    # ---------------------------------------------------------------- math
+
+    def math(self, ast, reaction: str | None = None, args: Mapping[str, str] | None = None) -> str:
+        """The expression of a MathML tree in the case language."""
+        return _Math(self, reaction, args or {}).text(ast)
+
+    def _tidy(self) -> None:
+        """Each expression parsed and written back (fewest parentheses), unused parameters left out."""
+        names = [*self.parameters, *self.species, *self.fields, "t"]
+
+        def tidy(text: str | float, where: str) -> str | float:
+            if not isinstance(text, str):
+                return text
+            return str(parse(text, where=f"{self.path}: {where}", allowed=names))
+
+        for sname, entry in self.species.items():
+            entry["initial"] = tidy(entry["initial"], f"species.{sname}.initial")
+            if isinstance(entry["initial"], str):
+                try:
+                    entry["initial"] = float(entry["initial"])
+                except ValueError:
+                    pass
+        self.reactions = {k: tidy(v, f"reactions.{k}") for k, v in self.reactions.items()}
+        self.fields = {k: tidy(v, f"fields.{k}") for k, v in self.fields.items()}
+        used: set[str] = set()
+        for text in [
+            *self.reactions.values(),
+            *self.fields.values(),
+            *(e["initial"] for e in self.species.values()),
+        ]:
+            if isinstance(text, str):
+                used |= parse(text, where="", allowed=names).names
+        self.unused = [p for p in self.parameters if p not in used]
+        self.parameters = {p: v for p, v in self.parameters.items() if p in used}
+
+
+def _stoichiometry(ref) -> float:
+    value = ref.getStoichiometry()
+    return 1.0 if value is None or math.isnan(value) else float(value)
+
+
+def _contains(ast, kind) -> bool:
+    if ast.getType() == kind:
+        return True
+    return any(_contains(ast.getChild(i), kind) for i in range(ast.getNumChildren()))
+
+
+class _Math:
+    """MathML (a libsbml AST) to the case language, with names mapped and functions written out."""
+
+    def __init__(self, model: _Model, reaction: str | None, args: Mapping[str, str]):
+        self.m = model
+        self.lib = model.lib
+        self.reaction = reaction
+        self.args = args
+
+    def text(self, ast) -> str:
+        return self.node(ast)
+
+    def kids(self, ast) -> list[str]:
+        return [self.node(ast.getChild(i)) for i in range(ast.getNumChildren())]
+
+    def node(self, ast) -> str:  # noqa: C901, PLR0911, PLR0912 - one branch per MathML element
+        lib, k = self.lib, ast.getType()
+        if k == lib.AST_INTEGER:
+            return str(ast.getInteger())
+        if k in (lib.AST_REAL, lib.AST_REAL_E):
+            return _num(ast.getReal())
+        if k == lib.AST_RATIONAL:
+            return _num(ast.getNumerator() / ast.getDenominator())
+        if k == lib.AST_CONSTANT_PI:
+            return "pi"
+        if k == lib.AST_CONSTANT_E:
+            return "exp(1)"
+        if k == lib.AST_CONSTANT_TRUE:
+            return "1"
+        if k == lib.AST_CONSTANT_FALSE:
+            return "0"
+        if k == lib.AST_NAME_TIME:
+            return "t"
+        if k == lib.AST_NAME_AVOGADRO:
+            return "6.02214076e23"
+        if k == lib.AST_NAME:
+            return self.symbol(ast.getName())
+        a = [f"({x})" for x in self.kids(ast)]
+        if k == lib.AST_PLUS:
+            return " + ".join(a) if a else "0"
+        if k == lib.AST_TIMES:
+            return "*".join(a) if a else "1"
+        if k == lib.AST_MINUS:
+            return f"-{a[0]}" if len(a) == 1 else f"{a[0]} - {a[1]}"
+        if k == lib.AST_DIVIDE:
+            return f"{a[0]}/{a[1]}"
+        if k in (lib.AST_POWER, lib.AST_FUNCTION_POWER):
+            return f"{a[0]}^{a[1]}"
+        if k == lib.AST_FUNCTION_ROOT:
+            return f"{a[1]}^(1/{a[0]})" if len(a) == 2 else f"sqrt{a[0]}"
+        if k == lib.AST_FUNCTION_LOG:
+            return f"log{a[1]}/log{a[0]}" if len(a) == 2 else f"log{a[0]}/log(10)"
+        if k == lib.AST_FUNCTION_PIECEWISE:
+            return f"piecewise({', '.join(a)})" if len(a) % 2 else f"piecewise({', '.join(a)}, 0)"
+        simple = {
+            lib.AST_FUNCTION_ABS: "abs",
+            lib.AST_FUNCTION_EXP: "exp",
+            lib.AST_FUNCTION_LN: "log",
+            lib.AST_FUNCTION_FLOOR: "floor",
+            lib.AST_FUNCTION_CEILING: "ceil",
+            lib.AST_FUNCTION_SIN: "sin",
+            lib.AST_FUNCTION_COS: "cos",
+            lib.AST_FUNCTION_TAN: "tan",
+            lib.AST_FUNCTION_SINH: "sinh",
+            lib.AST_FUNCTION_COSH: "cosh",
+            lib.AST_FUNCTION_TANH: "tanh",
+            lib.AST_FUNCTION_ARCSIN: "asin",
+            lib.AST_FUNCTION_ARCCOS: "acos",
+            lib.AST_FUNCTION_ARCTAN: "atan",
+        }
+        if k in simple:
+            return f"{simple[k]}{a[0]}"
+        reciprocal = {
+            lib.AST_FUNCTION_SEC: "cos",
+            lib.AST_FUNCTION_CSC: "sin",
+            lib.AST_FUNCTION_COT: "tan",
+            lib.AST_FUNCTION_SECH: "cosh",
+            lib.AST_FUNCTION_CSCH: "sinh",
+            lib.AST_FUNCTION_COTH: "tanh",
+        }
+        if k in reciprocal:
+            return f"1/{reciprocal[k]}{a[0]}"
+        if k == lib.AST_FUNCTION_ARCSINH:
+            return f"log({a[0]} + sqrt({a[0]}^2 + 1))"
+        if k == lib.AST_FUNCTION_ARCCOSH:
+            return f"log({a[0]} + sqrt({a[0]}^2 - 1))"
+        if k == lib.AST_FUNCTION_ARCTANH:
+            return f"0.5*log((1 + {a[0]})/(1 - {a[0]}))"
+        if k in (lib.AST_FUNCTION_MAX, lib.AST_FUNCTION_MIN):
+            name = "max" if k == lib.AST_FUNCTION_MAX else "min"
+            return a[0] if len(a) == 1 else f"{name}({', '.join(a)})"
+        if k == lib.AST_FUNCTION_QUOTIENT:
+            return _trunc(f"{a[0]}/{a[1]}")
+        if k == lib.AST_FUNCTION_REM:
+            return f"{a[0]} - {a[1]}*{_trunc(f'{a[0]}/{a[1]}')}"
+        compare = {
+            lib.AST_RELATIONAL_LT: "<",
+            lib.AST_RELATIONAL_LEQ: "<=",
+            lib.AST_RELATIONAL_GT: ">",
+            lib.AST_RELATIONAL_GEQ: ">=",
+            lib.AST_RELATIONAL_EQ: "==",
+            lib.AST_RELATIONAL_NEQ: "!=",
+        }
+        if k in compare:  # n-ary in MathML: a < b < c is (a < b) and (b < c)
+            pairs = [f"({a[i]} {compare[k]} {a[i + 1]})" for i in range(len(a) - 1)]
+            return pairs[0] if len(pairs) == 1 else f"min({', '.join(pairs)})"
+        if k == lib.AST_LOGICAL_AND:
+            return "1" if not a else a[0] if len(a) == 1 else f"min({', '.join(a)})"
+        if k == lib.AST_LOGICAL_OR:
+            return "0" if not a else a[0] if len(a) == 1 else f"max({', '.join(a)})"
+        if k == lib.AST_LOGICAL_NOT:
+            return f"(1 - {a[0]})"
+        if k == lib.AST_LOGICAL_XOR:  # true where an odd number of the arguments is
+            total = " + ".join(a)
+            return f"(({total}) - 2*floor(({total})/2))"
+        if k == lib.AST_LOGICAL_IMPLIES:
+            return f"max(1 - {a[0]}, {a[1]})"
+        if k == lib.AST_FUNCTION:
+            return self.call(ast, [x[1:-1] for x in a])
+        raise CaseError(
+            f"{self.m.path}: the MathML element '{ast.getName() or self.lib.formulaToL3String(ast)}' "
+            f"{'in reaction ' + repr(self.reaction) + ' ' if self.reaction else ''}has no form in the case language"
+        )
+
+    def symbol(self, sid: str) -> str:
+        if sid in self.args:
+            return f"({self.args[sid]})"
+        if self.reaction is not None and sid in self.m.locals.get(self.reaction, {}):
+            return self.m.locals[self.reaction][sid]
+        model = self.m.model
+        if model.getReaction(sid) is not None:  # a reaction's id is its rate
+            return f"({self.m.math(model.getReaction(sid).getKineticLaw().getMath(), reaction=sid)})"
+        if sid in self.m._names:  # noqa: SLF001 - the model's own table
+            return self.m.name(sid)
+        raise CaseError(f"{self.m.path}: the math uses '{sid}', which is no id of the model")
+
+    def call(self, ast, args: list[str]) -> str:
+        fid = ast.getName()
+        f = self.m.functions.get(fid)
+        if f is None or f.getMath() is None:
+            raise CaseError(
+                f"{self.m.path}: the math calls '{fid}', which is no function definition of the model"
+            )
+        lam = f.getMath()
+        params = [lam.getChild(i).getName() for i in range(lam.getNumChildren() - 1)]
+        if len(params) != len(args):
+            raise CaseError(
+                f"{self.m.path}: function '{fid}' takes {len(params)} arguments, called with {len(args)}"
+            )
+        body = lam.getChild(lam.getNumChildren() - 1)
+        # a function body sees only its arguments (and csymbols): no locals, no outer arguments
+        inner = _Math(self.m, None, dict(zip(params, args, strict=True)))
+        return f"({inner.text(body)})"
+
+
+def _trunc(text: str) -> str:
+    return f"piecewise(floor({text}), {text} >= 0, ceil({text}))"
+
+
+# ------------------------------------------------------------------------- public
+
+
+def read_sbml(path: str | Path, compartments: Mapping[str, str] | None = None) -> dict[str, Any]:
+    """The kinetic part of a case from an SBML file, as a case dictionary.
+
+    Parameters
+    ----------
+    path
+        The SBML file.
+    compartments
+        Compartment id -> tissue name (``"all"``: the whole domain); needed when species
+        live in more than one compartment.
+
+    Returns
+    -------
+    dict
+        ``parameters``, ``species``, ``reactions`` and ``fields`` tables, shaped as in a
+        case file, and ``notes``: what the reader wants the user to know (lines).
+
+    Raises
+    ------
+    CaseError
+        For a file that is not valid SBML, constructs that cannot be represented (all of
+        them, each with its id, in one message), or compartments that need a tissue.
+    """
+    path = Path(path)
+    model = _Model(path, compartments)
+    if model.unsupported:
+        raise CaseError(
+            f"{path}: the model uses what a case cannot represent: {'; '.join(model.unsupported)}"
+        )
+    notes = list(model.notes)
+    if model.unused:
+        notes.append(f"parameters no expression uses, left out: {', '.join(model.unused)}")
+    return {
+        "parameters": model.parameters,
+        "species": model.species,
+        "reactions": model.reactions,
+        "fields": model.fields,
+        "notes": notes,
+        "name": model.model.getId() or path.stem,
+    }
+
+
+def _toml_value(value: Any) -> str:
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, int | float):
+        return _num(value) if float(value).is_integer() else repr(float(value))
+    if isinstance(value, str):
+        return '"' + value.replace("\\", "\\\\").replace('"', '\\"') + '"'
+    if isinstance(value, list | tuple):
+        return "[" + ", ".join(_toml_value(v) for v in value) + "]"
+    raise TypeError(value)  # pragma: no cover - only the types above are written
+
+
+def _key(name: str) -> str:
+    return name if name.replace("_", "a").isalnum() else _toml_value(name)
+
+
+def case_text(path: str | Path, compartments: Mapping[str, str] | None = None) -> str:
+    """The text of a case file that runs an SBML model as written (see :func:`read_sbml`).
+
+    The case has a small box as its geometry, ``D = 0`` for every species and
+    ``t_end = 10``: the user gives it an organ shape, diffusivities and a time.
+    """
+    path = Path(path)
+    data = read_sbml(path, compartments)
+    lines = [
+        f"# {data['name']}: imported from the SBML file {path.name} by ngorgano import-sbml.",
+        "# The kinetics are the model's; the geometry, the diffusivities (D = 0 here) and",
+        "# the time are placeholders for you to set. Rates are per the model's own units.",
+    ]
+    lines += [f"# Note: {n}" for n in data["notes"]]
+    lines += [f"name = {_toml_value(data['name'])}", ""]
+    if data["parameters"]:
+        lines.append("[parameters]")
+        lines += [f"{_key(k)} = {_toml_value(v)}" for k, v in data["parameters"].items()]
+        lines.append("")
+    lines.append("[geometry]")
+    lines += [f"{k} = {_toml_value(v)}" for k, v in DEFAULT_GEOMETRY.items()]
+    lines.append("")
+    for name, entry in data["species"].items():
+        lines.append(f"[species.{_key(name)}]")
+        lines += [f"{k} = {_toml_value(v)}" for k, v in entry.items()]
+        lines.append("")
+    if data["reactions"]:
+        lines.append("[reactions]")
+        lines += [f"{_key(k)} = {_toml_value(v)}" for k, v in data["reactions"].items()]
+        lines.append("")
+    if data["fields"]:
+        lines.append("[fields]  # the model's assignment rules")
+        lines += [f"{_key(k)} = {_toml_value(v)}" for k, v in data["fields"].items()]
+        lines.append("")
+    lines += ["[time]", f"t_end = {_toml_value(DEFAULT_T_END)}", ""]
+    return "\n".join(lines)
+
+
+def import_sbml(
+    model: str | Path, out: str | Path | None = None, compartments: Mapping[str, str] | None = None
+) -> str:
+    """Convert an SBML model to a case file (``ngorgano import-sbml``).
+
+    Parameters
+    ----------
+    model
+        The SBML file.
+    out
+        Where to write the case file (nothing is written on an error); None: only return it.
+    compartments
+        Compartment id -> tissue (``"all"``: the whole domain), see :func:`read_sbml`.
+
+    Returns
+    -------
+    str
+        The case file's text. It loads as written (checked before it is written).
+    """
+    text = case_text(model, compartments)
+    from .case import Case  # noqa: PLC0415 - case imports this module
+
+    Case.from_dict(tomllib.loads(text))
+    if out is not None:
+        Path(out).write_text(text, encoding="utf-8")
+    return text
