@@ -14,7 +14,9 @@ renders the last frame:
 * ``lung_growth``: ``ngorgano.render`` of every frame as a GIF (one colour scale across its
   remeshes) and ``ngorgano.plot_history`` of its history;
 * ``bone_growth``: the mid-plane z = 25 µm early and at the end, the mesh with the label
-  and the tissue velocity.
+  and the tissue velocity;
+* ``sbml_lung_pattern`` (``scripts/sbml/lung_pattern.toml``, kinetics from SBML): the
+  receptor R on the bud's surface and on the mid-plane.
 
 (``scripts/lung_growth.py`` renders the growing lung bud.)
 
@@ -38,8 +40,8 @@ from ngorgano.io import read_frame, region_cells
 HERE = Path(__file__).resolve().parent
 
 
-def ensure_run(case: str, runs: Path) -> Path:
-    out = runs / case
+def ensure_run(case: str | Path, runs: Path) -> Path:
+    out = runs / Path(case).stem
     if not (out / "result.pvd").is_file():
         print(f"running {case} ...", flush=True)
         ngorgano.run(case, out)
@@ -173,6 +175,24 @@ def bone_growth(run: Path, png: Path) -> None:
     p.screenshot(str(png))
 
 
+def sbml_lung(run: Path, png: Path) -> None:
+    mesh = read_frame(run)
+    p = pv.Plotter(off_screen=True, window_size=(1400, 600), shape=(1, 2))
+    bar = {"title": "receptor R"}
+    p.add_mesh(
+        mesh.extract_surface(algorithm="dataset_surface"), scalars="R", cmap="viridis", scalar_bar_args=bar
+    )
+    p.add_text("surface", font_size=10)
+    p.view_vector((1.0, 0.7, 0.35))
+    p.subplot(0, 1)
+    center = mesh.center
+    p.add_mesh(mesh.slice(normal="y", origin=center), scalars="R", cmap="viridis", scalar_bar_args=bar)
+    p.add_mesh(mesh.extract_surface(algorithm="dataset_surface"), color="white", opacity=0.1)
+    p.add_text("mid-plane", font_size=10)
+    p.view_xz()
+    p.screenshot(str(png))
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--runs", type=Path, default=Path("runs"), help="run directories (default: runs)")
@@ -185,8 +205,9 @@ def main() -> None:
         ("limb_network", limb_network, ".png"),
         ("lung_growth", lung_growth, ".gif"),
         ("bone_growth", bone_growth, ".png"),
+        (HERE / "sbml" / "lung_pattern.toml", sbml_lung, ".png"),
     ):
-        png = HERE / "figures" / f"{case}{suffix}"
+        png = HERE / "figures" / f"{'sbml_lung_pattern' if isinstance(case, Path) else case}{suffix}"
         render(ensure_run(case, args.runs), png)
         print(f"wrote {png.relative_to(HERE.parent)}")
 

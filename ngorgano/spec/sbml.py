@@ -304,9 +304,11 @@ class _Model:
             rates[sid] = []
             scale[sid] = (None if amount else size, self.name(factor) if factor else None)
 
+        self.equations: list[str] = []  # the reactions as the model writes them, for comments
         for i in range(m.getNumReactions()):
             r = m.getReaction(i)
             law = self.math(r.getKineticLaw().getMath(), reaction=r.getId())
+            self.equations.append(f"{r.getId()}: {_side(r, 'Reactant')} -> {_side(r, 'Product')}")
             net: dict[str, float] = {}
             for k in range(r.getNumReactants()):
                 ref = r.getReactant(k)
@@ -414,6 +416,15 @@ class _Model:
                 used |= parse(text, where="", allowed=names).names
         self.unused = [p for p in self.parameters if p not in used]
         self.parameters = {p: v for p, v in self.parameters.items() if p in used}
+
+
+def _side(reaction, kind: str) -> str:
+    """'2 A + B' (or '0'): one side of a reaction."""
+    refs = [getattr(reaction, f"get{kind}")(k) for k in range(getattr(reaction, f"getNum{kind}s")())]
+    terms = [
+        f"{_num(_stoichiometry(r)) + ' ' if _stoichiometry(r) != 1 else ''}{r.getSpecies()}" for r in refs
+    ]
+    return " + ".join(terms) or "0"
 
 
 def _stoichiometry(ref) -> float:
@@ -604,7 +615,8 @@ def read_sbml(path: str | Path, compartments: Mapping[str, str] | None = None) -
     -------
     dict
         ``parameters``, ``species``, ``reactions`` and ``fields`` tables, shaped as in a
-        case file, and ``notes``: what the reader wants the user to know (lines).
+        case file; ``notes``: what the reader wants the user to know (lines);
+        ``equations``: the reactions as the model writes them; ``name``: the model's id.
 
     Raises
     ------
@@ -627,6 +639,7 @@ def read_sbml(path: str | Path, compartments: Mapping[str, str] | None = None) -
         "reactions": model.reactions,
         "fields": model.fields,
         "notes": notes,
+        "equations": model.equations,
         "name": model.model.getId() or path.stem,
     }
 
@@ -674,6 +687,9 @@ def case_text(path: str | Path, compartments: Mapping[str, str] | None = None) -
         lines += [f"{k} = {_toml_value(v)}" for k, v in entry.items()]
         lines.append("")
     if data["reactions"]:
+        if data["equations"]:
+            lines.append("# the model's reactions (rates: Σ stoichiometry × kinetic law / compartment size):")
+            lines += [f"#   {e}" for e in data["equations"]]
         lines.append("[reactions]")
         lines += [f"{_key(k)} = {_toml_value(v)}" for k, v in data["reactions"].items()]
         lines.append("")

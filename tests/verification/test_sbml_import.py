@@ -784,3 +784,56 @@ def test_kinetics_errors_name_the_key_or_file(tmp_path, change, message):
     proc = ngorgano("check", "case.toml", cwd=tmp_path)
     line = error_line(proc, 2)
     assert message in line, line
+
+
+# ---------------------------------------------------------------------------------------
+# the README's worked example
+
+EXAMPLE = Path(__file__).resolve().parents[2] / "scripts" / "sbml"
+
+
+def test_the_example_model_is_what_its_script_writes(tmp_path):
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location(
+        "write_ligand_receptor", EXAMPLE / "write_ligand_receptor.py"
+    )
+    script = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(script)
+    write_sbml(script.build(), tmp_path / "again.xml")
+    assert (tmp_path / "again.xml").read_text() == (EXAMPLE / "ligand_receptor.xml").read_text()
+
+
+def test_the_example_imports_to_the_schnakenberg_kinetics_and_patterns_the_lung_bud(tmp_path):
+    """The README's example: imported, the rates are γ(a − R + R²L) and γ(b − R²L); with D,
+    noise and the lung bud (defaults) the 1% noise grows into spots."""
+    from ngorgano.io import read_frame
+    from ngorgano.spec.case import load_case
+
+    proc = ngorgano("import-sbml", str(EXAMPLE / "ligand_receptor.xml"), "--out", "lr.toml", cwd=tmp_path)
+    assert proc.returncode == 0, report(proc)
+    case = load_case(tmp_path / "lr.toml")
+    written = Case(
+        parameters={k: v for k, v in case.parameters.items() if k != "cell"},
+        species=case.species,
+        reactions={"R": "gamma*(a - R + R^2*L)", "L": "gamma*(b - R^2*L)"},
+        time=case.time,
+    )
+    rng = np.random.default_rng(0)
+    env = {**case.parameters, "R": rng.uniform(0.1, 3, 50), "L": rng.uniform(0.1, 3, 50)}
+    for name in ("R", "L"):
+        np.testing.assert_allclose(
+            case.reactions[name].numpy(env), written.reactions[name].numpy(env), rtol=1e-13
+        )
+    lung = load_case(EXAMPLE / "lung_pattern.toml")
+    assert lung.reactions == case.reactions
+    assert lung.diffusivity == {"R": 60.0, "L": 1200.0}
+    proc = ngorgano("run", str(EXAMPLE / "lung_pattern.toml"), "--out", "lung", "--quiet", cwd=tmp_path)
+    assert proc.returncode == 0, report(proc)
+    start, end = (
+        read_frame(tmp_path / "lung", 0).point_data["R"],
+        read_frame(tmp_path / "lung").point_data["R"],
+    )
+    assert start.std() / start.mean() < 0.01
+    assert end.std() / end.mean() > 0.5  # spots: measured 0.79
+    assert end.max() > 3.0 and end.min() < 0.3  # measured 3.9 and 0.17
