@@ -32,7 +32,7 @@ from ngorgano.spec.case import (
 from ngorgano.spec.expressions import Expression
 
 TOP_KEYS = (
-    "name, parameters, geometry, species, reactions, fields, time, output, solver, growth, remesh, random"
+    "name, parameters, geometry, species, reactions, fields, time, output, solver, growth, remesh, random, kinetics"
 )
 SPECIES_KEYS = "D, initial, region, boundary, atol"
 TIME_KEYS = "t_end, dt, rtol, atol, dt_min, dt_max, adaptive, resolve_instabilities"
