@@ -40,6 +40,15 @@ reaction factor first keeps it bounded (the reverse order blew up at k⁺ = 2·1
 dt = 0.01); a step can still undershoot zero by a few percent there, which the
 simulation's positivity fix removes. The pole at :math:`h\lambda = 1/\gamma` for growing
 modes makes explosive kinetics need small or adaptive steps.
+
+The factored W is also too large for modes where both factors are stiff: for a decaying
+Turing mode, :math:`\|W\|` is about :math:`\gamma^2h^2|J_f|qD` instead of
+:math:`\gamma h(qD - J_f)`, so a long step hardly changes the mode (amplification 0.997 per
+step instead of 4e-6), and noise below the Turing threshold does not decay. Up to
+:data:`EXACT_W_UNKNOWNS` unknowns (species × vertices), where a sparse LU of the coupled
+matrix costs about as much as a step, ROS2 therefore uses the exact
+:math:`W = I - \gamma h (J_f - M_L^{-1} D K)` instead (:class:`CoupledW`, factorized each
+step); ``[solver] w = "exact" | "factored"`` chooses either on any mesh.
 """
 
 from __future__ import annotations
@@ -58,6 +67,14 @@ from .threads import parallel
 
 SCHEMES: dict[str, type[Scheme]] = {}
 W_LADDER = 2.0**0.5
+#: up to this many unknowns (species × vertices) ROS2 uses the exact coupled W by default: a
+#: sparse LU of it costs about one or two factored steps there (1360 unknowns: 23 ms
+#: against 15 ms a step), and grows far faster than a step beyond (7620: 0.9 s against 45 ms)
+EXACT_W_UNKNOWNS = 2000
+#: the coupled W is factorized again when γh·|ΔJ| exceeds this (a W-method allows any W)
+W_LAG = 0.05
+#: the values of ``[solver] w``
+W_CHOICES = ("auto", "exact", "factored")
 
 
 def register(name: str) -> Callable[[type[Scheme]], type[Scheme]]:
@@ -114,7 +131,7 @@ class Scheme(ABC):
     name = ""
     order = 1
 
-    def __init__(self, disc: Discretization):
+    def __init__(self, disc: Discretization, w: str = "auto"):
         self.disc = disc
         self.kinetics = VertexKinetics(disc)
         self.D = np.array([sp.D for sp in disc.model.species])
@@ -257,6 +274,75 @@ class ReactionFactor:
         return z
 
 
+class CoupledW:
+    r"""The exact W of ROS2 on all species at once, as amounts:
+
+    .. math:: A = M_L (I - \gamma h J_f) + \gamma h\, D K,
+
+    one sparse matrix over (species, vertex) with each species' K over its own domain and
+    J_f's vertex blocks coupling the species; Dirichlet (and inactive) vertices are
+    prescribed. :meth:`factor` takes the Jacobians and γh of a step (a sparse LU),
+    :meth:`solve` gives z with :math:`A z = M_L r` on the free unknowns.
+    """
+
+    def __init__(self, disc: Discretization, D: np.ndarray, pattern: np.ndarray):
+        import scipy.sparse as sp  # noqa: PLC0415 - only small systems use it
+
+        self.sp = sp
+        self.disc, self.D = disc, D
+        nv, ns = disc.nv, len(D)
+        _, cols, rowptr = disc.stiffness.CSR()
+        cols = np.asarray(cols, np.int64)
+        rows = np.repeat(np.arange(nv), np.diff(np.asarray(rowptr, np.int64)))
+        self.pairs = [(i, j) for i in range(ns) for j in range(ns) if i != j and pattern[i, j]]
+        diag = np.arange(nv)
+        self.rows = np.concatenate(
+            [rows + i * nv for i in range(ns)]
+            + [diag + i * nv for i, _ in self.pairs]
+            + [diag + i * nv for i in range(ns)]
+        )
+        self.cols = np.concatenate(
+            [cols + i * nv for i in range(ns)]
+            + [diag + j * nv for _, j in self.pairs]
+            + [diag + i * nv for i in range(ns)]
+        )
+        fixed = np.zeros(ns * nv, bool)
+        for i in range(ns):
+            fixed[i * nv + disc.dirichlet[i][0]] = True
+        self.free = np.flatnonzero(~fixed)
+        self.fixed = np.flatnonzero(fixed)
+        self.shape = (ns, nv)
+        self.factorizations = 0
+
+    def factor(self, jac: np.ndarray, gh: float) -> None:
+        from scipy.sparse.linalg import splu  # noqa: PLC0415
+
+        disc = self.disc
+        ns, nv = self.shape
+        m = disc.species_mass
+        values = [gh * d * disc.operator_values(disc.regions[i])[0] for i, d in enumerate(self.D)]
+        values += [-gh * m[i] * jac[:, i, j] for i, j in self.pairs]
+        values += [m[i] * (1.0 - gh * jac[:, i, i]) for i in range(ns)]
+        a = self.sp.csr_matrix((np.concatenate(values), (self.rows, self.cols)), shape=(ns * nv, ns * nv))
+        self.coupling = a[self.free][:, self.fixed]
+        self.lu = splu(a[self.free][:, self.free].tocsc())
+        self.factorizations += 1
+
+    def solve(self, rhs: np.ndarray, fixed: list) -> np.ndarray:
+        """z (ns, nv) with A z = M_L rhs on the free unknowns, ``fixed[i]`` on species i's
+        Dirichlet vertices (None: 0)."""
+        ns, nv = self.shape
+        z = np.zeros(ns * nv)
+        for i, g in enumerate(fixed):
+            if g is not None:
+                z[i * nv + self.disc.dirichlet[i][0]] = g
+        b = (self.disc.species_mass * rhs).ravel()[self.free]
+        if len(self.fixed):
+            b = b - self.coupling @ z[self.fixed]
+        z[self.free] = self.lu.solve(b)
+        return z.reshape(ns, nv)
+
+
 class _MilneEstimate(Scheme):
     """First-order schemes: local error from the difference to a linear extrapolation.
 
@@ -297,9 +383,30 @@ class ROS2(Scheme):
     #: so it follows a growing mode with about five times larger steps)
     variants = (1.0 + 1.0 / math.sqrt(2.0), 1.0 - 1.0 / math.sqrt(2.0))
 
+    def __init__(self, disc: Discretization, w: str = "auto"):
+        super().__init__(disc, w)
+        unknowns = len(self.D) * disc.nv
+        exact = w == "exact" or (w == "auto" and unknowns <= EXACT_W_UNKNOWNS)
+        #: the exact coupled W (None: the factored one)
+        self.coupled = CoupledW(disc, self.D, self.kinetics.pattern) if exact else None
+        #: (γh on the ladder, Jacobians) of the coupled W's factorization
+        self._w_at: tuple[float, np.ndarray] | None = None
+
     @property
     def gamma(self) -> float:
         return self.variants[self.variant]
+
+    def state(self) -> dict[str, np.ndarray]:
+        """The coupled W's factorization point: a resumed run factorizes where this one did."""
+        if self._w_at is None:
+            return {}
+        return {"w_rung": np.array(self._w_at[0]), "w_jacobian": self._w_at[1]}
+
+    def restore(self, state: dict[str, np.ndarray]) -> None:
+        if self.coupled is not None and "w_rung" in state:
+            rung, jac = float(state["w_rung"]), np.array(state["w_jacobian"])
+            self.coupled.factor(jac, rung)
+            self._w_at = (rung, jac)
 
     def _w_solve(
         self, gh: float, reaction: ReactionFactor | None, rhs: np.ndarray, fixed: list
@@ -325,6 +432,8 @@ class ROS2(Scheme):
         w_diffusion = 1.0 + _ladder_ceil(gh) * qd  # diagonal
 
         def w_solve(rhs):
+            if self.coupled is not None:
+                return np.linalg.solve(eye - _ladder_ceil(gh) * a, rhs)
             return np.linalg.solve(w_reaction, rhs) / w_diffusion[:, :, None]
 
         k1 = w_solve(a)
@@ -338,14 +447,30 @@ class ROS2(Scheme):
         f1 = self.rhs(t, u) if moved is None else self.per_new_mass(moved.reaction + moved.diffusion)
         u = u0
         kin = self.kinetics
-        reaction = None if kin.empty else ReactionFactor(kin.jacobian(t, u), gh, kin.blocks, kin.pattern)
         targets = self.dirichlet_targets(t + h)
         rates = [
             None if g is None else (g - u[i, self.disc.dirichlet[i][0]]) / h for i, g in enumerate(targets)
         ]
-        k1 = self._w_solve(gh, reaction, f1, rates)
+        if self.coupled is not None:
+            ns, nv = self.coupled.shape
+            jac = np.zeros((nv, ns, ns)) if kin.empty else kin.jacobian(t, u)
+            rung = _ladder_ceil(gh)
+            last = self._w_at
+            if last is None or last[0] != rung or rung * np.abs(jac - last[1]).max() > W_LAG:
+                self.coupled.factor(jac, rung)
+                self._w_at = (rung, jac)
+
+            def w_solve(rhs, fixed):
+                return self.coupled.solve(rhs, fixed)
+        else:
+            reaction = None if kin.empty else ReactionFactor(kin.jacobian(t, u), gh, kin.blocks, kin.pattern)
+
+            def w_solve(rhs, fixed):
+                return self._w_solve(gh, reaction, rhs, fixed)
+
+        k1 = w_solve(f1, rates)
         f2 = self.rhs(t + h, u + h * k1) - 2.0 * k1
-        k2 = self._w_solve(gh, reaction, f2, [None if r is None else -r for r in rates])
+        k2 = w_solve(f2, [None if r is None else -r for r in rates])
         u_new = u + h * (1.5 * k1 + 0.5 * k2)
         return StepResult(u_new, 0.5 * h * (k1 + k2))
 
@@ -400,8 +525,8 @@ class ImplicitEulerNewton(_MilneEstimate):
         eye = np.eye(jac.shape[-1])
         return np.linalg.inv(eye - h * (jac - qd[:, :, None] * eye))
 
-    def __init__(self, disc: Discretization):
-        super().__init__(disc)
+    def __init__(self, disc: Discretization, w: str = "auto"):
+        super().__init__(disc, w)
         ngs = disc.ngs
         model = disc.model
         mesh = disc.mesh

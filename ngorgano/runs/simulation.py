@@ -146,7 +146,7 @@ class Simulation:
         """Discretization, scheme and growth law on the current mesh."""
         scheme_cls = get_scheme(case.solver.scheme)
         self.disc = Discretization(self.mesh, self.model, linear=case.solver.linear)
-        self.scheme: Scheme = scheme_cls(self.disc)
+        self.scheme: Scheme = scheme_cls(self.disc, case.solver.w)
         self.growth: Growth | None = make_growth(self.model, self.disc)
         tt = case.time
         resolve = tt.adaptive and tt.resolve_instabilities

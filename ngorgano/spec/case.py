@@ -190,11 +190,14 @@ class OutputSettings:
 @dataclass(frozen=True)
 class SolverSettings:
     """``scheme``: a registered time-stepping scheme; ``linear``: ``direct`` or ``cg``;
-    ``positive``: keep concentrations non-negative (mass-preserving clip after each step)."""
+    ``positive``: keep concentrations non-negative (mass-preserving clip after each step);
+    ``w``: ROS2's matrix, ``exact`` (all species coupled), ``factored`` (reactions, then
+    diffusion per species) or ``auto`` (exact up to 2000 unknowns)."""
 
     scheme: str = "ros2"
     linear: str = "direct"
     positive: bool = True
+    w: str = "auto"
 
 
 @dataclass(frozen=True)
@@ -562,6 +565,12 @@ def _validate_settings(case: Case, names: list[str]) -> None:
     get_scheme(s.scheme)  # an unknown scheme is reported before any meshing
     if not isinstance(s.positive, bool):
         raise CaseError(f"solver.positive: expected true or false, got {s.positive!r}")
+    from ..numerics.steppers import W_CHOICES  # noqa: PLC0415
+
+    if s.w not in W_CHOICES:
+        raise CaseError(
+            f"solver.w: unknown choice {s.w!r}{suggest(str(s.w), W_CHOICES)} (available: {', '.join(W_CHOICES)})"
+        )
     if s.linear not in LINEAR_SOLVERS:
         raise CaseError(
             f"solver.linear: unknown linear solver {s.linear!r}{suggest(str(s.linear), LINEAR_SOLVERS)} (available: {', '.join(LINEAR_SOLVERS)})"

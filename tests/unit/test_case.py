@@ -31,9 +31,7 @@ from ngorgano.spec.case import (
 )
 from ngorgano.spec.expressions import Expression
 
-TOP_KEYS = (
-    "name, parameters, geometry, species, reactions, fields, time, output, solver, growth, remesh, random, kinetics"
-)
+TOP_KEYS = "name, parameters, geometry, species, reactions, fields, time, output, solver, growth, remesh, random, kinetics"
 SPECIES_KEYS = "D, initial, region, boundary, atol"
 TIME_KEYS = "t_end, dt, rtol, atol, dt_min, dt_max, adaptive, resolve_instabilities"
 
@@ -279,7 +277,7 @@ UNKNOWN_KEYS = [
     (
         "solver",
         with_(base(), "solver.schme", "ros2"),
-        "solver.schme: unknown key; did you mean 'scheme'? (valid keys: scheme, linear, positive)",
+        "solver.schme: unknown key; did you mean 'scheme'? (valid keys: scheme, linear, positive, w)",
     ),
 ]
 
@@ -407,6 +405,12 @@ INVALID = [
         "solver.linear: unknown linear solver 'lu' (available: direct, cg)",
     ),
     ("scheme-type", "solver.scheme", 2, "solver.scheme: expected a scheme name, got 2"),
+    (
+        "w-unknown",
+        "solver.w",
+        "exakt",
+        "solver.w: unknown choice 'exakt'; did you mean 'exact'? (available: auto, exact, factored)",
+    ),
     # geometry and name
     ("maxh-zero", "geometry.maxh", 0, "geometry.maxh: must be > 0, got 0"),
     ("kind-type", "geometry.kind", 1, "geometry.kind: expected a name, got 1"),
@@ -755,7 +759,7 @@ def test_to_dict_resolves_defaults() -> None:
         "reactions": {},
         "time": {"t_end": 1.0, "rtol": 1e-3, "atol": 1e-6, "adaptive": True, "resolve_instabilities": True},
         "output": {"every": 0.05, "fields": ["u"], "checkpoint_every": 600.0},
-        "solver": {"scheme": "ros2", "linear": "direct", "positive": True},
+        "solver": {"scheme": "ros2", "linear": "direct", "positive": True, "w": "auto"},
         "remesh": {"min_quality": 0.2, "enabled": True, "conservative": True, "max_stretch": 1.5},
         "random": {"seed": 0},
     }

@@ -45,16 +45,21 @@ def small_case(reactions: dict, species: dict, **extra) -> Case:
     )
 
 
-@pytest.mark.parametrize("scheme", ["ros2", "imex", "newton"])
-def test_amplification_is_the_scheme_step_on_a_mode(scheme):
+@pytest.mark.parametrize(
+    ("scheme", "w"),
+    [("ros2", "exact"), ("ros2", "factored"), ("ros2", "auto"), ("imex", "auto"), ("newton", "auto")],
+)
+def test_amplification_is_the_scheme_step_on_a_mode(scheme, w):
     # linear kinetics J u and a Laplacian eigenvector φ (K φ = q M_L φ): one step maps
     # û φ to (M(h) û) φ exactly, whatever the scheme does inside
     case = small_case(
         {"u": "0.8*u + 1.0*v", "v": "-1.8*u - 1.0*v"},
         {"u": {"D": 0.05, "initial": 0.0}, "v": {"D": 1.0, "initial": 0.0}},
-        solver={"scheme": scheme},
+        solver={"scheme": scheme, "w": w},
     )
     sim = Simulation(case)
+    if scheme == "ros2":  # this mesh is small: auto is the exact W
+        assert (sim.scheme.coupled is not None) == (w != "factored")
     disc = sim.disc
     import scipy.sparse as sp
     from scipy.sparse.linalg import eigsh
@@ -80,6 +85,7 @@ def test_ros2_amplification_is_its_stability_function():
     from ngorgano.numerics.steppers import ROS2
 
     scheme = ROS2.__new__(ROS2)
+    scheme.coupled = None  # the factored W
     for variant, gamma in enumerate(ROS2.variants):
         for z in (-50.0, -1.0, 0.3, 2.0):
             amp = scheme.amplification(1.0, np.array([[[z]]]), np.zeros((1, 1)), variant)[0, 0, 0]
@@ -90,6 +96,15 @@ def test_ros2_amplification_is_its_stability_function():
     k1 = -10.0 / (1 + c)
     k2 = (-10.0 * (1 + 0.1 * k1) - 2 * k1) / (1 + c)
     assert amp == pytest.approx(1 + 0.1 * (1.5 * k1 + 0.5 * k2), rel=1e-12)
+    # the exact W, I - γh (J - qD) with γh on the ladder: reactions and diffusion together
+    scheme.coupled = object()
+    z, qd, h = -3.0, 10.0, 0.1
+    c = _ladder_ceil(ROS2.variants[0] * h)
+    a = z - qd
+    k1 = a / (1 - c * a)
+    k2 = (a * (1 + h * k1) - 2 * k1) / (1 - c * a)
+    amp = scheme.amplification(h, np.array([[[z]]]), np.array([[qd]]), 0)[0, 0, 0]
+    assert amp == pytest.approx(1 + h * (1.5 * k1 + 0.5 * k2), rel=1e-12)
 
 
 def test_limiter_is_off_when_nothing_grows():

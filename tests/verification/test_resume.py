@@ -302,9 +302,10 @@ def test_resume_without_a_checkpoint_is_an_input_error(tmp_path):
 
 
 def test_resume_on_a_fixed_domain_repeats_the_uninterrupted_run(tmp_path):
-    """The Turing case on a coarse ball: its long-lived diffusion systems switch from CG to a
-    factorization after some solves, and a resumed run must switch at the same step."""
-    overrides = ["geometry.maxh=0.2", "time.t_end=0.3", "output.every=0.05"]
+    """The Turing case on a coarse ball with the factored W: its long-lived diffusion systems
+    switch from CG to a factorization after some solves, and a resumed run must switch at the
+    same step."""
+    overrides = ["geometry.maxh=0.2", "time.t_end=0.3", "output.every=0.05", "solver.w=factored"]
     full = ng.run("turing_sphere", tmp_path / "full", overrides=overrides)
     out = tmp_path / "stopped"
     with pytest.raises(Stop):
@@ -313,6 +314,22 @@ def test_resume_on_a_fixed_domain_repeats_the_uninterrupted_run(tmp_path):
     assert uses.max() > 16  # systems past LAZY_USES: factorized, as in the uninterrupted run
     resumed = ng.run("turing_sphere", out, overrides=overrides, resume=True)
     assert resumed.resumed_from == 0.1
+    assert np.array_equal(full.u, resumed.u)
+    assert (tmp_path / "full" / "history.csv").read_text() == (out / "history.csv").read_text()
+
+
+def test_resume_with_the_exact_w_repeats_the_uninterrupted_run(tmp_path):
+    """The exact coupled W is reused between factorizations: a resumed run factorizes at the
+    same steps with the same Jacobians (the factorization point is in the checkpoint)."""
+    overrides = ["geometry.maxh=0.3", "time.t_end=0.3", "output.every=0.05"]
+    full = ng.run("turing_sphere", tmp_path / "full", overrides=overrides)
+    assert full.simulation.scheme.coupled is not None  # 2 x 290 unknowns: the exact W
+    assert 0 < full.simulation.scheme.coupled.factorizations < full.steps_accepted
+    out = tmp_path / "stopped"
+    with pytest.raises(Stop):
+        ng.run("turing_sphere", out, overrides=overrides, observers=[StopAfterFrame(3)])
+    assert "scheme.w_jacobian" in checkpoint.load(out / "checkpoint").arrays
+    resumed = ng.run("turing_sphere", out, overrides=overrides, resume=True)
     assert np.array_equal(full.u, resumed.u)
     assert (tmp_path / "full" / "history.csv").read_text() == (out / "history.csv").read_text()
 

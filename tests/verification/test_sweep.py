@@ -317,19 +317,7 @@ def test_the_phase_diagram_patterns_above_d_c_as_the_linear_analysis_says(phase)
         if grows:
             assert s > 0.1, (d, s)
         else:
-            assert s < 1e-2, (d, s)  # the stable side: see the next test
-
-
-@pytest.mark.slow
-@pytest.mark.xfail(
-    strict=True,
-    reason="OPEN: the factored W of ROS2 damps the decaying Turing modes far too weakly at the "
-    "default steps (|mu| = 0.997 per step of 0.5 where the exact decay is 4e-6), so on the stable "
-    "side the 1% noise is still 1.4e-3 to 3.6e-3 of the mean at t = 5",
-)
-def test_on_the_stable_side_the_noise_decays_below_1e_3(phase):
-    spread, _ = phase
-    assert all(s < 1e-3 for d, s in spread.items() if d < D_C), spread
+            assert s < 1e-3, (d, s)  # the 1% noise decays (with the exact W: below 1e-6)
 
 
 def load_member_case(d: float):
