@@ -64,7 +64,7 @@ class Metric:
 
 @dataclass
 class State:
-    """A final state to reduce: vertex values by name, lumped masses (whole domain and per
+    """A final state to reduce: vertex values by name (species, derived fields, coordinates), lumped masses (whole domain and per
     tissue), parameters, and the boundary triangles (for spots)."""
 
     values: Mapping[str, np.ndarray]
@@ -80,6 +80,7 @@ class State:
         """The state of a finished :class:`~ngorgano.runs.simulation.Simulation`."""
         disc = simulation.disc
         values = dict(zip(simulation.names, simulation.u, strict=True))
+        values.update({name: simulation.derived_field(name) for name in simulation.case.derived})
         for k, name in enumerate(("x", "y", "z")):
             values[name] = disc.points[:, k]
         for k, name in enumerate(("X0", "Y0", "Z0")):

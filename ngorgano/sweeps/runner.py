@@ -241,7 +241,7 @@ def sweep(
     out = Path(out)
     runs = out / "runs"
     runs.mkdir(parents=True, exist_ok=True)
-    names, params = sw.cases[0].species_names, tuple(sw.cases[0].parameters)
+    names, params = (*sw.cases[0].species_names, *sw.cases[0].derived), tuple(sw.cases[0].parameters)
     tasks, rows, pending = [], [], []
     for member, case in zip(sw.members, sw.cases, strict=True):
         digest = case_hash(case)

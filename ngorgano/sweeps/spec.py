@@ -281,7 +281,7 @@ def _build(path: Path, data: dict[str, Any], overrides: Sequence[str]) -> Sweep:
         except CaseError as exc:
             raise CaseError(f"member {m.name} ({base_source.name}): {exc}") from None
     case = cases[0]
-    names = case.species_names
+    names = (*case.species_names, *case.derived)  # species and derived fields
     params = tuple(case.parameters)
     metrics_table = data.get("metrics", {})
     if not isinstance(metrics_table, Mapping):

@@ -148,3 +148,22 @@ def test_spots_are_connected_patches_above_the_threshold():
     assert spot_count(state, "R", "surface", threshold=2.0) == 0
     with pytest.raises(CaseError, match=r"spots.boundary: unknown boundary 'top' \(boundaries: surface\)"):
         spot_count(state, "R", "top")
+
+
+def test_metrics_may_reduce_derived_fields(tmp_path):
+    import ngorgano
+    from ngorgano.sweeps.metrics import State, evaluate
+
+    body = '[vary]\n"parameters.d" = [5]\n[metrics]\nmean_signal = "mean(signal)"\n'
+    path = write(tmp_path, body)
+    path.write_text(path.read_text().replace("[set]\n", '[set]\n"fields.signal" = "R^2*L"\n'))
+    sw = load_sweep(path)
+    assert "signal" in sw.cases[0].derived
+    sim = ngorgano.Simulation(sw.cases[0])
+    state = State.of(sim)
+    u = dict(zip(sim.names, sim.u, strict=True))
+    signal = u["R"] ** 2 * u["L"]
+    np.testing.assert_array_equal(state.values["signal"], signal)
+    assert evaluate(sw.metrics["mean_signal"], state) == pytest.approx(
+        (signal @ sim.disc.mass) / sim.disc.mass.sum()
+    )
