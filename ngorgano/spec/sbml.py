@@ -461,18 +461,16 @@ class _Math:
             return _num(ast.getReal())
         if k == lib.AST_RATIONAL:
             return _num(ast.getNumerator() / ast.getDenominator())
-        if k == lib.AST_CONSTANT_PI:
-            return "pi"
-        if k == lib.AST_CONSTANT_E:
-            return "exp(1)"
-        if k == lib.AST_CONSTANT_TRUE:
-            return "1"
-        if k == lib.AST_CONSTANT_FALSE:
-            return "0"
-        if k == lib.AST_NAME_TIME:
-            return "t"
-        if k == lib.AST_NAME_AVOGADRO:
-            return "6.02214076e23"
+        constants = {
+            lib.AST_CONSTANT_PI: "pi",
+            lib.AST_CONSTANT_E: "exp(1)",
+            lib.AST_CONSTANT_TRUE: "1",
+            lib.AST_CONSTANT_FALSE: "0",
+            lib.AST_NAME_TIME: "t",
+            lib.AST_NAME_AVOGADRO: "6.02214076e23",
+        }
+        if k in constants:
+            return constants[k]
         if k == lib.AST_NAME:
             return self.symbol(ast.getName())
         a = [f"({x})" for x in self.kids(ast)]
@@ -492,40 +490,33 @@ class _Math:
             return f"log{a[1]}/log{a[0]}" if len(a) == 2 else f"log{a[0]}/log(10)"
         if k == lib.AST_FUNCTION_PIECEWISE:
             return f"piecewise({', '.join(a)})" if len(a) % 2 else f"piecewise({', '.join(a)}, 0)"
-        simple = {
-            lib.AST_FUNCTION_ABS: "abs",
-            lib.AST_FUNCTION_EXP: "exp",
-            lib.AST_FUNCTION_LN: "log",
-            lib.AST_FUNCTION_FLOOR: "floor",
-            lib.AST_FUNCTION_CEILING: "ceil",
-            lib.AST_FUNCTION_SIN: "sin",
-            lib.AST_FUNCTION_COS: "cos",
-            lib.AST_FUNCTION_TAN: "tan",
-            lib.AST_FUNCTION_SINH: "sinh",
-            lib.AST_FUNCTION_COSH: "cosh",
-            lib.AST_FUNCTION_TANH: "tanh",
-            lib.AST_FUNCTION_ARCSIN: "asin",
-            lib.AST_FUNCTION_ARCCOS: "acos",
-            lib.AST_FUNCTION_ARCTAN: "atan",
+        one = {  # functions of one argument, {0} the argument in parentheses
+            lib.AST_FUNCTION_ABS: "abs{0}",
+            lib.AST_FUNCTION_EXP: "exp{0}",
+            lib.AST_FUNCTION_LN: "log{0}",
+            lib.AST_FUNCTION_FLOOR: "floor{0}",
+            lib.AST_FUNCTION_CEILING: "ceil{0}",
+            lib.AST_FUNCTION_SIN: "sin{0}",
+            lib.AST_FUNCTION_COS: "cos{0}",
+            lib.AST_FUNCTION_TAN: "tan{0}",
+            lib.AST_FUNCTION_SINH: "sinh{0}",
+            lib.AST_FUNCTION_COSH: "cosh{0}",
+            lib.AST_FUNCTION_TANH: "tanh{0}",
+            lib.AST_FUNCTION_ARCSIN: "asin{0}",
+            lib.AST_FUNCTION_ARCCOS: "acos{0}",
+            lib.AST_FUNCTION_ARCTAN: "atan{0}",
+            lib.AST_FUNCTION_SEC: "1/cos{0}",
+            lib.AST_FUNCTION_CSC: "1/sin{0}",
+            lib.AST_FUNCTION_COT: "1/tan{0}",
+            lib.AST_FUNCTION_SECH: "1/cosh{0}",
+            lib.AST_FUNCTION_CSCH: "1/sinh{0}",
+            lib.AST_FUNCTION_COTH: "1/tanh{0}",
+            lib.AST_FUNCTION_ARCSINH: "log({0} + sqrt({0}^2 + 1))",
+            lib.AST_FUNCTION_ARCCOSH: "log({0} + sqrt({0}^2 - 1))",
+            lib.AST_FUNCTION_ARCTANH: "0.5*log((1 + {0})/(1 - {0}))",
         }
-        if k in simple:
-            return f"{simple[k]}{a[0]}"
-        reciprocal = {
-            lib.AST_FUNCTION_SEC: "cos",
-            lib.AST_FUNCTION_CSC: "sin",
-            lib.AST_FUNCTION_COT: "tan",
-            lib.AST_FUNCTION_SECH: "cosh",
-            lib.AST_FUNCTION_CSCH: "sinh",
-            lib.AST_FUNCTION_COTH: "tanh",
-        }
-        if k in reciprocal:
-            return f"1/{reciprocal[k]}{a[0]}"
-        if k == lib.AST_FUNCTION_ARCSINH:
-            return f"log({a[0]} + sqrt({a[0]}^2 + 1))"
-        if k == lib.AST_FUNCTION_ARCCOSH:
-            return f"log({a[0]} + sqrt({a[0]}^2 - 1))"
-        if k == lib.AST_FUNCTION_ARCTANH:
-            return f"0.5*log((1 + {a[0]})/(1 - {a[0]}))"
+        if k in one:
+            return one[k].format(a[0])
         if k in (lib.AST_FUNCTION_MAX, lib.AST_FUNCTION_MIN):
             name = "max" if k == lib.AST_FUNCTION_MAX else "min"
             return a[0] if len(a) == 1 else f"{name}({', '.join(a)})"

@@ -323,25 +323,11 @@ def amounts_sbml():
     amount with a conversion factor, in a compartment of size 2."""
     doc, m = _document(model_id="amounts")
     _compartment(m, "c", AM_SIZE)
-    _set(
-        m.createSpecies(),
-        Id="A",
-        Compartment="c",
-        HasOnlySubstanceUnits=True,
-        BoundaryCondition=False,
-        Constant=False,
-        InitialAmount=3.0,
-    )
-    _set(
-        m.createSpecies(),
-        Id="B",
-        Compartment="c",
-        HasOnlySubstanceUnits=False,
-        BoundaryCondition=False,
-        Constant=False,
-        InitialAmount=1.0,
-        ConversionFactor="cf",
-    )
+    for attributes in (
+        {"Id": "A", "HasOnlySubstanceUnits": True, "InitialAmount": 3.0},
+        {"Id": "B", "HasOnlySubstanceUnits": False, "InitialAmount": 1.0, "ConversionFactor": "cf"},
+    ):
+        _set(m.createSpecies(), Compartment="c", BoundaryCondition=False, Constant=False, **attributes)
     _parameters(m, AM)
     _reaction(m, "R1", {"A": 1}, {"B": 1}, "k*A")  # A is an amount: the law is k·amount
     return doc
@@ -837,3 +823,64 @@ def test_the_example_imports_to_the_schnakenberg_kinetics_and_patterns_the_lung_
     assert start.std() / start.mean() < 0.01
     assert end.std() / end.mean() > 0.5  # spots: measured 0.79
     assert end.max() > 3.0 and end.min() < 0.3  # measured 3.9 and 0.17
+
+
+MATHML = {  # formula (libsbml's L3 syntax) -> its value at p = 0.7, q = 2.5
+    "sec(p) + csc(p) + cot(p)": 1 / pymath.cos(0.7) + 1 / pymath.sin(0.7) + 1 / pymath.tan(0.7),
+    "sech(p) + csch(p) + coth(p)": 1 / pymath.cosh(0.7) + 1 / pymath.sinh(0.7) + 1 / pymath.tanh(0.7),
+    "arcsinh(p) + arccosh(q) + arctanh(p/2)": pymath.asinh(0.7) + pymath.acosh(2.5) + pymath.atanh(0.35),
+    "arcsin(p) + arccos(p) + arctan(q) + tan(p) + sinh(p) + cosh(p) + tanh(p)": (
+        pymath.asin(0.7)
+        + pymath.acos(0.7)
+        + pymath.atan(2.5)
+        + pymath.tan(0.7)
+        + pymath.sinh(0.7)
+        + pymath.cosh(0.7)
+        + pymath.tanh(0.7)
+    ),
+    "root(3, q) + sqrt(q) + log(2, q) + log10(q) + ln(q) + exp(p) + pow(q, p)": (
+        2.5 ** (1 / 3)
+        + pymath.sqrt(2.5)
+        + pymath.log2(2.5)
+        + pymath.log10(2.5)
+        + pymath.log(2.5)
+        + pymath.exp(0.7)
+        + 2.5**0.7
+    ),
+    "floor(q) + ceil(p) + abs(-q) + factorial_free(q)": 2 + 1 + 2.5 + 5.0,
+    "piecewise(1, p > q, 2, p < q && q > 3, 3)": 3.0,
+    "piecewise(1, p > q || q > 2, 3)": 1.0,
+    "(p < q) + (p <= p) + (q >= 3) + (p == p) + (p != q) + !(p > q)": 5.0,
+    "xor(p > 0, q > 0, q > 2)": 1.0,
+    "max(p, q, 1) - min(p, q) + pi - exponentiale + avogadro*1e-23": 2.5
+    - 0.7
+    + pymath.pi
+    - pymath.e
+    + 6.02214076,
+    "quotient(7, 2) + rem(7, 2) + quotient(-7, 2) + rem(-7, 2)": 3 + 1 - 3 - 1,
+}
+
+
+def test_mathml_functions_become_expressions_of_the_same_value(tmp_path):
+    """Every MathML element the importer writes out, evaluated through the case language."""
+    from ngorgano.spec.case import load_case
+
+    doc, m = _document(model_id="mathml")
+    _compartment(m, "c", 1.0)
+    _species(m, "A", "c", 1.0)
+    _parameters(m, {"p": 0.7, "q": 2.5})
+    fd = _set(m.createFunctionDefinition(), Id="factorial_free")
+    _set(fd, Math=_math("lambda(x, 2*x)"))  # a user function named like nothing in the language
+    names = {}
+    for i, formula in enumerate(MATHML):
+        _parameters(m, {f"f{i}": None}, constant=False)
+        _assignment(m, f"f{i}", formula)
+        names[f"f{i}"] = formula
+    _rate(m, "A", " + ".join(names))  # the fields are used: none is left out
+    write_sbml(doc, tmp_path / "mathml.xml")
+    proc = import_sbml(tmp_path / "mathml.xml", tmp_path / "mathml.toml")
+    assert proc.returncode == 0, report(proc)
+    case = load_case(tmp_path / "mathml.toml")
+    for name, formula in names.items():
+        value = case.derived[name].substitute(case.parameters).value()
+        assert value == pytest.approx(MATHML[formula], rel=1e-12), (formula, str(case.derived[name]))
