@@ -48,7 +48,8 @@ step instead of 4e-6), and noise below the Turing threshold does not decay. Up t
 :data:`EXACT_W_UNKNOWNS` unknowns (species × vertices), where a sparse LU of the coupled
 matrix costs about as much as a step, ROS2 therefore uses the exact
 :math:`W = I - \gamma h (J_f - M_L^{-1} D K)` instead (:class:`CoupledW`, factorized each
-step); ``[solver] w = "exact" | "factored"`` chooses either on any mesh.
+step: a Rosenbrock method with the exact Jacobian, whose stability function is the one
+above); ``[solver] w = "exact" | "factored"`` chooses either on any mesh.
 """
 
 from __future__ import annotations
@@ -71,8 +72,6 @@ W_LADDER = 2.0**0.5
 #: sparse LU of it costs about one or two factored steps there (1360 unknowns: 23 ms
 #: against 15 ms a step), and grows far faster than a step beyond (7620: 0.9 s against 45 ms)
 EXACT_W_UNKNOWNS = 2000
-#: the coupled W is factorized again when γh·|ΔJ| exceeds this (a W-method allows any W)
-W_LAG = 0.05
 #: the values of ``[solver] w``
 W_CHOICES = ("auto", "exact", "factored")
 
@@ -389,24 +388,10 @@ class ROS2(Scheme):
         exact = w == "exact" or (w == "auto" and unknowns <= EXACT_W_UNKNOWNS)
         #: the exact coupled W (None: the factored one)
         self.coupled = CoupledW(disc, self.D, self.kinetics.pattern) if exact else None
-        #: (γh on the ladder, Jacobians) of the coupled W's factorization
-        self._w_at: tuple[float, np.ndarray] | None = None
 
     @property
     def gamma(self) -> float:
         return self.variants[self.variant]
-
-    def state(self) -> dict[str, np.ndarray]:
-        """The coupled W's factorization point: a resumed run factorizes where this one did."""
-        if self._w_at is None:
-            return {}
-        return {"w_rung": np.array(self._w_at[0]), "w_jacobian": self._w_at[1]}
-
-    def restore(self, state: dict[str, np.ndarray]) -> None:
-        if self.coupled is not None and "w_rung" in state:
-            rung, jac = float(state["w_rung"]), np.array(state["w_jacobian"])
-            self.coupled.factor(jac, rung)
-            self._w_at = (rung, jac)
 
     def _w_solve(
         self, gh: float, reaction: ReactionFactor | None, rhs: np.ndarray, fixed: list
@@ -433,7 +418,7 @@ class ROS2(Scheme):
 
         def w_solve(rhs):
             if self.coupled is not None:
-                return np.linalg.solve(eye - _ladder_ceil(gh) * a, rhs)
+                return np.linalg.solve(eye - gh * a, rhs)
             return np.linalg.solve(w_reaction, rhs) / w_diffusion[:, :, None]
 
         k1 = w_solve(a)
@@ -453,12 +438,7 @@ class ROS2(Scheme):
         ]
         if self.coupled is not None:
             ns, nv = self.coupled.shape
-            jac = np.zeros((nv, ns, ns)) if kin.empty else kin.jacobian(t, u)
-            rung = _ladder_ceil(gh)
-            last = self._w_at
-            if last is None or last[0] != rung or rung * np.abs(jac - last[1]).max() > W_LAG:
-                self.coupled.factor(jac, rung)
-                self._w_at = (rung, jac)
+            self.coupled.factor(np.zeros((nv, ns, ns)) if kin.empty else kin.jacobian(t, u), gh)
 
             def w_solve(rhs, fixed):
                 return self.coupled.solve(rhs, fixed)

@@ -196,6 +196,7 @@ def test_a_cg_solve_at_its_iteration_limit_falls_back_to_a_direct_solve(monkeypa
         "output.every=0.01",
         "time.dt=1e-3",
         "time.adaptive=false",
+        "solver.w=factored",  # the per-species diffusion solves (a mesh this small has the exact W)
     ]
     result = ngorgano.run("complex_formation", tmp_path / "run", overrides=case)
     fallbacks = json.loads((tmp_path / "run" / "run.json").read_text())["linear_fallbacks"]
@@ -220,6 +221,7 @@ def test_a_cg_solve_at_its_iteration_limit_is_an_error_with_linear_cg(monkeypatc
         "solver.linear='cg'",
         "time.dt=1e-3",
         "time.adaptive=false",
+        "solver.w=factored",
     ]
     with pytest.raises(NumericalError) as info:
         ngorgano.run("complex_formation", overrides=case)

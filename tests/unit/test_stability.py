@@ -96,15 +96,17 @@ def test_ros2_amplification_is_its_stability_function():
     k1 = -10.0 / (1 + c)
     k2 = (-10.0 * (1 + 0.1 * k1) - 2 * k1) / (1 + c)
     assert amp == pytest.approx(1 + 0.1 * (1.5 * k1 + 0.5 * k2), rel=1e-12)
-    # the exact W, I - γh (J - qD) with γh on the ladder: reactions and diffusion together
+    # the exact W, I - γh (J - qD): reactions and diffusion together, the stability function
     scheme.coupled = object()
     z, qd, h = -3.0, 10.0, 0.1
-    c = _ladder_ceil(ROS2.variants[0] * h)
+    c = ROS2.variants[0] * h
     a = z - qd
     k1 = a / (1 - c * a)
     k2 = (a * (1 + h * k1) - 2 * k1) / (1 - c * a)
     amp = scheme.amplification(h, np.array([[[z]]]), np.array([[qd]]), 0)[0, 0, 0]
     assert amp == pytest.approx(1 + h * (1.5 * k1 + 0.5 * k2), rel=1e-12)
+    g = ROS2.variants[0]
+    assert amp == pytest.approx((1 + (1 - 2 * g) * h * a) / (1 - g * h * a) ** 2, rel=1e-12)
 
 
 def test_limiter_is_off_when_nothing_grows():

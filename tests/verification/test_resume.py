@@ -319,16 +319,14 @@ def test_resume_on_a_fixed_domain_repeats_the_uninterrupted_run(tmp_path):
 
 
 def test_resume_with_the_exact_w_repeats_the_uninterrupted_run(tmp_path):
-    """The exact coupled W is reused between factorizations: a resumed run factorizes at the
-    same steps with the same Jacobians (the factorization point is in the checkpoint)."""
+    """The exact coupled W (factorized every step, nothing carried between steps)."""
     overrides = ["geometry.maxh=0.3", "time.t_end=0.3", "output.every=0.05"]
     full = ng.run("turing_sphere", tmp_path / "full", overrides=overrides)
     assert full.simulation.scheme.coupled is not None  # 2 x 290 unknowns: the exact W
-    assert 0 < full.simulation.scheme.coupled.factorizations < full.steps_accepted
+    assert full.simulation.scheme.coupled.factorizations >= full.steps_accepted
     out = tmp_path / "stopped"
     with pytest.raises(Stop):
         ng.run("turing_sphere", out, overrides=overrides, observers=[StopAfterFrame(3)])
-    assert "scheme.w_jacobian" in checkpoint.load(out / "checkpoint").arrays
     resumed = ng.run("turing_sphere", out, overrides=overrides, resume=True)
     assert np.array_equal(full.u, resumed.u)
     assert (tmp_path / "full" / "history.csv").read_text() == (out / "history.csv").read_text()

@@ -155,7 +155,9 @@ def test_box_growth_rate_at_default_settings(box):
 
 def test_without_the_limiter_the_growth_is_missed_even_at_rtol_1e_6():
     # the mechanism the step control fixes: an error estimate weighed against |R| ≈ 1 does
-    # not see a 1e-4 perturbation, and ROS2's large steps damp the growing mode
+    # not see a 1e-4 perturbation, and ROS2's large steps damp the growing mode; with the
+    # factored W, ROS2's W on every mesh past 2000 unknowns (this box is small enough for the
+    # exact one, which follows the mode here even without the limit)
     case = lr_case(
         BOX,
         10.0,
@@ -164,6 +166,7 @@ def test_without_the_limiter_the_growth_is_missed_even_at_rtol_1e_6():
         "1 + 1e-4*noise(0.05)",
         t_end=1.6,
         time={"t_end": 1.6, "rtol": 1e-6, "resolve_instabilities": False},
+        solver={"w": "factored"},
     )
     result = ngorgano.run(case)
     R = result.field("R")
