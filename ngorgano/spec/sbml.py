@@ -194,9 +194,10 @@ class _Model:
         rules = {m.getRule(i).getVariable(): m.getRule(i) for i in range(m.getNumRules())}
         self.assigned = {v for v, r in rules.items() if r.isAssignment()}
         self.rated = {v: r for v, r in rules.items() if r.isRate()}
-        initial = {
-            m.getInitialAssignment(i).getSymbol(): m.getInitialAssignment(i).getMath()
-            for i in range(m.getNumInitialAssignments())
+        initial = {  # an initial assignment without math assigns nothing (SBML L3V2)
+            a.getSymbol(): a.getMath()
+            for a in (m.getInitialAssignment(i) for i in range(m.getNumInitialAssignments()))
+            if a.getMath() is not None
         }
         self.parameters: dict[str, float] = {}
         self.species: dict[str, dict[str, Any]] = {}
@@ -231,17 +232,12 @@ class _Model:
                     )
                 self.parameters[name] = float(p.getValue())
 
+        # every value at t = 0, initial assignments and assignment rules in dependency order
+        self.start = self._start_values(initial, rules)
         # compartments: sizes as parameters, and where their species live
-        sizes = {}
         for i in range(m.getNumCompartments()):
-            c = m.getCompartment(i)
-            size = float(c.getSize()) if c.isSetSize() else None
-            if c.getId() in initial:
-                size = self._constant(initial[c.getId()], f"the initial assignment to '{c.getId()}'")
-            if size is None:
-                raise CaseError(f"{self.path}: compartment '{c.getId()}' has no size")
-            sizes[c.getId()] = size
-            self.parameters[self.name(c.getId())] = size
+            cid = m.getCompartment(i).getId()
+            self.parameters[self.name(cid)] = self.start[self.name(cid)]
         self.regions = self._tissues(compartments)
 
         for i in range(m.getNumParameters()):
@@ -249,21 +245,11 @@ class _Model:
             pid, name = p.getId(), self.name(p.getId())
             if pid in self.assigned:
                 continue
-            value = float(p.getValue()) if p.isSetValue() else None
-            if pid in initial:
-                value = None
             if pid in self.rated:
-                start = self.math(initial[pid]) if pid in initial else value
-                if start is None:
-                    raise CaseError(f"{self.path}: parameter '{pid}' with a rate rule has no value")
-                self.species[name] = {"D": 0.0, "initial": start}
+                self.species[name] = {"D": 0.0, "initial": self.start[name]}
                 self.reactions[name] = self.math(self.rated[pid].getMath())
                 continue
-            if value is None and pid in initial:
-                value = self._constant(initial[pid], f"the initial assignment to '{pid}'")
-            if value is None:
-                raise CaseError(f"{self.path}: parameter '{pid}' has no value")
-            self.parameters[name] = value
+            self.parameters[name] = self.start[name]
 
         # species: fields, initial values and the sum over the reactions
         rates: dict[str, list[str] | None] = {}  # None: set by a rate rule
@@ -277,18 +263,7 @@ class _Model:
                 continue
             amount = s.getHasOnlySubstanceUnits()
             size = self.name(comp)
-            if sid in initial:
-                start: str | float = self.math(initial[sid])
-            elif s.isSetInitialConcentration():
-                c0 = float(s.getInitialConcentration())
-                start = c0 * sizes[comp] if amount else c0
-            elif s.isSetInitialAmount():
-                a0 = float(s.getInitialAmount())
-                start = a0 if amount else a0 / sizes[comp]
-            else:
-                start = 0.0
-                self.notes.append(f"species '{sid}' has no initial value in the model: 0")
-            entry: dict[str, Any] = {"D": 0.0, "initial": start}
+            entry: dict[str, Any] = {"D": 0.0, "initial": self.start[name]}
             if self.regions.get(comp) not in (None, WHOLE_DOMAIN):
                 entry["region"] = self.regions[comp]
             self.species[name] = entry
@@ -312,10 +287,10 @@ class _Model:
             net: dict[str, float] = {}
             for k in range(r.getNumReactants()):
                 ref = r.getReactant(k)
-                net[ref.getSpecies()] = net.get(ref.getSpecies(), 0.0) - _stoichiometry(ref)
+                net[ref.getSpecies()] = net.get(ref.getSpecies(), 0.0) - self.stoichiometry(ref)
             for k in range(r.getNumProducts()):
                 ref = r.getProduct(k)
-                net[ref.getSpecies()] = net.get(ref.getSpecies(), 0.0) + _stoichiometry(ref)
+                net[ref.getSpecies()] = net.get(ref.getSpecies(), 0.0) + self.stoichiometry(ref)
             for sid, stoich in net.items():
                 if sid not in rates or stoich == 0.0:
                     continue
@@ -377,10 +352,79 @@ class _Model:
                 )
         return given
 
-    def _constant(self, ast, where: str) -> float:
-        text = self.math(ast)
-        expr = parse(text, where=f"{self.path}: {where}", allowed=self.parameters)
-        return expr.substitute(self.parameters).value()
+    def stoichiometry(self, ref) -> float:
+        """A species reference's stoichiometry: its initial assignment's value if it has one."""
+        if ref.isSetId() and ref.getId() in self.start:
+            return self.start[ref.getId()]
+        return _stoichiometry(ref)
+
+    def _start_values(self, initial: Mapping[str, Any], rules: Mapping[str, Any]) -> dict[str, float]:
+        """The value of every compartment, parameter and species (by case name) and of every
+        species reference with an initial assignment (by id) at t = 0: the attributes, then
+        initial assignments and assignment rules, each once what it uses is known."""
+        m = self.model
+        pending: dict[str, tuple[frozenset[str], Any]] = {}
+        values: dict[str, float] = {}
+
+        def number(key: str, value: float) -> None:
+            pending[key] = (frozenset(), lambda v, value=value: value)
+
+        def formula(key: str, ast, where: str) -> None:
+            names = [*self._names.values(), *refs, "t"]
+            expr = parse(self.math(ast), where=f"{self.path}: {where}", allowed=names)
+            pending[key] = (expr.names - {"t"}, lambda v, e=expr: e.substitute({**v, "t": 0.0}).value())
+
+        refs = [
+            ref.getId()
+            for r in (m.getReaction(i) for i in range(m.getNumReactions()))
+            for ref in [*r.getListOfReactants(), *r.getListOfProducts()]
+            if ref.isSetId() and ref.getId() in initial
+        ]
+        for rid in refs:
+            formula(rid, initial[rid], f"the initial assignment to '{rid}'")
+        for c in (m.getCompartment(i) for i in range(m.getNumCompartments())):
+            if c.getId() in initial:
+                formula(self.name(c.getId()), initial[c.getId()], f"the initial assignment to '{c.getId()}'")
+            elif c.isSetSize():
+                number(self.name(c.getId()), float(c.getSize()))
+            else:
+                raise CaseError(f"{self.path}: compartment '{c.getId()}' has no size")
+        for p in (m.getParameter(i) for i in range(m.getNumParameters())):
+            pid = p.getId()
+            if pid in initial:
+                formula(self.name(pid), initial[pid], f"the initial assignment to '{pid}'")
+            elif pid in self.assigned:
+                formula(self.name(pid), rules[pid].getMath(), f"the rule for '{pid}'")
+            elif p.isSetValue():
+                number(self.name(pid), float(p.getValue()))
+            else:
+                raise CaseError(f"{self.path}: parameter '{pid}' has no value")
+        for s in (m.getSpecies(i) for i in range(m.getNumSpecies())):
+            sid, name, size = s.getId(), self.name(s.getId()), self.name(s.getCompartment())
+            amount = s.getHasOnlySubstanceUnits()
+            if sid in initial:
+                formula(name, initial[sid], f"the initial assignment to '{sid}'")
+            elif sid in self.assigned:
+                formula(name, rules[sid].getMath(), f"the rule for '{sid}'")
+            elif s.isSetInitialConcentration():  # the field is what the symbol means
+                c0 = float(s.getInitialConcentration())
+                pending[name] = (frozenset({size}), lambda v, c0=c0, k=size, a=amount: c0 * v[k] if a else c0)
+            elif s.isSetInitialAmount():
+                a0 = float(s.getInitialAmount())
+                pending[name] = (frozenset({size}), lambda v, a0=a0, k=size, a=amount: a0 if a else a0 / v[k])
+            else:
+                number(name, 0.0)
+                self.notes.append(f"species '{sid}' has no initial value in the model: 0")
+        while pending:
+            ready = [key for key, (needs, _) in pending.items() if needs <= values.keys()]
+            if not ready:
+                raise CaseError(
+                    f"{self.path}: initial values that cannot be worked out, in or after a cycle of "
+                    f"initial assignments: {', '.join(sorted(pending))}"
+                )
+            for key in ready:
+                values[key] = float(pending.pop(key)[1](values))
+        return values
 
     # ---------------------------------------------------------------- math
 
@@ -467,7 +511,7 @@ class _Math:
             lib.AST_CONSTANT_TRUE: "1",
             lib.AST_CONSTANT_FALSE: "0",
             lib.AST_NAME_TIME: "t",
-            lib.AST_NAME_AVOGADRO: "6.02214076e23",
+            lib.AST_NAME_AVOGADRO: "6.02214179e23",  # the value SBML Level 3 fixes
         }
         if k in constants:
             return constants[k]

@@ -856,7 +856,7 @@ MATHML = {  # formula (libsbml's L3 syntax) -> its value at p = 0.7, q = 2.5
     - 0.7
     + pymath.pi
     - pymath.e
-    + 6.02214076,
+    + 6.02214179,  # SBML Level 3 fixes Avogadro at 6.02214179e23
     "quotient(7, 2) + rem(7, 2) + quotient(-7, 2) + rem(-7, 2)": 3 + 1 - 3 - 1,
 }
 
@@ -884,3 +884,41 @@ def test_mathml_functions_become_expressions_of_the_same_value(tmp_path):
     for name, formula in names.items():
         value = case.derived[name].substitute(case.parameters).value()
         assert value == pytest.approx(MATHML[formula], rel=1e-12), (formula, str(case.derived[name]))
+
+
+def test_initial_assignments_are_worked_out_in_dependency_order(tmp_path):
+    """Initial assignments may use species, later parameters and stoichiometries may be set
+    by one (an assignment without math assigns nothing); a cycle is an error."""
+    import tomllib
+
+    import ngorgano
+
+    doc, m = _document(model_id="initial")
+    _compartment(m, "c", 2.0)
+    _species(m, "S1", "c")  # S1 = k1*S2 at t = 0
+    _species(m, "S2", "c", 0.5)
+    _parameters(m, {"k1": None, "k2": 30.0, "k": 0.4})
+    _reaction(m, "R1", {"S2": 1}, {"S1": 1}, "k*S2*c")
+    ref = m.getReaction("R1").getProduct(0)
+    _set(ref, Id="nS1", Stoichiometry=1.0)  # set to 2*k1/0.3 = 2 below
+    for symbol, formula in (("S1", "k1*S2"), ("k1", "k2/100"), ("nS1", "2*k1/0.3")):
+        _set(m.createInitialAssignment(), Symbol=symbol, Math=_math(formula))
+    _set(m.createInitialAssignment(), Symbol="k")  # no math: assigns nothing
+    write_sbml(doc, tmp_path / "initial.xml")
+    text = ngorgano.import_sbml(tmp_path / "initial.xml")
+    data = tomllib.loads(text)
+    # k1 = 0.3 is used only at t = 0: left out, and said so
+    assert "# Note: parameters no expression uses, left out: k1, k2" in text
+    assert data["species"]["S1"]["initial"] == pytest.approx(0.15)
+    case = Case.from_dict(data)
+    env = {**case.parameters, "S1": 0.0, "S2": 1.0}
+    assert case.reactions["S1"].numpy(env) == pytest.approx(2 * 0.4)  # stoichiometry 2
+    assert case.reactions["S2"].numpy(env) == pytest.approx(-0.4)
+
+    _set(m.createInitialAssignment(), Symbol="k2", Math=_math("10*k1"))  # k1 = k2/100: a cycle
+    write_sbml(doc, tmp_path / "cycle.xml")
+    with pytest.raises(
+        ngorgano.CaseError,
+        match=r"cannot be worked out, in or after a cycle of initial assignments: S1, k1, k2, nS1$",
+    ):
+        ngorgano.import_sbml(tmp_path / "cycle.xml")
