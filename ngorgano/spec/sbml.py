@@ -140,7 +140,7 @@ class _Model:
             bad.append(f"event '{m.getEvent(i).getId() or f'#{i + 1}'}'")
         for i in range(m.getNumRules()):
             rule = m.getRule(i)
-            if rule.isAlgebraic():
+            if rule.isAlgebraic() and rule.getMath() is not None:
                 bad.append(f"algebraic rule '{lib.formulaToL3String(rule.getMath())}'")
         for i in range(m.getNumConstraints()):
             bad.append(f"constraint '{lib.formulaToL3String(m.getConstraint(i).getMath())}'")
@@ -191,7 +191,12 @@ class _Model:
         m = self.model
         if self.unsupported:
             return
-        rules = {m.getRule(i).getVariable(): m.getRule(i) for i in range(m.getNumRules())}
+        # a rule without math has no effect (SBML L3V2)
+        rules = {
+            rule.getVariable(): rule
+            for rule in (m.getRule(i) for i in range(m.getNumRules()))
+            if rule.getMath() is not None
+        }
         self.assigned = {v for v, r in rules.items() if r.isAssignment()}
         self.rated = {v: r for v, r in rules.items() if r.isRate()}
         initial = {  # an initial assignment without math assigns nothing (SBML L3V2)
@@ -758,7 +763,10 @@ def import_sbml(
     text = case_text(model, compartments)
     from .case import Case  # noqa: PLC0415 - case imports this module
 
-    Case.from_dict(tomllib.loads(text))
+    try:
+        Case.from_dict(tomllib.loads(text))
+    except CaseError as exc:
+        raise CaseError(f"{model}: the imported case does not load: {exc}") from None
     if out is not None:
         Path(out).write_text(text, encoding="utf-8")
     return text

@@ -904,11 +904,13 @@ def test_initial_assignments_are_worked_out_in_dependency_order(tmp_path):
     for symbol, formula in (("S1", "k1*S2"), ("k1", "k2/100"), ("nS1", "2*k1/0.3")):
         _set(m.createInitialAssignment(), Symbol=symbol, Math=_math(formula))
     _set(m.createInitialAssignment(), Symbol="k")  # no math: assigns nothing
+    _parameters(m, {"q": 1.0}, constant=False)
+    _set(m.createAssignmentRule(), Variable="q")  # no math: no effect
     write_sbml(doc, tmp_path / "initial.xml")
     text = ngorgano.import_sbml(tmp_path / "initial.xml")
     data = tomllib.loads(text)
     # k1 = 0.3 is used only at t = 0: left out, and said so
-    assert "# Note: parameters no expression uses, left out: k1, k2" in text
+    assert "# Note: parameters no expression uses, left out: k1, k2, q" in text
     assert data["species"]["S1"]["initial"] == pytest.approx(0.15)
     case = Case.from_dict(data)
     env = {**case.parameters, "S1": 0.0, "S2": 1.0}
