@@ -325,8 +325,9 @@ class CoupledW:
         values += [-gh * m[i] * jac[:, i, j] for i, j in self.pairs]
         values += [m[i] * (1.0 - gh * jac[:, i, i]) for i in range(ns)]
         a = self.sp.csr_matrix((np.concatenate(values), (self.rows, self.cols)), shape=(ns * nv, ns * nv))
-        self.coupling = a[self.free][:, self.fixed]
-        self.lu = splu(a[self.free][:, self.free].tocsc())
+        rows = a[self.free]
+        self.coupling = rows[:, self.fixed]
+        self.lu = splu(rows[:, self.free].tocsc())
         self.factorizations += 1
 
     def solve(self, rhs: np.ndarray, fixed: list) -> np.ndarray:

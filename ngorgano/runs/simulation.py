@@ -99,6 +99,8 @@ class Simulation:
 
     def __init__(self, case: Case, mesh=None, observers: Iterable[Observer] = ()):
         self.case = case
+        #: derived fields with the parameters substituted (see :meth:`derived_field`)
+        self._derived: dict = {}
         supplied = mesh
         #: where the first mesh came from (None: the caller's)
         self.mesh_source: MeshSource | None = None
@@ -183,7 +185,10 @@ class Simulation:
     def derived_field(self, name: str) -> np.ndarray:
         """Vertex values of the derived field ``name``: its expression of the current species
         values (0 outside a restricted species' domain), coordinates, t and parameters."""
-        expr = self.case.derived[name].substitute(self.case.parameters).seeded(self.case.random.seed)
+        if name not in self._derived:  # the case's parameters are fixed: bound once
+            case = self.case
+            self._derived[name] = case.derived[name].substitute(case.parameters).seeded(case.random.seed)
+        expr = self._derived[name]
         disc = self.disc
         env = {**dict(zip(self.names, self.u, strict=True)), **disc.env(self.t)}
         regions = {r: disc.domain_mass[r] / disc.mass for r in disc.domains}

@@ -117,7 +117,6 @@ class _Model:
             for f in (model.getFunctionDefinition(i) for i in range(model.getNumFunctionDefinitions()))
         }
         self._check_constructs()
-        self.compartment_of_species = {}
         self._read(compartments)
 
     # ---------------------------------------------------------------- reading
@@ -263,7 +262,6 @@ class _Model:
         for i in range(m.getNumSpecies()):
             s = m.getSpecies(i)
             sid, name, comp = s.getId(), self.name(s.getId()), s.getCompartment()
-            self.compartment_of_species[sid] = comp
             if sid in self.assigned:
                 continue
             amount = s.getHasOnlySubstanceUnits()
