@@ -33,8 +33,8 @@ when nothing grows (:math:`\sigma_{\max} t_{\mathrm{end}} \le 0.01`: diffusion, 
 binding), and a step the controller chose that already meets the bound is left alone.
 
 The amplification is that of the scheme as implemented (for ROS2 with the W it uses: the
-factored W, whose error :math:`\gamma^2h^2 J_f J_D` dominates for Turing kinetics, or with
-``solver.w = "exact"`` the exact one, which lets the limit take about three times longer steps). A scheme may offer
+factored W, whose error :math:`\gamma^2h^2 J_f J_D` dominates for Turing kinetics, or on
+small systems the exact one, which lets the limit take about three times longer steps). A scheme may offer
 variants (ROS2: :math:`\gamma = 1 \pm 1/\sqrt2`); the limiter takes the one that allows the
 larger step, a variant other than the default only if it amplifies no mode, at any
 wavenumber, at the fastest and at the stiffest vertices, more than that mode grows.

@@ -44,14 +44,12 @@ modes makes explosive kinetics need small or adaptive steps.
 The factored W is also too large for modes where both factors are stiff: for a decaying
 Turing mode, :math:`\|W\|` is about :math:`\gamma^2h^2|J_f|qD` instead of
 :math:`\gamma h(qD - J_f)`, so a long step hardly changes the mode (amplification 0.997 per
-step instead of 4e-6), and noise below the Turing threshold does not decay. ``[solver] w = "exact"`` takes the
-exact :math:`W = I - \gamma h (J_f - M_L^{-1} D K)` instead (:class:`CoupledW`, factorized
-each step: a Rosenbrock method with the exact Jacobian, whose stability function is the one
-above), and ``w = "auto"`` does so up to :data:`EXACT_W_UNKNOWNS` unknowns (species ×
-vertices), where a sparse LU of the coupled matrix costs about as much as a step. The
-default stays ``"factored"``: with the exact W, a blow-up's step-size collapse is reported
-2.2 element sizes from where it started (the diagnosis names the vertex of the largest
-error), and that is open.
+step instead of 4e-6), and noise below the Turing threshold does not decay. Up to
+:data:`EXACT_W_UNKNOWNS` unknowns (species × vertices), where a sparse LU of the coupled
+matrix costs about as much as a step, ROS2 therefore uses the exact
+:math:`W = I - \gamma h (J_f - M_L^{-1} D K)` instead (:class:`CoupledW`, factorized each
+step: a Rosenbrock method with the exact Jacobian, whose stability function is the one
+above); ``[solver] w = "exact" | "factored"`` chooses either on any mesh.
 """
 
 from __future__ import annotations
@@ -70,12 +68,12 @@ from .threads import parallel
 
 SCHEMES: dict[str, type[Scheme]] = {}
 W_LADDER = 2.0**0.5
-#: up to this many unknowns (species × vertices) ``w = "auto"`` takes the exact coupled W: a
+#: up to this many unknowns (species × vertices) ROS2 uses the exact coupled W by default: a
 #: sparse LU of it costs about one or two factored steps there (1360 unknowns: 23 ms
 #: against 15 ms a step), and grows far faster than a step beyond (7620: 0.9 s against 45 ms)
 EXACT_W_UNKNOWNS = 2000
 #: the values of ``[solver] w``
-W_CHOICES = ("factored", "exact", "auto")
+W_CHOICES = ("auto", "exact", "factored")
 
 
 def register(name: str) -> Callable[[type[Scheme]], type[Scheme]]:
@@ -132,7 +130,7 @@ class Scheme(ABC):
     name = ""
     order = 1
 
-    def __init__(self, disc: Discretization, w: str = "factored"):
+    def __init__(self, disc: Discretization, w: str = "auto"):
         self.disc = disc
         self.kinetics = VertexKinetics(disc)
         self.D = np.array([sp.D for sp in disc.model.species])
@@ -385,7 +383,7 @@ class ROS2(Scheme):
     #: so it follows a growing mode with about five times larger steps)
     variants = (1.0 + 1.0 / math.sqrt(2.0), 1.0 - 1.0 / math.sqrt(2.0))
 
-    def __init__(self, disc: Discretization, w: str = "factored"):
+    def __init__(self, disc: Discretization, w: str = "auto"):
         super().__init__(disc, w)
         unknowns = len(self.D) * disc.nv
         exact = w == "exact" or (w == "auto" and unknowns <= EXACT_W_UNKNOWNS)
@@ -508,7 +506,7 @@ class ImplicitEulerNewton(_MilneEstimate):
         eye = np.eye(jac.shape[-1])
         return np.linalg.inv(eye - h * (jac - qd[:, :, None] * eye))
 
-    def __init__(self, disc: Discretization, w: str = "factored"):
+    def __init__(self, disc: Discretization, w: str = "auto"):
         super().__init__(disc, w)
         ngs = disc.ngs
         model = disc.model

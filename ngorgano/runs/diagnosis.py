@@ -73,7 +73,6 @@ class Diagnosis:
         self._rejected = np.zeros(ns, np.int64)
         self._worst = np.full(ns, -np.inf)
         self._where: dict[int, Place] = {}
-        self._latest: dict[int, tuple[object, int]] = {}  # the last attempt's largest error
 
     def attempt(self, disc, accepted: bool, species: int | None, ratio2: np.ndarray | None) -> None:
         """Book one step whose error norm species ``species`` dominated (None: no species,
@@ -86,7 +85,6 @@ class Diagnosis:
         (self._accepted if accepted else self._rejected)[species] += 1
         if ratio2 is not None:
             vertex = int(np.argmax(ratio2[species]))
-            self._latest[species] = (disc, vertex)
             if ratio2[species, vertex] > self._worst[species]:
                 self._worst[species] = ratio2[species, vertex]
                 self._where[species] = place(disc, vertex, species)
@@ -95,14 +93,6 @@ class Diagnosis:
         if accepted:
             where = self._where.get(species)
             self.limiting = None if where is None else (self.names[species], where)
-
-    def where(self, species: int) -> str:
-        """Where the error of ``species`` was largest in the last step attempted with an
-        estimate, for messages (where a failure started)."""
-        if species not in self._latest:
-            return ""
-        disc, vertex = self._latest[species]
-        return f" {place(disc, vertex, species)}"
 
     def close(self, t: float, disc, kinetics, u: np.ndarray) -> dict:
         """End the interval at model time ``t`` with the state ``u``: its record (also
@@ -128,6 +118,14 @@ class Diagnosis:
         self.last = record
         self._open(t)
         return record
+
+
+def changed_most(disc, species: int, u: np.ndarray, u_try: np.ndarray) -> Place:
+    """Where species ``species`` changed most in a step from ``u`` to ``u_try``: where a step
+    that collapsed started to fail. A blow-up is there. Its largest error relative to the
+    tolerance need not be: with an exact W the stage solves bound the relative change at a
+    runaway vertex, and its neighbours' errors feel it through the coupling."""
+    return place(disc, int(np.argmax(np.abs(u_try[species] - u[species]))), species)
 
 
 def failure(disc, bad: str | None, u: np.ndarray, u_try: np.ndarray) -> str:

@@ -26,7 +26,7 @@ from ..numerics.threads import parallel
 from ..shapes.geometry import build_mesh, build_mesh_timed, element_quality, mesh_size, summarize
 from ..shapes.meshcache import MeshSource
 from ..spec.case import Case
-from .diagnosis import Diagnosis, failure
+from .diagnosis import Diagnosis, changed_most, failure
 from .stepcontrol import LADDER, StepControl, output_times
 
 
@@ -297,12 +297,13 @@ class Simulation:
                 if self.growth is not None:
                     self.move_to(x_old)
                 if not steps.rejected(h, norm):
-                    why = (
-                        failure(self.disc, bad, self.u, result.u)
-                        if bad or not result.converged
-                        else f"the local error is dominated by species '{self.names[worst]}'"
-                        + self.diagnosis.where(worst)
-                    )
+                    if bad or not result.converged:
+                        why = failure(self.disc, bad, self.u, result.u)
+                    else:
+                        why = (
+                            f"the local error is dominated by species '{self.names[worst]}', "
+                            f"which changes most {changed_most(self.disc, worst, self.u, result.u)}"
+                        )
                     raise NumericalError(
                         f"t = {self.t:.6g}: step size fell below dt_min = {steps.dt_min:.3g}; {why}",
                         t=self.t,

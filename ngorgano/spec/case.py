@@ -191,13 +191,13 @@ class OutputSettings:
 class SolverSettings:
     """``scheme``: a registered time-stepping scheme; ``linear``: ``direct`` or ``cg``;
     ``positive``: keep concentrations non-negative (mass-preserving clip after each step);
-    ``w``: ROS2's matrix, ``factored`` (reactions, then diffusion per species; the default),
-    ``exact`` (all species coupled) or ``auto`` (exact up to 2000 unknowns)."""
+    ``w``: ROS2's matrix, ``exact`` (all species coupled), ``factored`` (reactions, then
+    diffusion per species) or ``auto`` (exact up to 2000 unknowns)."""
 
     scheme: str = "ros2"
     linear: str = "direct"
     positive: bool = True
-    w: str = "factored"
+    w: str = "auto"
 
 
 @dataclass(frozen=True)

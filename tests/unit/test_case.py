@@ -409,7 +409,7 @@ INVALID = [
         "w-unknown",
         "solver.w",
         "exakt",
-        "solver.w: unknown choice 'exakt'; did you mean 'exact'? (available: factored, exact, auto)",
+        "solver.w: unknown choice 'exakt'; did you mean 'exact'? (available: auto, exact, factored)",
     ),
     # geometry and name
     ("maxh-zero", "geometry.maxh", 0, "geometry.maxh: must be > 0, got 0"),
@@ -759,7 +759,7 @@ def test_to_dict_resolves_defaults() -> None:
         "reactions": {},
         "time": {"t_end": 1.0, "rtol": 1e-3, "atol": 1e-6, "adaptive": True, "resolve_instabilities": True},
         "output": {"every": 0.05, "fields": ["u"], "checkpoint_every": 600.0},
-        "solver": {"scheme": "ros2", "linear": "direct", "positive": True, "w": "factored"},
+        "solver": {"scheme": "ros2", "linear": "direct", "positive": True, "w": "auto"},
         "remesh": {"min_quality": 0.2, "enabled": True, "conservative": True, "max_stretch": 1.5},
         "random": {"seed": 0},
     }

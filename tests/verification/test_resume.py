@@ -320,7 +320,7 @@ def test_resume_on_a_fixed_domain_repeats_the_uninterrupted_run(tmp_path):
 
 def test_resume_with_the_exact_w_repeats_the_uninterrupted_run(tmp_path):
     """The exact coupled W (factorized every step, nothing carried between steps)."""
-    overrides = ["geometry.maxh=0.3", "time.t_end=0.3", "output.every=0.05", "solver.w=exact"]
+    overrides = ["geometry.maxh=0.3", "time.t_end=0.3", "output.every=0.05"]
     full = ng.run("turing_sphere", tmp_path / "full", overrides=overrides)
     assert full.simulation.scheme.coupled is not None  # 2 x 290 unknowns: the exact W
     assert full.simulation.scheme.coupled.factorizations >= full.steps_accepted

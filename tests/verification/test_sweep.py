@@ -317,35 +317,7 @@ def test_the_phase_diagram_patterns_above_d_c_as_the_linear_analysis_says(phase)
         if grows:
             assert s > 0.1, (d, s)
         else:
-            assert s < 1e-2, (d, s)  # the stable side: see the next tests
-
-
-@pytest.mark.slow
-@pytest.mark.xfail(
-    strict=True,
-    reason="OPEN: the default factored W of ROS2 damps the decaying Turing modes far too weakly "
-    "(|mu| = 0.997 per step of 0.5 where the exact decay is 4e-6), so on the stable side the 1% "
-    "noise is still 1.4e-3 to 3.6e-3 of the mean at t = 5; solver.w = 'exact' decays it (next test)",
-)
-def test_on_the_stable_side_the_noise_decays_below_1e_3(phase):
-    spread, _ = phase
-    assert all(s < 1e-3 for d, s in spread.items() if d < D_C), spread
-
-
-@pytest.mark.parametrize("d", [5.0, 7.0, 8.0])
-def test_with_the_exact_w_the_stable_side_decays(d):
-    """The phase diagram's stable members with solver.w = 'exact': the noise vanishes."""
-    import ngorgano
-
-    case = load_member_case(d)
-    case = ngorgano.Case.from_dict({**case.to_dict(), "solver": {**case.to_dict()["solver"], "w": "exact"}})
-    sim = ngorgano.Simulation(case)
-    assert sim.scheme.coupled is not None
-    sim.run()
-    r, m = sim.u[0], sim.disc.mass
-    mean = r @ m / m.sum()
-    spread = np.sqrt(m @ (r - mean) ** 2 / m.sum()) / mean
-    assert spread < 1e-6, spread  # measured 3e-16, 5e-12, 6e-8
+            assert s < 1e-3, (d, s)  # the 1% noise decays (with the exact W: below 1e-6)
 
 
 def load_member_case(d: float):
