@@ -185,6 +185,9 @@ def _table_text(sweep: Sweep, rows: list[dict]) -> str:
 
 
 def _client(workers: int | None, scheduler: str | None):
+    """A client of the scheduler at ``scheduler``, or of a local cluster of ``workers``
+    processes with one thread each (and the cluster, to close)."""
+    import dask
     from distributed import Client, LocalCluster
 
     if scheduler is not None:
@@ -192,13 +195,17 @@ def _client(workers: int | None, scheduler: str | None):
     n = workers or max(1, os.cpu_count() or 1)
     for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
         os.environ.setdefault(var, "1")  # inherited by the worker processes
-    cluster = LocalCluster(
-        n_workers=n,
-        threads_per_worker=1,
-        processes=True,
-        dashboard_address=None,
-        silence_logs=50,
-    )
+    # Dask starts its workers with MALLOC_TRIM_THRESHOLD_ set, which turns off glibc's
+    # adaptive mmap threshold: every temporary array above 128 KiB is then mapped and
+    # unmapped afresh, and a member runs 6-15% slower than in a plain process
+    with dask.config.set({"distributed.nanny.pre-spawn-environ.MALLOC_TRIM_THRESHOLD_": None}):
+        cluster = LocalCluster(
+            n_workers=n,
+            threads_per_worker=1,
+            processes=True,
+            dashboard_address=None,
+            silence_logs=50,
+        )
     return Client(cluster), cluster
 
 

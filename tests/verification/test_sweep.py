@@ -326,3 +326,20 @@ def load_member_case(d: float):
 
     member = next(m for m in load_sweep(PHASE).members if m.values["parameters.d"] == d)
     return ngorgano.load_case("turing_sphere", member.overrides)
+
+
+def _worker_environment() -> dict[str, str | None]:
+    return {k: os.environ.get(k) for k in ("MALLOC_TRIM_THRESHOLD_", "OMP_NUM_THREADS")}
+
+
+def test_the_local_workers_keep_the_adaptive_malloc_and_one_thread():
+    """Dask's default MALLOC_TRIM_THRESHOLD_ made members 6-15% slower in its workers."""
+    from ngorgano.sweeps.runner import _client
+
+    client, cluster = _client(1, None)
+    try:
+        (env,) = client.run(_worker_environment).values()
+    finally:
+        client.close()
+        cluster.close()
+    assert env == {"MALLOC_TRIM_THRESHOLD_": None, "OMP_NUM_THREADS": "1"}
