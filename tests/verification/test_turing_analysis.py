@@ -248,23 +248,21 @@ OPEN = pytest.mark.xfail(
 )
 
 
-@pytest.mark.slow
-@pytest.mark.parametrize(
-    ("d", "noise"),
-    [
-        (10.0, 1e-2),
-        (10.0, 1e-4),
-        (20.0, 1e-2),
-        (20.0, 1e-4),
-        pytest.param(50.0, 1e-2, marks=OPEN),
-        (50.0, 1e-4),
-    ],
-    ids=lambda v: f"{v:g}",
+ORGAN_GAP = pytest.mark.xfail(
+    strict=True,
+    reason="known gap: on the lung bud at d = 50 from 1e-4 noise the default run is 2.4% of R's range "
+    "off the reference in the frame where the pattern reaches its height (1.6% a frame later; the "
+    "final max and deviation agree to 0.3%), where 2% is required",
 )
-def test_default_settings_pattern_like_the_reference(d, noise):
-    # the unit cube; the run lasts until the pattern has formed and a while after
-    geometry = {"kind": "box", "min": [0, 0, 0], "max": [1, 1, 1], "maxh": 0.1}
-    probe = lr_case(geometry, d, 100.0, 0.15, "1", t_end=1.0)
+
+
+def pattern_against_reference(
+    geometry: dict, gamma: float, D_R: float, length: float, d: float, noise: float
+):
+    """Run the ligand-receptor model from ``noise`` (correlation length ``length``) at the
+    defaults and at rtol = 1e-6, until the pattern has formed and a while after; check the
+    fields where it forms and the final pattern's statistics."""
+    probe = lr_case(geometry, d, gamma, D_R, "1", t_end=1.0)
     sigma = ngorgano.turing(probe, n_modes=0).primary.dispersion.fastest_sigma
     t_end = round((math.log(1 / noise) + 10.0) / sigma, 3)
     runs = {}
@@ -272,9 +270,9 @@ def test_default_settings_pattern_like_the_reference(d, noise):
         case = lr_case(
             geometry,
             d,
-            100.0,
-            0.15,
-            f"1 + {noise}*noise(0.1)",
+            gamma,
+            D_R,
+            f"1 + {noise}*noise({length})",
             t_end,
             output={"every": t_end / 16},
             time=time_,
@@ -299,3 +297,40 @@ def test_default_settings_pattern_like_the_reference(d, noise):
 
     for a, b in zip(stats(u[-1]), stats(ref[-1]), strict=True):
         assert a == pytest.approx(b, rel=2e-2)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize(
+    ("d", "noise"),
+    [
+        (10.0, 1e-2),
+        (10.0, 1e-4),
+        (20.0, 1e-2),
+        (20.0, 1e-4),
+        pytest.param(50.0, 1e-2, marks=OPEN),
+        (50.0, 1e-4),
+    ],
+    ids=lambda v: f"{v:g}",
+)
+def test_default_settings_pattern_like_the_reference(d, noise):
+    # the unit cube; the run lasts until the pattern has formed and a while after
+    geometry = {"kind": "box", "min": [0, 0, 0], "max": [1, 1, 1], "maxh": 0.1}
+    pattern_against_reference(geometry, 100.0, 0.15, 0.1, d, noise)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize(
+    ("d", "noise"),
+    [
+        (10.0, 1e-2),
+        (10.0, 1e-4),
+        (20.0, 1e-2),
+        (20.0, 1e-4),
+        (50.0, 1e-2),
+        pytest.param(50.0, 1e-4, marks=ORGAN_GAP),
+    ],
+    ids=lambda v: f"{v:g}",
+)
+def test_on_the_lung_bud_default_settings_pattern_like_the_reference(d, noise):
+    # both species in both tissues, lengths in µm (wavelength 86-100 µm), maxh 25: 1693 vertices
+    pattern_against_reference({"preset": "lung_bud", "maxh": 25.0}, 1.0, 60.0, 10.0, d, noise)
