@@ -69,8 +69,9 @@ from .threads import parallel
 SCHEMES: dict[str, type[Scheme]] = {}
 W_LADDER = 2.0**0.5
 #: up to this many unknowns (species × vertices) ROS2 uses the exact coupled W by default: a
-#: sparse LU of it costs about one or two factored steps there (1360 unknowns: 23 ms
-#: against 15 ms a step), and grows far faster than a step beyond (7620: 0.9 s against 45 ms)
+#: sparse LU of it costs a few factored steps there (1360 unknowns: 10 ms against 4.2 ms for
+#: a factored ROS2 step), and grows far faster than a step beyond (3438: 65 ms against 7.8 ms;
+#: 6442: 0.24 s)
 EXACT_W_UNKNOWNS = 2000
 #: the values of ``[solver] w``
 W_CHOICES = ("auto", "exact", "factored")
@@ -325,7 +326,15 @@ class CoupledW:
         a = self.sp.csr_matrix((np.concatenate(values), (self.rows, self.cols)), shape=(ns * nv, ns * nv))
         rows = a[self.free]
         self.coupling = rows[:, self.fixed]
-        self.lu = splu(rows[:, self.free].tocsc())
+        # the pattern of A is symmetric (K is, J_f couples species at one vertex): a minimum
+        # degree ordering of A^T + A with the diagonal preferred as pivot (threshold 0.1)
+        # factors 1.6-1.8x faster than SuperLU's default COLAMD with partial pivoting
+        self.lu = splu(
+            rows[:, self.free].tocsc(),
+            permc_spec="MMD_AT_PLUS_A",
+            diag_pivot_thresh=0.1,
+            options={"SymmetricMode": True},
+        )
         self.factorizations += 1
 
     def solve(self, rhs: np.ndarray, fixed: list) -> np.ndarray:
