@@ -256,6 +256,13 @@ ORGAN_GAP = pytest.mark.xfail(
 )
 
 
+def matrix(gap: tuple[float, float], mark) -> list:
+    """The (d, noise) pairs of the matrix, d = 10, 20, 50 and noise 1e-2, 1e-4; ``gap`` marked
+    with ``mark``."""
+    pairs = [(d, noise) for d in (10.0, 20.0, 50.0) for noise in (1e-2, 1e-4)]
+    return [pytest.param(*p, marks=mark) if p == gap else p for p in pairs]
+
+
 def pattern_against_reference(
     geometry: dict, gamma: float, D_R: float, length: float, d: float, noise: float
 ):
@@ -300,18 +307,7 @@ def pattern_against_reference(
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize(
-    ("d", "noise"),
-    [
-        (10.0, 1e-2),
-        (10.0, 1e-4),
-        (20.0, 1e-2),
-        (20.0, 1e-4),
-        pytest.param(50.0, 1e-2, marks=OPEN),
-        (50.0, 1e-4),
-    ],
-    ids=lambda v: f"{v:g}",
-)
+@pytest.mark.parametrize(("d", "noise"), matrix((50.0, 1e-2), OPEN), ids=lambda v: f"{v:g}")
 def test_default_settings_pattern_like_the_reference(d, noise):
     # the unit cube; the run lasts until the pattern has formed and a while after
     geometry = {"kind": "box", "min": [0, 0, 0], "max": [1, 1, 1], "maxh": 0.1}
@@ -319,18 +315,7 @@ def test_default_settings_pattern_like_the_reference(d, noise):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize(
-    ("d", "noise"),
-    [
-        (10.0, 1e-2),
-        (10.0, 1e-4),
-        (20.0, 1e-2),
-        (20.0, 1e-4),
-        (50.0, 1e-2),
-        pytest.param(50.0, 1e-4, marks=ORGAN_GAP),
-    ],
-    ids=lambda v: f"{v:g}",
-)
+@pytest.mark.parametrize(("d", "noise"), matrix((50.0, 1e-4), ORGAN_GAP), ids=lambda v: f"{v:g}")
 def test_on_the_lung_bud_default_settings_pattern_like_the_reference(d, noise):
     # both species in both tissues, lengths in µm (wavelength 86-100 µm), maxh 25: 1693 vertices
     pattern_against_reference({"preset": "lung_bud", "maxh": 25.0}, 1.0, 60.0, 10.0, d, noise)
