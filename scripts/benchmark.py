@@ -857,6 +857,7 @@ def main() -> None:
     p.add_argument("--size", default="100k", help="the network run's mesh (100k, 250k, 500k, 1M)")
     p.add_argument("--network-worker", nargs=3, help=argparse.SUPPRESS)
     p.add_argument("--json", help="write the results here")
+    p.add_argument("--runs", type=int, default=3, help="repetitions of the sweep comparison (medians)")
     p.add_argument("--worker", nargs=3, help=argparse.SUPPRESS)
     args = p.parse_args()
     ngorgano.api.set_threads(1)
@@ -904,7 +905,7 @@ def main() -> None:
     if args.only in (None, "ceiling"):
         results["ceiling"] = ceiling()
     if args.only in (None, "sweep"):
-        results["sweep"] = sweep()
+        results["sweep"] = sweep(args.runs)
     if args.only in (None, "stokes"):
         results["stokes"] = stokes()
     results["peak_rss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
