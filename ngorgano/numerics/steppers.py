@@ -46,7 +46,7 @@ Turing mode, :math:`\|W\|` is about :math:`\gamma^2h^2|J_f|qD` instead of
 :math:`\gamma h(qD - J_f)`, so a long step hardly changes the mode (amplification 0.997 per
 step instead of 4e-6), and noise below the Turing threshold does not decay. Up to
 :data:`EXACT_W_UNKNOWNS` unknowns (species × vertices), where a sparse LU of the coupled
-matrix costs about as much as a step, ROS2 therefore uses the exact
+matrix costs a few factored steps, ROS2 therefore uses the exact
 :math:`W = I - \gamma h (J_f - M_L^{-1} D K)` instead (:class:`CoupledW`, factorized each
 step: a Rosenbrock method with the exact Jacobian, whose stability function is the one
 above); ``[solver] w = "exact" | "factored"`` chooses either on any mesh.
@@ -328,7 +328,8 @@ class CoupledW:
         self.coupling = rows[:, self.fixed]
         # the pattern of A is symmetric (K is, J_f couples species at one vertex): a minimum
         # degree ordering of A^T + A with the diagonal preferred as pivot (threshold 0.1)
-        # factors 1.6-1.8x faster than SuperLU's default COLAMD with partial pivoting
+        # factors 1.6-1.8x faster than SuperLU's default COLAMD with partial pivoting (this
+        # method as a whole, with the assembly above, 1.4-1.5x)
         self.lu = splu(
             rows[:, self.free].tocsc(),
             permc_spec="MMD_AT_PLUS_A",
