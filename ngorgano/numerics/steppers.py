@@ -407,9 +407,24 @@ class ROS2(Scheme):
     def _w_solve(
         self, gh: float, reaction: ReactionFactor | None, rhs: np.ndarray, fixed: list
     ) -> np.ndarray:
-        """Solve W k = rhs with W = (I - γh J_f)(I - γh J_D): reactions first, then diffusion."""
+        """Solve W k = rhs with W = (I - γh J_f)(I - γh J_D): reactions first, then diffusion.
+
+        On the prescribed vertices of each species (Dirichlet, or outside its domain) the
+        rate is the prescribed one before the reaction solve, not the kinetics' value there:
+        J_f's rows are zero on them, so the reaction solve keeps it, and the species that
+        react with it at that vertex see the rate it really has. Otherwise a rate that the
+        diffusion solve later discards (e.g. a receptor's production at an ectoderm vertex,
+        where the receptor does not live) would leak into its partners through J_f, in each
+        stage differently on a moving mesh, where the first stage's rates come as amounts
+        (zero outside the domain): the method then lost an order there.
+        """
         disc = self.disc
-        z = rhs.copy() if reaction is None else reaction.solve(rhs)
+        rhs = rhs.copy()
+        for i, g in enumerate(fixed):
+            dofs = disc.dirichlet[i][0]
+            if len(dofs):
+                rhs[i, dofs] = 0.0 if g is None else g
+        z = rhs if reaction is None else reaction.solve(rhs)
         gh = _ladder_ceil(gh)
         for i, d in enumerate(self.D):
             if d > 0:

@@ -35,15 +35,15 @@ def mesh():
     return core_shell(0.15)
 
 
-def case(species, reactions, t_end=0.2, scheme="ros2", parameters=None, **time):
+def case(species, reactions, t_end=0.2, scheme="ros2", parameters=None, w="auto", **time):
     return Case(
         name="regions",
         parameters=parameters or {},
         geometry=Geometry(kind="sphere"),  # replaced by the mesh given to Simulation
         species=species,
         reactions=reactions,
-        time=TimeSettings(t_end=t_end, dt=0.01, **time),
-        solver=SolverSettings(scheme=scheme),
+        time=TimeSettings(t_end=t_end, **{"dt": 0.01, **time}),
+        solver=SolverSettings(scheme=scheme, w=w),
     )
 
 
@@ -72,6 +72,50 @@ def test_restricted_species_keeps_its_mass_in_its_domain(mesh, scheme):
     assert r[outside].min() > A + 1e-6
     active = np.setdiff1d(np.arange(sim.disc.nv), outside)
     assert r[active].max() == pytest.approx(A, rel=1e-6)
+
+
+def partner_case(scheme="ros2", w="factored", **time):
+    """L everywhere (no diffusion: every vertex is its own ODE), bound by a receptor R that
+    lives in the core and is made there at rate s. In the shell, where R does not exist,
+    L' = -δL exactly."""
+    return case(
+        {"L": Species(D=0.0, initial=1.0), "R": Species(D=0.5, initial=0.0, region="core")},
+        {"L": "-delta*L - k*L*R", "R": "s - k*L*R"},
+        t_end=0.5,
+        scheme=scheme,
+        parameters={"delta": 0.3, "k": 10.0, "s": 10.0},
+        w=w,
+        **time,
+    )
+
+
+@pytest.mark.parametrize(
+    ("scheme", "w"), [("ros2", "factored"), ("ros2", "exact"), ("imex", "auto"), ("newton", "auto")]
+)
+def test_a_partner_outside_its_tissue_does_not_react(mesh, scheme, w):
+    """R's production outside the core is no rate at all: it must not reach L through the
+    Jacobian's coupling (it once did in the factored W's reaction solve, consuming L in the
+    shell by a receptor that is not there). Default step control."""
+    sim = Simulation(partner_case(scheme, w, dt=None), mesh=mesh)
+    sim.run()
+    shell = sim.disc.inactive[1]
+    exact = math.exp(-0.3 * 0.5)
+    # the schemes' own time error of a linear decay over the run, at the default rtol
+    assert np.abs(sim.u[0, shell] / exact - 1).max() < {"ros2": 1e-4, "imex": 2e-3, "newton": 2e-3}[scheme]
+    assert np.all(sim.u[1, shell] == 0.0)
+
+
+def test_a_step_on_a_still_moving_mesh_equals_the_fixed_mesh_step(mesh):
+    """The moving-mesh step (start-of-step rates as amounts) with the mesh where it was is the
+    fixed-mesh step, to rounding: with a partner outside its tissue the two once differed by
+    an error of first order in h (the factored W)."""
+    sim = Simulation(partner_case(), mesh=mesh)
+    scheme, u = sim.scheme, sim.u
+    for h in (0.01, 0.04):
+        fixed = scheme.step(0.0, h, u)
+        moving = scheme.step(0.0, h, u, scheme.before_move(0.0, u))
+        assert np.abs(moving.u - fixed.u).max() < 1e-13
+        assert np.abs(moving.error - fixed.error).max() < 1e-13
 
 
 def test_initial_mass_counts_only_the_species_domain(mesh):
