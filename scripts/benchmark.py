@@ -23,7 +23,7 @@ Run::
 
     python scripts/benchmark.py                 # everything, ~20-30 min on 2 cores
     python scripts/benchmark.py --only scaling  # one part (pattern, turing, newton, stiff, scaling, growth,
-                                                # remesh, network, ceiling, sweep, stokes)
+                                                # remesh, network, ceiling, preconditioners, sweep, stokes)
     python scripts/benchmark.py --json bench.json
 """
 
@@ -467,11 +467,62 @@ def ceiling(sizes=("250k", "500k", "1M"), steps=3):
     return [_network_row(size, steps) for size in sizes]
 
 
+#: the mesh of the Newton row: its sparse LU of the 15 coupled species needs 2.7 GB and
+#: 100 s per step at 25k tetrahedra already (80,790 unknowns)
+NEWTON_SIZE = "25k"
+
+
+def preconditioners(size: str = "1M", repeats: int = 3) -> dict:
+    """One solve of M_L + cK as a ROS2 stage of ``limb_network`` does it (c = γh·D of
+    AER-FGF, the fastest diffuser, at dt = 0.1 min; relative tolerance 1e-10, a stage's),
+    on the fixed bud of about ``size`` tetrahedra: CG with the Jacobi preconditioner (what
+    ngorgano uses beyond 15,000 vertices) against CG with NGSolve's algebraic multigrid
+    ``h1amg``, the same right-hand side, medians of ``repeats`` solves, in one process."""
+    import ngsolve as ngs
+
+    maxh, surface = NETWORK_MESHES[size]
+    case = fixed_network([f"geometry.maxh={maxh}", f"geometry.surface_maxh={surface}"])
+    t0 = time.perf_counter()
+    mesh = ngorgano.build_mesh(case.geometry)
+    print(f"\n== preconditioners: one stage solve on {mesh.ne} tetrahedra ({mesh.nv} vertices)")
+    print(f"  mesh {time.perf_counter() - t0:.0f} s", flush=True)
+    c = (1.0 + 1.0 / math.sqrt(2.0)) * 0.1 * case.species["F"].D
+    fes = ngs.H1(mesh, order=1)
+    u, v = fes.TnT()
+    vertex_rule = ngs.IntegrationRule([(0, 0, 0), (1, 0, 0), (0, 1, 0), (0, 0, 1)], [1 / 24] * 4)
+    rhs = ngs.GridFunction(fes)
+    rhs.vec.FV().NumPy()[:] = np.random.default_rng(1).random(fes.ndof)
+    out = {"tets": mesh.ne, "vertices": mesh.nv, "c": c}
+    for name, kind in (("jacobi", "local"), ("h1amg", "h1amg")):
+        a = ngs.BilinearForm(fes)
+        a += u * v * ngs.dx(intrules={ngs.ET.TET: vertex_rule}) + c * ngs.grad(u) * ngs.grad(v) * ngs.dx
+        pre = ngs.Preconditioner(a, kind)
+        t0 = time.perf_counter()
+        a.Assemble()
+        setup = time.perf_counter() - t0
+        solver = ngs.la.CGSolver(a.mat, pre.mat, tol=1e-10, maxiter=5000)
+        x = rhs.vec.CreateVector()
+        times = []
+        for _ in range(repeats):
+            t0 = time.perf_counter()
+            x.data = solver * rhs.vec
+            times.append(time.perf_counter() - t0)
+        out[name] = {"setup_s": setup, "solve_s": statistics.median(times), "iterations": solver.iterations}
+        print(
+            f"  {name:<6}: assembly and setup {setup:.2f} s, solve {out[name]['solve_s']:.3f} s "
+            f"({solver.iterations} iterations)",
+            flush=True,
+        )
+    return out
+
+
 def network(size: str = "100k", t_end: float | None = None):
     """The whole growing limb_network run at about ``size`` tetrahedra, with the default
     settings, in this process; then the semi-implicit scheme per step (in a fresh process,
-    on the fixed first mesh), extrapolated to the run at its stability limit. (``newton``
-    does not run on a growing domain, and its coupled matrix of this case does not factorize.)"""
+    on the fixed first mesh), extrapolated to the run at its stability limit, and one step
+    of the monolithic Newton scheme on the fixed :data:`NEWTON_SIZE` mesh (it does not run
+    on a growing domain), extrapolated to ROS2's step count (a lower bound: implicit Euler
+    is first order)."""
     maxh, surface = NETWORK_MESHES[size]
     overrides = [f"geometry.maxh={maxh}", f"geometry.surface_maxh={surface}"]
     if t_end is not None:
@@ -514,6 +565,13 @@ def network(size: str = "100k", t_end: float | None = None):
         f"  imex: stable only below dt = {dt_stable:.2g} (stiffest reaction {stiffest:.3g}/min): "
         f"{case.time.t_end / dt_stable:.3g} steps, about {row['imex']['extrapolated_s'] / 3600:.3g} h "
         f"({row['imex']['extrapolated_s'] / wall:.0f}x ROS2's whole run)",
+        flush=True,
+    )
+    newton = _network_row(NEWTON_SIZE, 1, "newton")
+    row["newton"] = {**newton, "extrapolated_s": newton["s_per_step"] * row["steps"]}
+    print(
+        f"  newton: {newton['s_per_step']:.0f} s per step at {newton['tets']} tets; at ROS2's "
+        f"{row['steps']} steps about {row['newton']['extrapolated_s'] / 3600:.3g} h",
         flush=True,
     )
     return row
@@ -850,6 +908,7 @@ def main() -> None:
             "remesh",
             "network",
             "ceiling",
+            "preconditioners",
             "sweep",
             "stokes",
         ],
@@ -904,6 +963,8 @@ def main() -> None:
         results["network"] = network(args.size)
     if args.only in (None, "ceiling"):
         results["ceiling"] = ceiling()
+    if args.only in (None, "preconditioners"):
+        results["preconditioners"] = preconditioners()
     if args.only in (None, "sweep"):
         results["sweep"] = sweep(args.runs)
     if args.only in (None, "stokes"):

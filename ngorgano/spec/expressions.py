@@ -286,9 +286,27 @@ def _cf_sign(a: Any) -> Any:
     return _cf_if_pos(a, 1.0, _cf_if_pos(-_as_cf(a), -1.0, 0.0))
 
 
+def _cf_power(x: Any, n: Any) -> Any:
+    """x**n as a coefficient function; a whole constant n from 1 to 16 as a product, because
+    NGSolve's derivative of pow(x, n) is NaN at x = 0 (the Newton scheme's Jacobian of
+    hill(X, K, 2) or X^2 where X = 0 was NaN, and its LU failed as singular)."""
+    if not isinstance(n, _cf_type()) and float(n).is_integer() and 1 <= float(n) <= 16:
+        out = x = _as_cf(x)
+        for _ in range(int(n) - 1):
+            out = out * x
+        return out
+    return _as_cf(x) ** _as_cf(n)
+
+
+def _cf_type() -> type:
+    import ngsolve as ngs
+
+    return ngs.CoefficientFunction
+
+
 def _cf_hill_parts(x: Any, k: Any, n: Any) -> tuple[Any, Any]:
-    x, k, n = _as_cf(x), _as_cf(k), _as_cf(n)
-    return _cf_if_pos(x, x, 0.0) ** n, k**n
+    x, k = _as_cf(x), _as_cf(k)
+    return _cf_power(_cf_if_pos(x, x, 0.0), n), _cf_power(k, n)
 
 
 def _cf_hill(x: Any, k: Any, n: Any) -> Any:
@@ -665,7 +683,7 @@ _TABLE: dict[str, _Function] = {
         _Function("sub", 2, operator.sub, operator.sub, lambda n, d: _sub(*map(d, n.args)), public=False),
         _Function("mul", 2, operator.mul, operator.mul, _d_mul, public=False),
         _Function("div", 2, operator.truediv, operator.truediv, _d_div, public=False),
-        _Function("pow", 2, operator.pow, operator.pow, _d_pow, public=False),
+        _Function("pow", 2, operator.pow, _cf_power, _d_pow, public=False),
         # functions users may call
         _Function("exp", 1, np.exp, _cf_elementwise("exp"), _chain(lambda n, a: n)),
         _Function("log", 1, np.log, _cf_elementwise("log"), lambda n, d: _div(d(n.args[0]), n.args[0])),

@@ -563,6 +563,25 @@ def test_coefficient_with_trial_function(mesh) -> None:
     assert form.mat.nze > 0
 
 
+@pytest.mark.parametrize(("text", "slope"), [("x^2", 0.0), ("hill(x, 0.5, 2)", 0.0), ("x^3 + 2*x", 2.0)])
+def test_the_linearization_of_a_whole_power_at_zero_is_its_derivative(mesh, text: str, slope: float) -> None:
+    """NGSolve differentiates pow(u, n) to NaN at u = 0; a whole power is a product instead,
+    so the Newton scheme's Jacobian is finite where a species is zero (limb_network's
+    coupled matrix was NaN, and its LU failed as singular)."""
+    import ngsolve as ngs
+
+    fes = ngs.H1(mesh, order=1)
+    u, v = fes.TnT()
+    form = ngs.BilinearForm(fes)
+    form += expr(text).coefficient({"x": u}) * v * ngs.dx
+    gf = ngs.GridFunction(fes)  # the unknown is 0 everywhere
+    form.AssembleLinearization(gf.vec)
+    mass = ngs.BilinearForm(u * v * ngs.dx).Assemble()
+    values = form.mat.AsVector().FV().NumPy()
+    assert np.isfinite(values).all()
+    assert values == pytest.approx(slope * mass.mat.AsVector().FV().NumPy(), abs=1e-14)
+
+
 def test_coefficient_missing_name_raises(mesh) -> None:
     with pytest.raises(ExpressionError, match="no value for name 'y'"):
         expr("x + y").coefficient({"x": 1.0})
