@@ -467,11 +467,6 @@ def ceiling(sizes=("250k", "500k", "1M"), steps=3):
     return [_network_row(size, steps) for size in sizes]
 
 
-#: the mesh of the Newton row: its sparse LU of the 15 coupled species needs 2.7 GB and
-#: 100 s per step at 25k tetrahedra already (80,790 unknowns)
-NEWTON_SIZE = "25k"
-
-
 def preconditioners(size: str = "1M", repeats: int = 3) -> dict:
     """One solve of M_L + cK as a ROS2 stage of ``limb_network`` does it (c = γh·D of
     AER-FGF, the fastest diffuser, at dt = 0.1 min; relative tolerance 1e-10, a stage's),
@@ -514,6 +509,11 @@ def preconditioners(size: str = "1M", repeats: int = 3) -> dict:
             flush=True,
         )
     return out
+
+
+#: the mesh of the Newton row: its sparse LU of the 15 coupled species needs 2.7 GB and
+#: 100 s per step at 25k tetrahedra already (80,790 unknowns)
+NEWTON_SIZE = "25k"
 
 
 def network(size: str = "100k", t_end: float | None = None):

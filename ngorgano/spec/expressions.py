@@ -290,18 +290,12 @@ def _cf_power(x: Any, n: Any) -> Any:
     """x**n as a coefficient function; a whole constant n from 1 to 16 as a product, because
     NGSolve's derivative of pow(x, n) is NaN at x = 0 (the Newton scheme's Jacobian of
     hill(X, K, 2) or X^2 where X = 0 was NaN, and its LU failed as singular)."""
-    if not isinstance(n, _cf_type()) and float(n).is_integer() and 1 <= float(n) <= 16:
+    if isinstance(n, (int, float)) and float(n).is_integer() and 1 <= n <= 16:
         out = x = _as_cf(x)
         for _ in range(int(n) - 1):
             out = out * x
         return out
     return _as_cf(x) ** _as_cf(n)
-
-
-def _cf_type() -> type:
-    import ngsolve as ngs
-
-    return ngs.CoefficientFunction
 
 
 def _cf_hill_parts(x: Any, k: Any, n: Any) -> tuple[Any, Any]:
