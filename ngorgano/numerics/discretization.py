@@ -57,10 +57,9 @@ LAZY_USES = 16
 CG_MAXITER = 5000
 #: CG stops at this residual relative to the first: for a state (semi-implicit Euler's
 #: u_{n+1}), 1e-14 (1e-12 with ``linear = "cg"``); for a rate (a stage of ROS2, whose error
-#: enters u only times h), RATE_TOL. Either way the solution conserves mass to rounding
-#: (``_System._conserve``).
+#: enters u only times h), at the tolerance the scheme passes (:attr:`Scheme.rate_tol`).
+#: Either way the solution conserves mass to rounding (``_System._conserve``).
 STATE_TOL = {"direct": 1e-14, "cg": 1e-12}
-RATE_TOL = 1e-10
 LARGE_MESH = 15_000  # vertices
 
 
@@ -358,7 +357,7 @@ class Discretization:
         free vertices and ``x = g`` on the Dirichlet vertices. Systems are cached by
         (c, Dirichlet set). With ``linear = "direct"`` a system is factorized only once it
         has proved long-lived: its first solves use Jacobi-preconditioned CG (to ``STATE_TOL``,
-        or ``RATE_TOL`` when called with ``rate=True``; corrected so mass stays exact), and
+        or to ``rate`` when called with one; corrected so mass stays exact), and
         systems that are nearly diagonal never factorize.
         """
         key = self._system_key(c, species)
@@ -398,9 +397,9 @@ class _System:
             self.mat, self.mat.CreateSmoother(self.free), tol=STATE_TOL[self.disc.linear], maxiter=CG_MAXITER
         )
 
-    def __call__(self, b: np.ndarray, g: np.ndarray | None = None, rate: bool = False) -> np.ndarray:
+    def __call__(self, b: np.ndarray, g: np.ndarray | None = None, rate: float | None = None) -> np.ndarray:
         """x with (M_L + cK)x = b on the free vertices and x = g on the Dirichlet ones; ``rate``:
-        x is a rate (an increment), which CG need only solve to ``RATE_TOL``."""
+        x is a rate (an increment), which CG need only solve to this relative residual."""
         disc, dofs = self.disc, self.dofs
         self.uses += 1
         if (
@@ -421,7 +420,7 @@ class _System:
             r = b
         self.rhs.FV().NumPy()[:] = r
         if not self.direct:
-            self.inv.tol = RATE_TOL if rate else STATE_TOL[disc.linear]
+            self.inv.tol = STATE_TOL[disc.linear] if rate is None else rate
         with parallel():
             self.sol.data = self.inv * self.rhs
         if not self.direct and not cg_converged(self.inv) and np.isfinite(r).all():
@@ -652,11 +651,14 @@ class VertexKinetics:
 
     def jacobian(self, t: float, u: np.ndarray, vertices: np.ndarray | None = None) -> np.ndarray:
         """∂f/∂u at every vertex (or at ``vertices`` only, then ``u`` is the state there),
-        shape (nv, ns, ns); Dirichlet rows are zero."""
+        shape (nv, ns, ns); Dirichlet rows are zero.
+
+        The array is a view of one stored species-major, (ns, ns, nv): each entry's values
+        over the vertices are contiguous, for the entry-wise reaction factor."""
         verts = slice(None) if vertices is None else vertices
-        jac = np.zeros((u.shape[1], self.ns, self.ns))
+        jac = np.zeros((self.ns, self.ns, u.shape[1]))
         if self.empty:
-            return jac
+            return np.moveaxis(jac, 2, 0)
         env = self._env(t, u, verts)
         with np.errstate(all="ignore"):
             for i, j, d, k in self.jac_terms:
@@ -666,8 +668,8 @@ class VertexKinetics:
                     w = None if w is None else w[verts]
                     regions = {r: v[verts] for r, v in regions.items()}
                 val = d.numpy(env, regions)
-                jac[:, i, j] += val if w is None else w * val
+                jac[i, j] += val if w is None else w * val
         for i, dofs in enumerate(self.masks):
             if len(dofs):
-                jac[dofs if vertices is None else np.isin(vertices, dofs), i, :] = 0.0
-        return jac
+                jac[i, :, dofs if vertices is None else np.isin(vertices, dofs)] = 0.0
+        return np.moveaxis(jac, 2, 0)

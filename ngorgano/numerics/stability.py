@@ -75,7 +75,9 @@ def q_grid(q_max: float, length: float, n_per_decade: int = 4) -> np.ndarray:
     return np.concatenate([[0.0], np.geomspace(q_lo, q_max, n)])
 
 
-def growth_rates(jac: np.ndarray, D: np.ndarray, q: np.ndarray) -> np.ndarray:
+def growth_rates(
+    jac: np.ndarray, D: np.ndarray, q: np.ndarray, blocks: list[np.ndarray] | None = None
+) -> np.ndarray:
     r"""Largest real part of the eigenvalues of :math:`J_v - q\,\mathrm{diag}(D)`.
 
     Parameters
@@ -86,12 +88,19 @@ def growth_rates(jac: np.ndarray, D: np.ndarray, q: np.ndarray) -> np.ndarray:
         (ns,) diffusivities.
     q
         (nq,) squared wavenumbers.
+    blocks
+        The strongly connected components of J's pattern
+        (:attr:`~ngorgano.numerics.discretization.VertexKinetics.blocks`): J and the shifted
+        matrix are block triangular, so their eigenvalues are those of the diagonal blocks
+        (for ``limb_network`` one of 11 species and four single ones instead of one of 15).
 
     Returns
     -------
     (nv, nq) growth rates. One and two species use closed forms, more species a batched
     eigenvalue solve.
     """
+    if blocks is not None and len(blocks) > 1:
+        return np.max([growth_rates(jac[:, b][:, :, b], D[b], q) for b in blocks], axis=0)
     nv, ns, _ = jac.shape
     if ns == 1:
         return jac[:, 0, 0][:, None] - q[None, :] * D[0]
@@ -107,14 +116,15 @@ def growth_rates(jac: np.ndarray, D: np.ndarray, q: np.ndarray) -> np.ndarray:
 
 
 def fastest_modes(
-    jac: np.ndarray, D: np.ndarray, q: np.ndarray, refine: int = 0
+    jac: np.ndarray, D: np.ndarray, q: np.ndarray, refine: int = 0, blocks: list[np.ndarray] | None = None
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Per vertex, the largest growth rate over ``q`` and the ``q`` where it is reached.
+    """Per vertex, the largest growth rate over ``q`` and the ``q`` where it is reached
+    (``blocks``: see :func:`growth_rates`).
 
     With ``refine`` > 0 each vertex's maximum is then searched again on a grid of that many
     points between the neighbours of the best grid point.
     """
-    rates = growth_rates(jac, D, q)
+    rates = growth_rates(jac, D, q, blocks)
     best = rates.argmax(axis=1)
     sigma = rates[np.arange(len(best)), best]
     q_best = q[best]
@@ -124,7 +134,7 @@ def fastest_modes(
         s = np.linspace(0.0, 1.0, refine)
         for v in range(len(best)):
             fine = lo[v] + (hi[v] - lo[v]) * s
-            r = growth_rates(jac[v : v + 1], D, fine)[0]
+            r = growth_rates(jac[v : v + 1], D, fine, blocks)[0]
             k = int(r.argmax())
             if r[k] > sigma[v]:
                 sigma[v], q_best[v] = r[k], fine[k]
@@ -183,9 +193,10 @@ class ModeLimiter:
         else:
             jac = kin.live_jacobian(t, u)
         jac[~np.isfinite(jac)] = 0.0
-        sigma, _ = fastest_modes(jac, self.D, self.q)
+        blocks = kin.blocks
+        sigma, _ = fastest_modes(jac, self.D, self.q, blocks=blocks)
         order = np.argsort(sigma)[::-1][:TOP_VERTICES]
-        top_sigma, top_q = fastest_modes(jac[order], self.D, self.q, refine=17)
+        top_sigma, top_q = fastest_modes(jac[order], self.D, self.q, refine=17, blocks=blocks)
         self.sigma_max = float(top_sigma.max())
         # the stiffest vertices too: a variant must not amplify their decaying modes
         stiff = np.argsort(np.abs(jac).sum(axis=(1, 2)))[::-1][:TOP_VERTICES]
@@ -218,7 +229,7 @@ class ModeLimiter:
         if ok and variant:  # stable for every wavenumber, at the fastest and the stiffest vertices
             both = np.concatenate([jac, stiff])
             nq, nb, ns = len(self.q), len(both), len(D)
-            rates = growth_rates(both, D, self.q)  # (nb, nq)
+            rates = growth_rates(both, D, self.q, self.scheme.kinetics.blocks)  # (nb, nq)
             amp = scheme.amplification(
                 h, np.repeat(both, nq, axis=0), np.tile(self.q[:, None] * D[None, :], (nb, 1)), variant
             )

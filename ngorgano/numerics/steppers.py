@@ -54,6 +54,7 @@ above); ``[solver] w = "exact" | "factored"`` chooses either on any mesh.
 
 from __future__ import annotations
 
+import functools
 import math
 from abc import ABC, abstractmethod
 from collections.abc import Callable
@@ -73,6 +74,11 @@ W_LADDER = 2.0**0.5
 #: a factored ROS2 step), and grows far faster than a step beyond (3438: 65 ms against 7.8 ms;
 #: 6442: 0.24 s)
 EXACT_W_UNKNOWNS = 2000
+#: a stage's rate enters u times h, and the step's error is held to rtol: CG solves the
+#: rates to this fraction of rtol (1e-7 at the default rtol = 1e-3). At 1e-10, as before, a
+#: step of limb_network on a fixed 108k-tetrahedron bud took 12.9 CG iterations per solve
+#: on average; at 1e-7, 9.3 (dt = 0.1).
+RATE_TOL_PER_RTOL = 1e-4
 #: the values of ``[solver] w``
 W_CHOICES = ("auto", "exact", "factored")
 
@@ -131,10 +137,13 @@ class Scheme(ABC):
     name = ""
     order = 1
 
-    def __init__(self, disc: Discretization, w: str = "auto"):
+    def __init__(self, disc: Discretization, w: str = "auto", rtol: float = 1e-3):
         self.disc = disc
         self.kinetics = VertexKinetics(disc)
         self.D = np.array([sp.D for sp in disc.model.species])
+        #: the relative residual to which CG solves a stage's rate: RATE_TOL_PER_RTOL of the
+        #: step's relative tolerance ``rtol``
+        self.rate_tol = RATE_TOL_PER_RTOL * rtol
 
     #: whether the scheme can step on a moving mesh (see :meth:`before_move`)
     moving = False
@@ -225,6 +234,112 @@ class Scheme(ABC):
         ]
 
 
+#: a vertex whose unpivoted LU of I - γhJ has an entry larger than this times W's largest
+#: (the growth factor, which bounds the loss of digits) is solved with pivoting instead
+MAX_GROWTH = 1e6
+
+
+@functools.lru_cache(maxsize=64)
+def _lu_plan(pattern: bytes, n: int) -> tuple[np.ndarray, dict[tuple[int, int], int], list]:
+    """The symbolic LU of an n × n pattern (``pattern``: its bool bytes, diagonal included).
+
+    Returns an elimination order by Markowitz' rule (next the pivot with the fewest
+    row × column neighbours left), the slot of each entry of the filled pattern (positions
+    in that order), and per pivot position its rows below and columns to the right.
+    """
+    p = np.frombuffer(pattern, bool).reshape(n, n).copy()
+    left = list(range(n))
+    order = []
+    while left:
+        k = min(left, key=lambda k: (p[left, k].sum() - 1) * (p[k, left].sum() - 1))
+        left.remove(k)
+        order.append(k)
+        for i in left:
+            if p[i, k]:
+                p[i, [j for j in left if p[k, j]]] = True
+    order = np.array(order, np.int64)
+    filled = p[np.ix_(order, order)]
+    slots = {(int(i), int(j)): s for s, (i, j) in enumerate(zip(*np.nonzero(filled), strict=True))}
+    steps = [
+        (k, [i for i in range(k + 1, n) if filled[i, k]], [j for j in range(k + 1, n) if filled[k, j]])
+        for k in range(n)
+    ]
+    return order, slots, steps
+
+
+class BlockLU:
+    r"""LU factors of :math:`W = I - \gamma h J_{BB}` of one block of species at every
+    vertex, on the block's sparsity pattern.
+
+    Each entry of the filled pattern is one row of an (entries, nv) array, so every
+    elimination step is one vector operation over all vertices. For ``limb_network``'s
+    block of 11 species that is 43 entries instead of 121, and at 22.6k vertices about
+    3 ms per factorization against 63 ms for numpy's batched dense inverse. The
+    elimination is unpivoted, which loses at most a factor of the growth (the largest
+    entry of the factors, or of a pivot's reciprocal, over W's largest entry) in accuracy:
+    a vertex where it exceeds :data:`MAX_GROWTH` gets a pivoted dense solve instead.
+
+    Parameters
+    ----------
+    jac
+        (nv, ns, ns) Jacobians of the vertex kinetics.
+    gh
+        γh.
+    block
+        The block's species.
+    pattern
+        (ns, ns) where J can be non-zero.
+    """
+
+    def __init__(self, jac: np.ndarray, gh: float, block: np.ndarray, pattern: np.ndarray):
+        n, nv = len(block), jac.shape[0]
+        local = pattern[np.ix_(block, block)] | np.eye(n, dtype=bool)
+        self.order, self.slots, self.steps = _lu_plan(local.tobytes(), n)
+        species = block[self.order]
+        a = np.zeros((len(self.slots), nv))
+        for (i, j), s in self.slots.items():
+            if local[self.order[i], self.order[j]]:
+                a[s] = -gh * jac[:, species[i], species[j]]
+            if i == j:
+                a[s] += 1.0
+        largest = np.abs(a).max(axis=0)
+        self.pivots = np.empty((n, nv))
+        with np.errstate(all="ignore"):  # a vertex that divides by zero is solved densely
+            for k, rows, cols in self.steps:
+                self.pivots[k] = 1.0 / a[self.slots[k, k]]
+                for i in rows:
+                    lik = a[self.slots[i, k]]
+                    lik *= self.pivots[k]
+                    for j in cols:
+                        a[self.slots[i, j]] -= lik * a[self.slots[k, j]]
+            growth = np.maximum(np.abs(a).max(axis=0), np.abs(self.pivots).max(axis=0)) / largest
+        self.a = a
+        self.dense = np.flatnonzero(~(growth <= MAX_GROWTH))  # NaN (a zero pivot) included
+        self.dense_inverse = None
+        if len(self.dense):
+            w = -gh * jac[self.dense][:, block][:, :, block]
+            w[:, np.arange(n), np.arange(n)] += 1.0
+            self.dense_inverse = np.linalg.inv(w)
+
+    def solve(self, rhs: np.ndarray) -> np.ndarray:
+        """z with W z = rhs at every vertex; ``rhs`` and z are (n, nv) in the block's order."""
+        a, slots = self.a, self.slots
+        y = rhs[self.order]  # a copy, in the elimination order
+        with np.errstate(all="ignore"):  # NaN at the vertices solved densely below
+            for k, rows, _ in self.steps:
+                for i in rows:
+                    y[i] -= a[slots[i, k]] * y[k]
+            for k, _, cols in reversed(self.steps):
+                for j in cols:
+                    y[k] -= a[slots[k, j]] * y[j]
+                y[k] *= self.pivots[k]
+        z = np.empty_like(y)
+        z[self.order] = y
+        if self.dense_inverse is not None:
+            z[:, self.dense] = np.einsum("vij,jv->iv", self.dense_inverse, rhs[:, self.dense])
+        return z
+
+
 class ReactionFactor:
     r"""The reaction factor :math:`I - \gamma h J` of W at every vertex, solved block by block.
 
@@ -234,9 +349,9 @@ class ReactionFactor:
 
     .. math:: (I - \gamma h J_{BB})\, z_B = r_B + \gamma h \sum_{C \prec B} J_{BC}\, z_C
 
-    needs only the inverses of the diagonal blocks: for ``limb_network`` one of 11 species and
-    four single ones instead of one of 15 (at 22.6k vertices 0.13 s instead of 0.31 s). With
-    diagonal kinetics every block is a single species.
+    needs only the factors of the diagonal blocks (:class:`BlockLU`): for ``limb_network``
+    one of 11 species and four single ones instead of one of 15. With diagonal kinetics
+    every block is a single species.
 
     Parameters
     ----------
@@ -255,22 +370,26 @@ class ReactionFactor:
         self.steps = []
         done = np.zeros(ns, bool)
         for idx in blocks:
-            w = -gh * jac[:, idx][:, :, idx]
-            w[:, np.arange(len(idx)), np.arange(len(idx))] += 1.0
-            inverse = 1.0 / w[:, 0, 0] if len(idx) == 1 else np.linalg.inv(w)
-            coupled = np.flatnonzero(done & pattern[idx].any(axis=0))
-            coupling = gh * jac[:, idx][:, :, coupled] if len(coupled) else None
-            self.steps.append((idx, inverse, coupled, coupling))
+            factor = (
+                1.0 / (1.0 - gh * jac[:, idx[0], idx[0]]) if len(idx) == 1 else BlockLU(jac, gh, idx, pattern)
+            )
+            # the entries of J_BC for the blocks C already solved: (row in B, species of C, γh J)
+            coupling = [
+                (b, c, gh * jac[:, i, c])
+                for b, i in enumerate(idx)
+                for c in np.flatnonzero(done & pattern[i])
+            ]
+            self.steps.append((idx, factor, coupling))
             done[idx] = True
 
     def solve(self, rhs: np.ndarray) -> np.ndarray:
         """z with (I - γh J) z = rhs at every vertex; ``rhs`` and z are (ns, nv)."""
         z = np.empty_like(rhs)
-        for idx, inverse, coupled, coupling in self.steps:
-            r = rhs[idx]
-            if coupling is not None:
-                r = r + np.einsum("vbc,cv->bv", coupling, z[coupled])
-            z[idx] = r * inverse if inverse.ndim == 1 else np.einsum("vij,jv->iv", inverse, r)
+        for idx, factor, coupling in self.steps:
+            r = rhs[idx]  # a copy
+            for b, c, entry in coupling:
+                r[b] += entry * z[c]
+            z[idx] = r * factor if isinstance(factor, np.ndarray) else factor.solve(r)
         return z
 
 
@@ -393,8 +512,8 @@ class ROS2(Scheme):
     #: so it follows a growing mode with about five times larger steps)
     variants = (1.0 + 1.0 / math.sqrt(2.0), 1.0 - 1.0 / math.sqrt(2.0))
 
-    def __init__(self, disc: Discretization, w: str = "auto"):
-        super().__init__(disc, w)
+    def __init__(self, disc: Discretization, w: str = "auto", rtol: float = 1e-3):
+        super().__init__(disc, w, rtol)
         unknowns = len(self.D) * disc.nv
         exact = w == "exact" or (w == "auto" and unknowns <= EXACT_W_UNKNOWNS)
         #: the exact coupled W (None: the factored one)
@@ -428,7 +547,7 @@ class ROS2(Scheme):
         gh = _ladder_ceil(gh)
         for i, d in enumerate(self.D):
             if d > 0:
-                z[i] = disc.solver(gh * d, i)(disc.species_mass[i] * z[i], fixed[i], rate=True)
+                z[i] = disc.solver(gh * d, i)(disc.species_mass[i] * z[i], fixed[i], rate=self.rate_tol)
             elif fixed[i] is not None:
                 z[i, disc.dirichlet[i][0]] = fixed[i]
         return z
@@ -531,8 +650,8 @@ class ImplicitEulerNewton(_MilneEstimate):
         eye = np.eye(jac.shape[-1])
         return np.linalg.inv(eye - h * (jac - qd[:, :, None] * eye))
 
-    def __init__(self, disc: Discretization, w: str = "auto"):
-        super().__init__(disc, w)
+    def __init__(self, disc: Discretization, w: str = "auto", rtol: float = 1e-3):
+        super().__init__(disc, w, rtol)
         ngs = disc.ngs
         model = disc.model
         mesh = disc.mesh

@@ -148,7 +148,7 @@ class Simulation:
         """Discretization, scheme and growth law on the current mesh."""
         scheme_cls = get_scheme(case.solver.scheme)
         self.disc = Discretization(self.mesh, self.model, linear=case.solver.linear)
-        self.scheme: Scheme = scheme_cls(self.disc, case.solver.w)
+        self.scheme: Scheme = scheme_cls(self.disc, case.solver.w, case.time.rtol)
         self.growth: Growth | None = make_growth(self.model, self.disc)
         tt = case.time
         resolve = tt.adaptive and tt.resolve_instabilities
@@ -356,7 +356,7 @@ class Simulation:
         """Book-keeping of an accepted step on a growing domain; flag a remesh when an
         element degrades below the threshold (or stop if remeshing is off)."""
         x = self.disc.points
-        quality = element_quality(x, self.disc.tets)
+        quality = element_quality(x, self.disc.tets, self.disc.signed_volumes)
         try:
             self.remeshing.judge(quality, x, self.t + h)
         except MeshQualityError:

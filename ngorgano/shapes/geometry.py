@@ -382,16 +382,17 @@ def triangle_areas(points: np.ndarray, tris: np.ndarray) -> np.ndarray:
     return 0.5 * np.linalg.norm(np.cross(q[:, 1] - q[:, 0], q[:, 2] - q[:, 0]), axis=1)
 
 
-def element_quality(points: np.ndarray, tets: np.ndarray) -> np.ndarray:
+def element_quality(points: np.ndarray, tets: np.ndarray, volumes: np.ndarray | None = None) -> np.ndarray:
     r"""Shape quality of each tetrahedron.
 
     .. math:: q = \frac{72\sqrt{3}\,|V|}{\left(\sum_{e=1}^{6} \ell_e^2\right)^{3/2}}
 
-    1 for a regular tetrahedron, tending to 0 for a flat one.
+    1 for a regular tetrahedron, tending to 0 for a flat one. ``volumes``: the elements'
+    (signed) volumes at ``points`` where they are known already.
     """
     p = points[tets]
     a, b, c = p[:, 1] - p[:, 0], p[:, 2] - p[:, 0], p[:, 3] - p[:, 0]
-    vol = tet_volumes(points, tets)
+    vol = tet_volumes(points, tets) if volumes is None else np.abs(volumes)
     edges = (a, b, c, b - a, c - a, c - b)
     s = sum(np.einsum("ij,ij->i", e, e) for e in edges)
     return 72.0 * math.sqrt(3.0) * vol / s**1.5

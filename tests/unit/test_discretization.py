@@ -4,9 +4,13 @@ import numpy as np
 import pytest
 
 from ngorgano import Case
-from ngorgano.numerics.discretization import RATE_TOL, STATE_TOL, Discretization
+from ngorgano.numerics.discretization import STATE_TOL, Discretization
 from ngorgano.numerics.model import build_model
+from ngorgano.numerics.steppers import RATE_TOL_PER_RTOL
 from ngorgano.shapes.geometry import build_mesh
+
+#: the CG tolerance of a stage's rate at the default rtol = 1e-3
+RATE_TOL = RATE_TOL_PER_RTOL * 1e-3
 
 
 @pytest.fixture(scope="module")
@@ -59,7 +63,7 @@ def test_solver_keeps_dirichlet_values_and_solves_the_free_part(disc):
     np.testing.assert_allclose(x[dofs], g)
     exact = dense_solve(disc, c, b, dofs, g)
     assert np.abs(x - exact).max() < 10 * STATE_TOL["direct"] * np.abs(exact).max()
-    x = solve(b, g, rate=True)  # a rate (ROS2's stages) is solved to RATE_TOL only
+    x = solve(b, g, rate=RATE_TOL)  # a rate (ROS2's stages) is solved to its tolerance only
     assert 10 * STATE_TOL["direct"] * np.abs(exact).max() < np.abs(x - exact).max()
     assert np.abs(x - exact).max() < 10 * RATE_TOL * np.abs(exact).max()
 
@@ -70,7 +74,7 @@ def test_cg_solutions_conserve_mass_to_rounding(disc):
     rng = np.random.default_rng(3)
     b = disc.mass * rng.random(disc.nv)
     for c in (0.01, 0.3):
-        x = disc.solver(c, 1)(b, rate=True)  # species 1 has no Dirichlet vertices
+        x = disc.solver(c, 1)(b, rate=RATE_TOL)  # species 1 has no Dirichlet vertices
         assert abs((disc.mass * x).sum() - b.sum()) < 1e-14 * b.sum()
         error = np.abs(x - dense_solve(disc, c, b)).max()
         assert 1e-14 * np.abs(x).max() < error < 10 * RATE_TOL * np.abs(x).max()
@@ -228,7 +232,7 @@ def test_a_cg_solve_at_its_iteration_limit_is_an_error_with_linear_cg(monkeypatc
     message = str(info.value)
     assert message.startswith("t = 0: the CG solve of M_L + ")
     assert "did not converge in 2 iterations (relative residual " in message
-    assert message.endswith("> 1e-10); try solver.linear = 'direct'")  # a ROS2 stage: a rate
+    assert message.endswith("> 1e-07); try solver.linear = 'direct'")  # a ROS2 stage: 1e-4 rtol
     assert info.value.t == 0.0 and info.value.species in ("L", "R", "C")
 
 
@@ -259,6 +263,24 @@ def test_the_block_reaction_factor_solves_the_full_system():
     z = ReactionFactor(jac, gh, dependency_blocks(pattern), pattern).solve(rhs)
     exact = np.linalg.solve(np.eye(ns) - gh * jac, rhs.T[:, :, None])[:, :, 0].T
     assert np.abs(z - exact).max() < 1e-12 * np.abs(exact).max()
+
+
+def test_the_block_factor_solves_a_vertex_without_a_usable_pivot_with_pivoting():
+    """W = [[0, 1], [1, 0]] at one vertex and [[1e-9, 1], [1, 1]] at another: the unpivoted
+    elimination divides by zero at the first and grows by 1e9 at the second."""
+    from ngorgano.numerics.steppers import BlockLU
+
+    gh, nv = 0.5, 4
+    pattern = np.ones((2, 2), bool)
+    w = np.tile(np.array([[2.0, 0.5], [0.25, 3.0]]), (nv, 1, 1))
+    w[1] = [[0.0, 1.0], [1.0, 0.0]]
+    w[2] = [[1e-9, 1.0], [1.0, 1.0]]
+    jac = (np.eye(2) - w) / gh  # so that I - gh J = w
+    rhs = np.array([[1.0, 2.0, 3.0, 4.0], [-1.0, 0.5, 2.0, 1.0]])
+    lu = BlockLU(jac, gh, np.arange(2), pattern)
+    assert lu.dense.tolist() == [1, 2]
+    exact = np.linalg.solve(np.eye(2) - gh * jac, rhs.T[:, :, None])[:, :, 0].T
+    assert np.abs(lu.solve(rhs) - exact).max() < 1e-14 * np.abs(exact).max()
 
 
 def test_the_jacobian_at_some_vertices_is_that_of_the_whole_mesh_there(two_tissues):

@@ -75,6 +75,7 @@ def test_amplification_is_the_scheme_step_on_a_mode(scheme, w):
             sim.scheme.variant = variant
             if scheme == "newton":
                 sim.scheme.tolerance = 1e-14
+            sim.scheme.rate_tol = 1e-13  # the factored W's CG solves: to rounding, for this check
             out = sim.scheme.step(0.0, h, np.outer(hat, phi)).u
             amp = sim.scheme.amplification(h, LR[None], (q * D)[None], variant)[0]
             np.testing.assert_allclose(out, np.outer(amp @ hat, phi), atol=1e-9 * np.abs(out).max())
