@@ -36,8 +36,8 @@ from ..errors import MeshQualityError
 from ..shapes.geometry import (
     barycentric_gradients_by_inverse,
     element_quality,
+    signed_quality,
     surface_triangles,
-    tet_determinants,
     tetrahedra,
     triangle_areas,
     vertex_normals,
@@ -394,7 +394,7 @@ def volume_mesh(mesh, surface: Triangulation, maxh: float):
 
 def _signed_quality(points: np.ndarray, tets: np.ndarray, orientation: np.ndarray) -> np.ndarray:
     """Element quality, negative for an element turned inside out."""
-    return element_quality(points, tets) * np.sign(tet_determinants(points, tets)) * orientation
+    return signed_quality(points, tets) * orientation
 
 
 def improve_slivers(

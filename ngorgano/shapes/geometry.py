@@ -313,7 +313,7 @@ def tet_determinants(points: np.ndarray, tets: np.ndarray) -> np.ndarray:
     :math:`(x_1 - x_0)\cdot\big((x_2 - x_0)\times(x_3 - x_0)\big)` (the one formula the package
     uses; :func:`barycentric_gradients` returns the same numbers with its gradients)."""
     p = np.asarray(points, float)[tets]
-    return np.einsum("ij,ij->i", p[:, 1] - p[:, 0], np.cross(p[:, 2] - p[:, 0], p[:, 3] - p[:, 0]))
+    return np.einsum("ij,ij->i", p[:, 1] - p[:, 0], _cross(p[:, 2] - p[:, 0], p[:, 3] - p[:, 0]))
 
 
 def barycentric_gradients(points: np.ndarray, tets: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -332,7 +332,7 @@ def barycentric_gradients(points: np.ndarray, tets: np.ndarray) -> tuple[np.ndar
     """
     p = points[tets]
     e1, e2, e3 = p[:, 1] - p[:, 0], p[:, 2] - p[:, 0], p[:, 3] - p[:, 0]
-    c23, c31, c12 = np.cross(e2, e3), np.cross(e3, e1), np.cross(e1, e2)
+    c23, c31, c12 = _cross(e2, e3), _cross(e3, e1), _cross(e1, e2)
     det = np.einsum("ij,ij->i", e1, c23)
     g = np.stack([c23, c31, c12], axis=1) / det[:, None, None]  # (ne, 3 vertices, 3 coords)
     return np.concatenate([-g.sum(axis=1, keepdims=True), g], axis=1), det
@@ -382,6 +382,31 @@ def triangle_areas(points: np.ndarray, tris: np.ndarray) -> np.ndarray:
     return 0.5 * np.linalg.norm(np.cross(q[:, 1] - q[:, 0], q[:, 2] - q[:, 0]), axis=1)
 
 
+def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Row-wise a × b of (n, 3) arrays: ``np.cross``'s numbers, without its overhead on the
+    small arrays of a vertex's star."""
+    return np.stack(
+        [
+            a[:, 1] * b[:, 2] - a[:, 2] * b[:, 1],
+            a[:, 2] * b[:, 0] - a[:, 0] * b[:, 2],
+            a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0],
+        ],
+        axis=1,
+    )
+
+
+def _quality(
+    points: np.ndarray, tets: np.ndarray, volumes: np.ndarray | None
+) -> tuple[np.ndarray, np.ndarray]:
+    p = points[tets]
+    a, b, c = p[:, 1] - p[:, 0], p[:, 2] - p[:, 0], p[:, 3] - p[:, 0]
+    det = np.einsum("ij,ij->i", a, _cross(b, c)) if volumes is None else 6.0 * volumes
+    vol = np.abs(det) / 6.0 if volumes is None else np.abs(volumes)
+    edges = (a, b, c, b - a, c - a, c - b)
+    s = sum(np.einsum("ij,ij->i", e, e) for e in edges)
+    return 72.0 * math.sqrt(3.0) * vol / s**1.5, det
+
+
 def element_quality(points: np.ndarray, tets: np.ndarray, volumes: np.ndarray | None = None) -> np.ndarray:
     r"""Shape quality of each tetrahedron.
 
@@ -390,12 +415,14 @@ def element_quality(points: np.ndarray, tets: np.ndarray, volumes: np.ndarray | 
     1 for a regular tetrahedron, tending to 0 for a flat one. ``volumes``: the elements'
     (signed) volumes at ``points`` where they are known already.
     """
-    p = points[tets]
-    a, b, c = p[:, 1] - p[:, 0], p[:, 2] - p[:, 0], p[:, 3] - p[:, 0]
-    vol = tet_volumes(points, tets) if volumes is None else np.abs(volumes)
-    edges = (a, b, c, b - a, c - a, c - b)
-    s = sum(np.einsum("ij,ij->i", e, e) for e in edges)
-    return 72.0 * math.sqrt(3.0) * vol / s**1.5
+    return _quality(points, tets, volumes)[0]
+
+
+def signed_quality(points: np.ndarray, tets: np.ndarray) -> np.ndarray:
+    """:func:`element_quality` with the sign of :func:`tet_determinants` (negative for an
+    element of the other orientation)."""
+    q, det = _quality(points, tets, None)
+    return q * np.sign(det)
 
 
 def cell_arrays(mesh, points: np.ndarray) -> tuple[np.ndarray, dict[str, np.ndarray], dict[str, list[str]]]:
