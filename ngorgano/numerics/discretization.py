@@ -21,6 +21,7 @@ Linear systems :math:`(M_L + c\,K)` are formed from the stored values of :math:`
 
 from __future__ import annotations
 
+import math
 from collections import OrderedDict
 from collections.abc import Callable
 
@@ -95,7 +96,8 @@ class Discretization:
         self.tets, self._tet_domain = tetrahedra(mesh)
         self.tris, self.tri_boundary = surface_triangles(mesh)
         self._pair_index = _pair_positions(self.stiffness, self.tets, self.nv)
-        self._diag_index = _pair_positions(self.stiffness, np.arange(self.nv)[:, None], self.nv)[:, 0, 0]
+        #: where each vertex's diagonal entry sits in the values of the CSR pattern
+        self.diag_index = _pair_positions(self.stiffness, np.arange(self.nv)[:, None], self.nv)[:, 0, 0]
         self.domains = tuple(dict.fromkeys(mesh.GetMaterials()))
         materials = mesh.GetMaterials()
         self.regions = [sp.region for sp in model.species]
@@ -150,7 +152,7 @@ class Discretization:
         def values(elements, pairs, mass):
             k = np.bincount(pairs, (ke if elements is None else ke[elements]).ravel(), nnz)
             m = np.zeros(nnz)
-            m[self._diag_index] = mass
+            m[self.diag_index] = mass
             return k, m
 
         # the whole domain, and each domain a species is restricted to
@@ -379,6 +381,10 @@ class _System:
         self.mat = disc.stiffness.CreateMatrix()
         self.mat.AsVector().FV().NumPy()[:] = mvals + c * kvals
         self.free = disc.free_dofs(dofs)
+        self.free_mask = np.ones(disc.nv, bool)
+        self.free_mask[dofs] = False
+        with np.errstate(divide="ignore"):
+            self.inverse_diagonal = 1.0 / self.mat.AsVector().FV().NumPy()[disc.diag_index][self.free_mask]
         self.cond = 1.0 + c * disc.stiffness_bound  # bound of the condition number
         self.uses = uses  # solves so far (a resumed run carries them over)
         self.direct = disc.linear == "direct" and self.cond > CG_FIRST_UNTIL
@@ -397,9 +403,19 @@ class _System:
             self.mat, self.mat.CreateSmoother(self.free), tol=STATE_TOL[self.disc.linear], maxiter=CG_MAXITER
         )
 
-    def __call__(self, b: np.ndarray, g: np.ndarray | None = None, rate: float | None = None) -> np.ndarray:
-        """x with (M_L + cK)x = b on the free vertices and x = g on the Dirichlet ones; ``rate``:
-        x is a rate (an increment), which CG need only solve to this relative residual."""
+    def __call__(
+        self,
+        b: np.ndarray,
+        g: np.ndarray | None = None,
+        rate: float | None = None,
+        guess: np.ndarray | None = None,
+    ) -> np.ndarray:
+        r"""x with (M_L + cK)x = b on the free vertices and x = g on the Dirichlet ones; ``rate``:
+        x is a rate (an increment), which CG need only solve to this relative residual.
+
+        ``guess``: where CG starts (e.g. the same stage's rate of the step before). It stops
+        at the same residual as from zero: the tolerance times the residual of x = 0,
+        :math:`\|b\|_{P}`, with P the Jacobi preconditioner."""
         disc, dofs = self.disc, self.dofs
         self.uses += 1
         if (
@@ -419,10 +435,20 @@ class _System:
         else:
             r = b
         self.rhs.FV().NumPy()[:] = r
+        warm = False
         if not self.direct:
-            self.inv.tol = STATE_TOL[disc.linear] if rate is None else rate
+            self.tol = STATE_TOL[disc.linear] if rate is None else rate
+            # the residual CG starts from at x = 0: sqrt(r·P r) over the free vertices
+            self.first = math.sqrt(float(np.dot(r[self.free_mask] ** 2, self.inverse_diagonal)))
+            warm = guess is not None and self.first > 0 and np.isfinite(self.first)
+            self.inv.tol, self.inv.atol = (None, self.tol * self.first) if warm else (self.tol, None)
         with parallel():
-            self.sol.data = self.inv * self.rhs
+            if warm:
+                start = np.where(self.free_mask, guess, 0.0)
+                self.sol.FV().NumPy()[:] = start
+                self.inv.Solve(rhs=self.rhs, sol=self.sol, initialize=False)
+            else:
+                self.sol.data = self.inv * self.rhs
         if not self.direct and not cg_converged(self.inv) and np.isfinite(r).all():
             self._not_converged()
         x[:] += self.sol.FV().NumPy()
@@ -449,12 +475,13 @@ class _System:
         "direct"``, recorded in :attr:`Discretization.fallbacks`), or raise (``"cg"``)."""
         disc = self.disc
         name = disc.model.names[self.species]
-        it, residual = self.inv.iterations, cg_residual(self.inv)
+        it = self.inv.iterations
+        residual = float(self.inv.residuals[-1]) / self.first  # relative to a start from zero
         what = f"the CG solve of M_L + {self.c:.4g}·K for species '{name}'"
         if disc.linear == "cg":
             raise NumericalError(
                 f"{what} did not converge in {it} iterations (relative residual {residual:.3g} > "
-                f"{self.inv.tol:g}); try solver.linear = 'direct'",
+                f"{self.tol:g}); try solver.linear = 'direct'",
                 species=name,
             )
         disc.fallbacks.append(
