@@ -112,7 +112,9 @@ def test_a_step_on_a_still_moving_mesh_equals_the_fixed_mesh_step(mesh):
     sim = Simulation(partner_case(), mesh=mesh)
     scheme, u = sim.scheme, sim.u
     for h in (0.01, 0.04):
+        scheme.last_rates = [None, None]  # both CG solves start from zero
         fixed = scheme.step(0.0, h, u)
+        scheme.last_rates = [None, None]
         moving = scheme.step(0.0, h, u, scheme.before_move(0.0, u))
         assert np.abs(moving.u - fixed.u).max() < 1e-13
         assert np.abs(moving.error - fixed.error).max() < 1e-13
