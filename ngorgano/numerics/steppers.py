@@ -274,7 +274,8 @@ class BlockLU:
     Each entry of the filled pattern is one row of an (entries, nv) array, so every
     elimination step is one vector operation over all vertices. For ``limb_network``'s
     block of 11 species that is 43 entries instead of 121, and at 22.6k vertices about
-    3 ms per factorization against 63 ms for numpy's batched dense inverse. The
+    16-19 ms per factorization (2 ms per solve) against 63 ms for numpy's batched dense
+    inverse (5 ms to apply it). The
     elimination is unpivoted, which loses at most a factor of the growth (the largest
     entry of the factors, or of a pivot's reciprocal, over W's largest entry) in accuracy:
     a vertex where it exceeds :data:`MAX_GROWTH` gets a pivoted dense solve instead.

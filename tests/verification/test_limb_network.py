@@ -99,8 +99,9 @@ def anterior_edge(frame: pv.UnstructuredGrid) -> float:
 
 
 def test_grem1_front_travels_anteriorly(network):
-    # the anterior edge of the GREM1 domain at t = 30, 60, 90, 150: 59.7, 45.0, 23.0, -5.0 µm
-    # on the default run (before the fix of ab17110 to the factored W: 60.3, 42.7, 23.1, -4.3)
+    # the anterior edge of the GREM1 domain at t = 30, 60, 90, 150: 59.7, 45.0, 21.8, -8.9 µm
+    # on the default run (59.7, 45.0, 23.0, -5.0 before the CG stage tolerance became 1e-4 rtol;
+    # before the fix of ab17110 to the factored W: 60.3, 42.7, 23.1, -4.3)
     edges = [anterior_edge(read_frame(network, k)) for k in (3, 6, 9, -1)]
     assert all(b < a for a, b in zip(edges, edges[1:], strict=False)), edges
     assert edges[0] - edges[-1] > 50.0, edges  # µm
