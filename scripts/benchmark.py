@@ -469,7 +469,8 @@ def ceiling(sizes=("250k", "500k", "1M"), steps=3):
 
 def preconditioners(size: str = "1M", repeats: int = 3) -> dict:
     """One solve of M_L + cK as a ROS2 stage of ``limb_network`` does it (c = γh·D of
-    AER-FGF, the fastest diffuser, at dt = 0.1 min; relative tolerance 1e-10, a stage's),
+    AER-FGF, the fastest diffuser, at dt = 0.1 min; relative tolerance 1e-10, a stage's
+    before it became 1e-4 rtol),
     on the fixed bud of about ``size`` tetrahedra: CG with the Jacobi preconditioner (what
     ngorgano uses beyond 15,000 vertices) against CG with NGSolve's algebraic multigrid
     ``h1amg``, the same right-hand side, medians of ``repeats`` solves, in one process."""

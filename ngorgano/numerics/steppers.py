@@ -560,9 +560,7 @@ class ROS2(Scheme):
                 rhs[i, dofs] = 0.0 if g is None else g
         z = rhs if reaction is None else reaction.solve(rhs)
         gh = _ladder_ceil(gh)
-        guess = self.last_rates[stage]
-        if guess is not None and guess.shape != z.shape:  # a new mesh
-            guess = None
+        guess = self.last_rates[stage]  # a remesh builds a new scheme, so it fits this mesh
         for i, d in enumerate(self.D):
             if d > 0:
                 z[i] = disc.solver(gh * d, i)(

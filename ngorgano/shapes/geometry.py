@@ -312,8 +312,7 @@ def tet_determinants(points: np.ndarray, tets: np.ndarray) -> np.ndarray:
     r"""Six times the signed volume of each tetrahedron,
     :math:`(x_1 - x_0)\cdot\big((x_2 - x_0)\times(x_3 - x_0)\big)` (the one formula the package
     uses; :func:`barycentric_gradients` returns the same numbers with its gradients)."""
-    p = np.asarray(points, float)[tets]
-    return np.einsum("ij,ij->i", p[:, 1] - p[:, 0], _cross(p[:, 2] - p[:, 0], p[:, 3] - p[:, 0]))
+    return _triple(*_edges(np.asarray(points, float), tets))
 
 
 def barycentric_gradients(points: np.ndarray, tets: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -395,16 +394,21 @@ def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     )
 
 
-def _quality(
-    points: np.ndarray, tets: np.ndarray, volumes: np.ndarray | None
-) -> tuple[np.ndarray, np.ndarray]:
+def _edges(points: np.ndarray, tets: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The edges x_k - x_0 (k = 1, 2, 3) of each tetrahedron, three (ne, 3) arrays."""
     p = points[tets]
-    a, b, c = p[:, 1] - p[:, 0], p[:, 2] - p[:, 0], p[:, 3] - p[:, 0]
-    det = np.einsum("ij,ij->i", a, _cross(b, c)) if volumes is None else 6.0 * volumes
-    vol = np.abs(det) / 6.0 if volumes is None else np.abs(volumes)
+    return p[:, 1] - p[:, 0], p[:, 2] - p[:, 0], p[:, 3] - p[:, 0]
+
+
+def _triple(a: np.ndarray, b: np.ndarray, c: np.ndarray) -> np.ndarray:
+    """Row-wise a · (b × c): six times the signed volume from the edges."""
+    return np.einsum("ij,ij->i", a, _cross(b, c))
+
+
+def _shape(a: np.ndarray, b: np.ndarray, c: np.ndarray, vol: np.ndarray) -> np.ndarray:
     edges = (a, b, c, b - a, c - a, c - b)
     s = sum(np.einsum("ij,ij->i", e, e) for e in edges)
-    return 72.0 * math.sqrt(3.0) * vol / s**1.5, det
+    return 72.0 * math.sqrt(3.0) * vol / s**1.5
 
 
 def element_quality(points: np.ndarray, tets: np.ndarray, volumes: np.ndarray | None = None) -> np.ndarray:
@@ -415,14 +419,17 @@ def element_quality(points: np.ndarray, tets: np.ndarray, volumes: np.ndarray | 
     1 for a regular tetrahedron, tending to 0 for a flat one. ``volumes``: the elements'
     (signed) volumes at ``points`` where they are known already.
     """
-    return _quality(points, tets, volumes)[0]
+    a, b, c = _edges(points, tets)
+    vol = np.abs(_triple(a, b, c)) / 6.0 if volumes is None else np.abs(volumes)
+    return _shape(a, b, c, vol)
 
 
 def signed_quality(points: np.ndarray, tets: np.ndarray) -> np.ndarray:
     """:func:`element_quality` with the sign of :func:`tet_determinants` (negative for an
-    element of the other orientation)."""
-    q, det = _quality(points, tets, None)
-    return q * np.sign(det)
+    element of the other orientation), from one determinant."""
+    a, b, c = _edges(points, tets)
+    det = _triple(a, b, c)
+    return _shape(a, b, c, np.abs(det) / 6.0) * np.sign(det)
 
 
 def cell_arrays(mesh, points: np.ndarray) -> tuple[np.ndarray, dict[str, np.ndarray], dict[str, list[str]]]:
