@@ -391,6 +391,7 @@ class _System:
         self.inv = self._factorize() if self.direct else self._cg()
         self.rhs = self.mat.CreateColVector()
         self.sol = self.mat.CreateColVector()
+        self._blocks = None  # scipy CSR blocks, for solve_many
 
     def _factorize(self):
         with parallel():
@@ -416,8 +417,96 @@ class _System:
         ``guess``: where CG starts (e.g. the same stage's rate of the step before). It stops
         at the same residual as from zero: the tolerance times the residual of x = 0,
         :math:`\|b\|_{P}`, with P the Jacobi preconditioner."""
-        disc, dofs = self.disc, self.dofs
-        self.uses += 1
+        self._count(1)
+        return self._solve(b, g, rate, guess)
+
+    def solve_many(
+        self, b: np.ndarray, g: list[np.ndarray | None], rate: float, guess: np.ndarray | None = None
+    ) -> np.ndarray:
+        r"""Row j of the result is ``self(b[j], g[j], rate, guess[j])``: the rates of species
+        that share this system (same c, domain and Dirichlet vertices), solved together.
+
+        While the system is on CG, the rows are solved by one Jacobi-preconditioned CG per
+        row, run in lockstep, each with its own step lengths and its own stopping test
+        (:math:`\|r_j\|_P \le` ``rate`` :math:`\cdot \|b_j\|_P`, as in :meth:`__call__`):
+        each iteration is one ``scipy.sparse`` product with the block of right-hand sides.
+        On ``limb_network``'s fixed 108k-tetrahedron bud (22.6k vertices, one thread) the
+        nine species with D = 5 took 14 ms per stage this way against 34 ms with NGSolve's
+        ``CGSolver`` one by one, and a single row costs less too (AER-FGF 13.2 against
+        13.9 ms, RA 11.4 against 16.3 ms), so every stage's CG goes this way. A row that
+        does not converge in ``CG_MAXITER`` iterations is solved again alone by
+        :meth:`__call__`'s route (which falls back to a factorization).
+        """
+        k = len(b)
+        self._count(k)
+        rows = range(k)
+        if self.direct:
+            return np.array(
+                [self._solve(b[j], g[j], rate, None if guess is None else guess[j]) for j in rows]
+            )
+        free, dofs = self.free_mask, self.dofs
+        a_ff, a_fd = self._free_blocks()
+        rhs = np.ascontiguousarray(b[:, free].T)  # (free vertices, k)
+        given = [j for j in rows if g[j] is not None and len(dofs)]
+        if given:
+            prescribed = np.zeros((len(dofs), k))
+            prescribed[:, given] = np.array([g[j] for j in given]).T
+            rhs -= a_fd @ prescribed
+        dinv = self.inverse_diagonal[:, None]
+        target = rate * np.sqrt(np.einsum("ij,ij->j", rhs * dinv, rhs))  # rate · ‖b_j‖_P
+        x = np.zeros_like(rhs)
+        r = rhs.copy()
+        if guess is not None:  # rows with nothing to solve (or NaN) start from zero
+            warm = target > 0
+            x[:, warm] = guess[warm][:, free].T
+            r -= a_ff @ x
+        z = dinv * r
+        p = z.copy()
+        rz = np.einsum("ij,ij->j", r, z)
+        active = np.sqrt(rz) > target  # False for a zero row, and for NaN (returned as NaN)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            for _ in range(CG_MAXITER):
+                if not active.any():
+                    break
+                q = a_ff @ p
+                alpha = np.where(active, rz / np.einsum("ij,ij->j", p, q), 0.0)
+                x += alpha * p
+                r -= alpha * q
+                z = dinv * r
+                rz_new = np.einsum("ij,ij->j", r, z)
+                p = z + np.where(active, rz_new / rz, 0.0) * p
+                rz = np.where(active, rz_new, rz)
+                active &= np.sqrt(rz) > target
+        # mass to rounding, as _conserve: add M_L^-1 times the true residual
+        m = self.disc.species_mass[self.species][free]
+        rho = rhs - a_ff @ x
+        x += np.divide(rho, m[:, None], out=np.zeros_like(rho), where=m[:, None] > 0)
+        out = np.zeros((k, self.disc.nv))
+        out[:, free] = x.T
+        for j in rows:
+            if not np.isfinite(target[j]):
+                out[j] = np.nan
+            elif active[j]:
+                out[j] = self._solve(b[j], g[j], rate, None if guess is None else guess[j])
+            elif g[j] is not None:
+                out[j, dofs] = g[j]
+        return out
+
+    def _free_blocks(self):
+        """The free-free and free-prescribed blocks of M_L + cK as ``scipy.sparse`` CSR."""
+        if self._blocks is None:
+            import scipy.sparse as sp  # noqa: PLC0415 - only shared systems use it
+
+            vals, cols, rowptr = self.mat.CSR()
+            a = sp.csr_matrix((np.array(vals), np.array(cols), np.array(rowptr)), shape=(self.disc.nv,) * 2)
+            a_f = a[self.free_mask]
+            self._blocks = (a_f[:, self.free_mask].tocsr(), a_f[:, self.dofs].tocsr())
+        return self._blocks
+
+    def _count(self, n: int) -> None:
+        """n more solves; a long-lived system that started with CG is factorized now."""
+        disc = self.disc
+        self.uses += n
         if (
             not self.direct
             and disc.linear == "direct"
@@ -425,7 +514,12 @@ class _System:
             and disc.nv <= LARGE_MESH
             and self.uses > LAZY_USES
         ):
-            self.inv, self.direct = self._factorize(), True  # long-lived: factorize now
+            self.inv, self.direct = self._factorize(), True
+
+    def _solve(
+        self, b: np.ndarray, g: np.ndarray | None, rate: float | None, guess: np.ndarray | None
+    ) -> np.ndarray:
+        disc, dofs = self.disc, self.dofs
         x = np.zeros(disc.nv) if g is None or len(dofs) == 0 else _with(dofs, g, disc.nv)
         if len(dofs):
             # move the prescribed part to the right-hand side

@@ -561,16 +561,20 @@ class ROS2(Scheme):
         z = rhs if reaction is None else reaction.solve(rhs)
         gh = _ladder_ceil(gh)
         guess = self.last_rates[stage]  # a remesh builds a new scheme, so it fits this mesh
+        shared: dict[int, tuple] = {}  # species that share a system are solved together
         for i, d in enumerate(self.D):
             if d > 0:
-                z[i] = disc.solver(gh * d, i)(
-                    disc.species_mass[i] * z[i],
-                    fixed[i],
-                    rate=self.rate_tol,
-                    guess=None if guess is None else guess[i],
-                )
+                system = disc.solver(gh * d, i)
+                shared.setdefault(id(system), (system, []))[1].append(i)
             elif fixed[i] is not None:
                 z[i, disc.dirichlet[i][0]] = fixed[i]
+        for system, rows in shared.values():
+            z[rows] = system.solve_many(
+                disc.species_mass[rows] * z[rows],
+                [fixed[i] for i in rows],
+                self.rate_tol,
+                guess=None if guess is None else guess[rows],
+            )
         if np.isfinite(z).all():
             self.last_rates[stage] = z.copy()
         return z
