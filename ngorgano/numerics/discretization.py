@@ -116,6 +116,7 @@ class Discretization:
         self._cache: OrderedDict[tuple, Callable] = OrderedDict()
         self._cache_size = cache_size
         self._free: dict[bytes, object] = {}
+        self._free_patterns: dict[bytes, tuple] = {}
         self._bsel: dict[tuple[str, str | None], np.ndarray] = {}
         self._vec_in = self.stiffness.CreateColVector()
         self._vec_out = self.stiffness.CreateColVector()
@@ -201,6 +202,31 @@ class Discretization:
         if key not in self._free:
             self._free[key] = bit_array(self.nv, prescribed)
         return self._free[key]
+
+    def free_blocks(self, values: np.ndarray, prescribed: np.ndarray) -> tuple:
+        """The free-free and free-prescribed blocks, as ``scipy.sparse`` CSR, of the matrix
+        with ``values`` on :attr:`stiffness`'s pattern (where each block's entries sit in
+        the values is worked out once per set ``prescribed``; then a block costs one
+        gather, since systems are rebuilt whenever the vertices move)."""
+        import scipy.sparse as sp  # noqa: PLC0415 - the stage solves' CG needs it
+
+        key = np.asarray(prescribed, np.int64).tobytes()
+        if key not in self._free_patterns:
+            _, cols, rowptr = self.stiffness.CSR()
+            slot = sp.csr_matrix(
+                (np.arange(1.0, len(values) + 1), np.array(cols), np.array(rowptr)), shape=(self.nv,) * 2
+            )
+            free = np.ones(self.nv, bool)
+            free[prescribed] = False
+            rows = slot[free]
+            self._free_patterns[key] = tuple(
+                (block.data.astype(np.int64) - 1, block.indices, block.indptr, block.shape)
+                for block in (rows[:, free].tocsr(), rows[:, prescribed].tocsr())
+            )
+        return tuple(
+            sp.csr_matrix((values[where], indices, indptr), shape=shape)
+            for where, indices, indptr, shape in self._free_patterns[key]
+        )
 
     def boundary_mass_of(self, name: str, region: str | None = None) -> np.ndarray:
         """Lumped boundary mass m^b_v = ∫_Γb φ_v (exact for P1) of the faces of ``name``.
@@ -455,28 +481,10 @@ class _System:
         dinv = self.inverse_diagonal[:, None]
         target = rate * np.sqrt(np.einsum("ij,ij->j", rhs * dinv, rhs))  # rate · ‖b_j‖_P
         x = np.zeros_like(rhs)
-        r = rhs.copy()
         if guess is not None:  # rows with nothing to solve (or NaN) start from zero
             warm = target > 0
             x[:, warm] = guess[warm][:, free].T
-            r -= a_ff @ x
-        z = dinv * r
-        p = z.copy()
-        rz = np.einsum("ij,ij->j", r, z)
-        active = np.sqrt(rz) > target  # False for a zero row, and for NaN (returned as NaN)
-        with np.errstate(divide="ignore", invalid="ignore"):
-            for _ in range(CG_MAXITER):
-                if not active.any():
-                    break
-                q = a_ff @ p
-                alpha = np.where(active, rz / np.einsum("ij,ij->j", p, q), 0.0)
-                x += alpha * p
-                r -= alpha * q
-                z = dinv * r
-                rz_new = np.einsum("ij,ij->j", r, z)
-                p = z + np.where(active, rz_new / rz, 0.0) * p
-                rz = np.where(active, rz_new, rz)
-                active &= np.sqrt(rz) > target
+        active, _ = jacobi_cg(a_ff, self.inverse_diagonal, rhs, x, target, CG_MAXITER)
         # mass to rounding, as _conserve: add M_L^-1 times the true residual
         m = self.disc.species_mass[self.species][free]
         rho = rhs - a_ff @ x
@@ -495,12 +503,7 @@ class _System:
     def _free_blocks(self):
         """The free-free and free-prescribed blocks of M_L + cK as ``scipy.sparse`` CSR."""
         if self._blocks is None:
-            import scipy.sparse as sp  # noqa: PLC0415 - only shared systems use it
-
-            vals, cols, rowptr = self.mat.CSR()
-            a = sp.csr_matrix((np.array(vals), np.array(cols), np.array(rowptr)), shape=(self.disc.nv,) * 2)
-            a_f = a[self.free_mask]
-            self._blocks = (a_f[:, self.free_mask].tocsr(), a_f[:, self.dofs].tocsr())
+            self._blocks = self.disc.free_blocks(self.mat.AsVector().FV().NumPy(), self.dofs)
         return self._blocks
 
     def _count(self, n: int) -> None:
@@ -590,6 +593,47 @@ class _System:
         self.inv, self.direct = self._factorize(), True
         with parallel():
             self.sol.data = self.inv * self.rhs
+
+
+def jacobi_cg(
+    a, inverse_diagonal: np.ndarray, b: np.ndarray, x: np.ndarray, target: np.ndarray, maxiter: int
+) -> tuple[np.ndarray, int]:
+    r"""Solve :math:`A x_j = b_j` for the k columns of ``b`` (n, k) by Jacobi-preconditioned
+    CG, one per column run in lockstep: each iteration is one product of the sparse ``a``
+    (anything with ``@``, e.g. ``scipy.sparse`` CSR) with an (n, k) block, and each column
+    has its own step lengths
+
+    .. math::
+
+        \alpha_j = \frac{r_j \cdot P r_j}{p_j \cdot A p_j}, \qquad
+        \beta_j = \frac{r_j' \cdot P r_j'}{r_j \cdot P r_j}, \qquad P = \operatorname{diag}(A)^{-1},
+
+    and stops once :math:`\|r_j\|_P = \sqrt{r_j \cdot P r_j} \le` ``target[j]`` (the test
+    of NGSolve's ``CGSolver``, with its ``atol``). ``x`` (n, k) is the start and is
+    overwritten with the solution. Returns which columns are still above their target
+    after ``maxiter`` iterations (a column with NaN never is; it stays NaN), and the
+    number of iterations run.
+    """
+    dinv = inverse_diagonal[:, None]
+    r = b - a @ x if x.any() else b.copy()
+    z = dinv * r
+    p = z.copy()
+    rz = np.einsum("ij,ij->j", r, z)
+    active = np.sqrt(rz) > target
+    iterations = 0
+    with np.errstate(divide="ignore", invalid="ignore"):
+        while active.any() and iterations < maxiter:
+            q = a @ p
+            alpha = np.where(active, rz / np.einsum("ij,ij->j", p, q), 0.0)
+            x += alpha * p
+            r -= alpha * q
+            z = dinv * r
+            rz_new = np.einsum("ij,ij->j", r, z)
+            p = z + np.where(active, rz_new / rz, 0.0) * p
+            rz = np.where(active, rz_new, rz)
+            active &= np.sqrt(rz) > target
+            iterations += 1
+    return active, iterations
 
 
 def cg_residual(solver) -> float:
