@@ -4,6 +4,12 @@ NGSolve's TaskManager workers spin-wait. On a shared or oversubscribed machine t
 small operations (a CG iteration on a few thousand unknowns) many times slower than one
 thread, so ngorgano runs single-threaded unless asked otherwise (``--threads N``,
 :func:`set_threads`); with one thread no TaskManager is entered at all.
+
+The BLAS libraries loaded with numpy and NGSolve (OpenBLAS) start one thread per core of
+their own. A run holds them to the same number (:func:`blas_threads`, with threadpoolctl):
+on the 100k ``limb_network`` bud, resumed at t = 132 for 46 steps on 2 idle cores, their
+extra threads cost 20% more CPU time (38.0 s against 30.6 s) for no shorter wall time, and
+on a machine whose cores run a sweep's other members that CPU is taken from them.
 """
 
 from __future__ import annotations
@@ -22,6 +28,16 @@ def set_threads(threads: int | None) -> int:
     _threads = max(1, DEFAULT_THREADS if threads is None else int(threads))
     ngs.SetNumThreads(_threads)
     return _threads
+
+
+def blas_threads():
+    """A context in which the BLAS libraries use as many threads as NGSolve (:func:`set_threads`);
+    on exit each gets its own number back (so the libraries a run uses are loaded first)."""
+    import ngsolve  # noqa: F401, PLC0415 - its OpenBLAS
+    import scipy.linalg  # noqa: F401, PLC0415 - scipy's OpenBLAS (scipy.sparse alone does not load it)
+    from threadpoolctl import threadpool_limits
+
+    return threadpool_limits(limits=_threads, user_api="blas")
 
 
 def parallel():

@@ -22,7 +22,7 @@ from ..numerics.discretization import Discretization
 from ..numerics.model import Model, build_model
 from ..numerics.stability import ModeLimiter
 from ..numerics.steppers import Scheme, StepResult, get_scheme
-from ..numerics.threads import parallel
+from ..numerics.threads import blas_threads, parallel
 from ..shapes.geometry import build_mesh, build_mesh_timed, element_quality, mesh_size, summarize
 from ..shapes.meshcache import MeshSource
 from ..spec.case import Case
@@ -220,7 +220,8 @@ class Simulation:
         for obs in self.observers:
             obs.start(self)
         try:
-            self._loop()
+            with blas_threads():
+                self._loop()
         except NgorganoError as exc:
             for obs in self.observers:
                 obs.finish(self, "failed", str(exc))

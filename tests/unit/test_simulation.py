@@ -93,3 +93,28 @@ def test_each_species_gets_an_absolute_tolerance_for_its_size():
     assert steps.atol(u, born, 0.01)[3] == TAIL * 1e-3 * (1e-7 * HORIZON * (0.1 / 0.01))
     steps.observe(born * 1e3)  # sizes only grow
     assert steps.sizes.tolist() == [2000.0, 0.02, 5000.0, 1e-7 * 1e3]
+
+
+def test_a_run_holds_the_blas_libraries_to_its_thread_count_and_restores_them():
+    import ngsolve  # noqa: F401 - its OpenBLAS and scipy's: loaded before the limit below
+    import scipy.linalg  # noqa: F401
+    from threadpoolctl import threadpool_info, threadpool_limits
+
+    import ngorgano
+
+    def blas():
+        return {i["filepath"]: i["num_threads"] for i in threadpool_info() if i["user_api"] == "blas"}
+
+    seen = []
+
+    class During(ngorgano.Observer):
+        def step(self, sim):
+            seen.append(blas())
+
+    case = ngorgano.load_case("turing_sphere", ["geometry.maxh=0.5", "time.t_end=0.01", "output.every=0.01"])
+    with threadpool_limits(limits=2, user_api="blas"):
+        before = blas()
+        assert before and set(before.values()) == {2}
+        ngorgano.Simulation(case, observers=[During()]).run()
+        assert blas() == before
+    assert seen and all(set(s.values()) == {1} for s in seen)
