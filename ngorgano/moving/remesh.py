@@ -37,6 +37,7 @@ from ..shapes.geometry import (
     barycentric_gradients_by_inverse,
     element_quality,
     signed_quality,
+    signed_quality_of,
     surface_triangles,
     tetrahedra,
     triangle_areas,
@@ -431,36 +432,52 @@ def improve_slivers(
         for v in verts:
             star = order[starts[v] : starts[v + 1]]
             around, sign = tets[star], orientation[star]
-            best = float(_signed_quality(points, around, sign).min())
+            corners = points[around]  # (k, 4, 3); v's corner is replaced by each trial position
+            at_v = around == v
+
+            def worst(trials: np.ndarray, corners=corners, at_v=at_v, sign=sign) -> np.ndarray:
+                """The worst quality of v's elements with v at each of ``trials`` (m, 3)."""
+                c = np.repeat(corners[None], len(trials), axis=0)
+                c[:, at_v] = trials[:, None, :]
+                return (signed_quality_of(c.reshape(-1, 4, 3)).reshape(len(trials), -1) * sign).min(axis=1)
+
             p0 = points[v].copy()
-            corners = points[around].reshape(-1, 3)
-            span = float(np.linalg.norm(corners - p0, axis=1).max())
+            best = float(worst(p0[None])[0])
+            span = float(np.linalg.norm(corners.reshape(-1, 3) - p0, axis=1).max())
             if slot[v] >= 0:  # a boundary vertex slides on the shape
                 n = surface[3][slot[v]]
                 t1 = np.cross(n, np.eye(3)[np.argmin(np.abs(n))])
                 t1 /= np.linalg.norm(t1)
                 t2 = np.cross(n, t1)
                 directions = np.array([t1, -t1, t2, -t2, (t1 + t2) / 2**0.5, -(t1 + t2) / 2**0.5])
+                label = surface[1][slot[v] : slot[v] + 1]
             else:
-                centre = corners.mean(axis=0) - p0
+                centre = corners.reshape(-1, 3).mean(axis=0) - p0
                 directions = np.vstack(
                     [np.eye(3), -np.eye(3), centre / max(float(np.linalg.norm(centre)), 1e-300)]
                 )
+            # each pass takes the directions in turn and keeps a move as soon as it helps; the
+            # directions not yet tried are judged together, from the current position
             for step in (span / 3, span / 10, span / 30):
                 improved = True
                 while improved:
                     improved = False
-                    for d in directions:
-                        points[v] = p0 + step * d
-                        q = float(_signed_quality(points, around, sign).min())
-                        if q > best + 1e-6 and slot[v] >= 0:  # back onto the shape, then judge again
-                            label = surface[1][slot[v] : slot[v] + 1]
-                            points[v] = surface[2].project(points[v][None], label)[0][0]
-                            q = float(_signed_quality(points, around, sign).min())
-                        if q > best + 1e-6:
-                            best, p0, improved = q, points[v].copy(), True
-                            moves += 1
-                    points[v] = p0
+                    i = 0
+                    while i < len(directions):
+                        trials = p0 + step * directions[i:]
+                        quality_at = worst(trials)
+                        i = len(directions)
+                        for j in np.flatnonzero(quality_at > best + 1e-6):
+                            x, q = trials[j], float(quality_at[j])
+                            if slot[v] >= 0:  # back onto the shape, then judge again
+                                x = surface[2].project(x[None], label)[0][0]
+                                q = float(worst(x[None])[0])
+                            if q > best + 1e-6:
+                                best, p0, improved = q, x.copy(), True
+                                moves += 1
+                                i = len(directions) - len(trials) + j + 1
+                                break
+            points[v] = p0
     return moves
 
 

@@ -396,7 +396,11 @@ def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 
 def _edges(points: np.ndarray, tets: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The edges x_k - x_0 (k = 1, 2, 3) of each tetrahedron, three (ne, 3) arrays."""
-    p = points[tets]
+    return _corner_edges(points[tets])
+
+
+def _corner_edges(p: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The edges of tetrahedra given by their corners, (ne, 4, 3)."""
     return p[:, 1] - p[:, 0], p[:, 2] - p[:, 0], p[:, 3] - p[:, 0]
 
 
@@ -427,7 +431,12 @@ def element_quality(points: np.ndarray, tets: np.ndarray, volumes: np.ndarray | 
 def signed_quality(points: np.ndarray, tets: np.ndarray) -> np.ndarray:
     """:func:`element_quality` with the sign of :func:`tet_determinants` (negative for an
     element of the other orientation), from one determinant."""
-    a, b, c = _edges(points, tets)
+    return signed_quality_of(points[tets])
+
+
+def signed_quality_of(corners: np.ndarray) -> np.ndarray:
+    """:func:`signed_quality` of tetrahedra given by their corners, (n, 4, 3)."""
+    a, b, c = _corner_edges(corners)
     det = _triple(a, b, c)
     return _shape(a, b, c, np.abs(det) / 6.0) * np.sign(det)
 

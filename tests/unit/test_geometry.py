@@ -94,3 +94,35 @@ def test_unknown_kind_and_key_and_bad_value():
 def test_every_builder_documents_its_regions():
     for b in BUILDERS.values():
         assert "domain" in b.doc and "boundar" in b.doc
+
+
+def test_the_sliver_search_lifts_a_flattened_star_and_moves_only_free_vertices():
+    """One interior vertex pushed almost onto the plane of a neighbouring face makes a
+    sliver; the compass search moves it (and only free vertices) until every element
+    of its star is above the quality the search aims at, or as far as it can get."""
+    from ngorgano.moving.remesh import improve_slivers
+    from ngorgano.shapes.geometry import signed_quality, surface_triangles, tetrahedra, vertices
+
+    mesh = build_mesh(Geometry(kind="box", maxh=0.3, options={"min": [0, 0, 0], "max": [1, 1, 1]}))
+    x = vertices(mesh).copy()
+    tets, _ = tetrahedra(mesh)
+    fixed = np.zeros(len(x), bool)
+    fixed[surface_triangles(mesh)[0].ravel()] = True
+    before = signed_quality(x, tets)
+    # the free vertex with the best star, moved 95% of the way onto the face opposite it
+    free = np.flatnonzero(~fixed)
+    star_worst = np.array([before[(tets == v).any(axis=1)].min() for v in free])
+    v = free[np.argmax(star_worst)]
+    t = np.flatnonzero((tets == v).any(axis=1))[0]
+    face = tets[t][tets[t] != v]
+    x[v] += 0.95 * (x[face].mean(axis=0) - x[v])
+    bad = element_quality(x, tets)
+    assert bad.min() < 0.1
+    moved = x.copy()
+    moves = improve_slivers(moved, tets, fixed, 0.4)
+    assert moves > 0
+    np.testing.assert_array_equal(moved[fixed], x[fixed])
+    after = signed_quality(moved, tets) * np.sign(before)  # > 0: no element turned inside out
+    star = (tets == v).any(axis=1)
+    assert bad[star].min() < 0.1 and after[star].min() >= 0.4  # the target
+    assert after.min() == np.abs(before).min()  # the worst element is now the mesh's own worst
