@@ -23,7 +23,7 @@ from __future__ import annotations
 
 import math
 from collections import OrderedDict
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 
 import numpy as np
 
@@ -396,6 +396,89 @@ class Discretization:
         self._cache.move_to_end(key)
         return self._cache[key]
 
+    def solve_rates(
+        self,
+        c: Sequence[float],
+        species: Sequence[int],
+        b: np.ndarray,
+        g: Sequence[np.ndarray | None],
+        rate: float,
+        guess: np.ndarray | None = None,
+    ) -> np.ndarray:
+        r"""Row j: the rate x with :math:`(M_L + c_j K)x = b_j` on the free vertices of
+        ``species[j]`` and x = ``g[j]`` on its prescribed ones, as ``solver(c[j],
+        species[j])(b[j], g[j], rate, guess[j])`` gives it: ROS2's stage solves, all at once.
+
+        Rows whose system is on CG and which share a domain and Dirichlet vertices are solved
+        together by :func:`jacobi_cg`: :math:`(M_L + c_j K)p_j = m \circ p_j + c_j (Kp)_j`, so
+        one ``scipy.sparse`` product of the domain's K with the block of their search
+        directions serves every row, whatever its c, and each row keeps its own step
+        lengths, Jacobi preconditioner :math:`1/(m + c_j\operatorname{diag}K)` and stopping
+        test (:math:`\|r_j\|_P \le` ``rate`` :math:`\cdot\|b_j\|_P`, as from zero; the
+        start is ``guess``). The solutions are corrected by :math:`M_L^{-1}` times their
+        residual, so mass is kept to rounding. A row that does not converge in
+        ``CG_MAXITER`` iterations is solved again alone (and falls back to a factorization
+        as :meth:`solver`'s solves do); rows whose system is factorized use the factor.
+        """
+        out = np.empty((len(species), self.nv))
+        together: dict[tuple, list] = {}
+        for j, (cj, i) in enumerate(zip(c, species, strict=True)):
+            system = self.solver(cj, i)
+            system.count(1)
+            if system.direct:
+                out[j] = system.solve(b[j], g[j], rate, None if guess is None else guess[j])
+            else:
+                together.setdefault((system.region, system.dofs.tobytes()), []).append((j, system))
+        for members in together.values():
+            rows = [j for j, _ in members]
+            out[rows] = self._solve_together(
+                [system for _, system in members],
+                b[rows],
+                [g[j] for j in rows],
+                rate,
+                None if guess is None else guess[rows],
+            )
+        return out
+
+    def _solve_together(self, systems: list, b: np.ndarray, g: list, rate: float, guess) -> np.ndarray:
+        first = systems[0]
+        dofs, free = first.dofs, first.free_mask
+        kvals = self.operator_values(first.region)[0]
+        k_ff, k_fd = self.free_blocks(kvals, dofs)
+        m = self.species_mass[first.species][free][:, None]
+        c = np.array([s.c for s in systems])
+        rhs = np.ascontiguousarray(b[:, free].T)  # (free vertices, rows)
+        given = [j for j, gj in enumerate(g) if gj is not None and len(dofs)]
+        if given:  # the prescribed values to the right-hand side (M_L is diagonal)
+            prescribed = np.zeros((len(dofs), len(systems)))
+            prescribed[:, given] = np.array([g[j] for j in given]).T
+            rhs -= (k_fd @ prescribed) * c
+
+        def apply(p: np.ndarray, cols) -> np.ndarray:
+            return m * p + (k_ff @ p) * c[cols]
+
+        with np.errstate(divide="ignore"):
+            dinv = 1.0 / (m + kvals[self.diag_index][free][:, None] * c)
+        target = rate * np.sqrt(np.einsum("ij,ij->j", rhs * dinv, rhs))  # rate · ‖b_j‖_P
+        x = np.zeros_like(rhs)
+        if guess is not None:  # rows with nothing to solve (or NaN) start from zero
+            warm = target > 0
+            x[:, warm] = guess[warm][:, free].T
+        active, _ = jacobi_cg(apply, dinv, rhs, x, target, CG_MAXITER)
+        # mass to rounding, as _System._conserve: add M_L^-1 times the true residual
+        rho = rhs - apply(x, slice(None))
+        x += np.divide(rho, m, out=np.zeros_like(rho), where=m > 0)
+        out = np.zeros((len(systems), self.nv))
+        out[:, free] = x.T
+        for j, system in enumerate(systems):
+            if not np.isfinite(target[j]):
+                out[j] = np.nan
+            elif active[j]:
+                out[j] = system.solve(b[j], g[j], rate, None if guess is None else guess[j])
+            elif g[j] is not None:
+                out[j, dofs] = g[j]
+        return out
+
 
 class _System:
     """M_L + cK with its Dirichlet vertices, solved by CG or a cached Cholesky factor."""
@@ -403,21 +486,31 @@ class _System:
     def __init__(self, disc: Discretization, c: float, species: int, uses: int = 0):
         dofs = disc.dirichlet[species][0]
         self.disc, self.dofs, self.c, self.species = disc, dofs, c, species
-        kvals, mvals = disc.operator_values(disc.regions[species])
-        self.mat = disc.stiffness.CreateMatrix()
-        self.mat.AsVector().FV().NumPy()[:] = mvals + c * kvals
+        self.region = disc.regions[species]
         self.free = disc.free_dofs(dofs)
         self.free_mask = np.ones(disc.nv, bool)
         self.free_mask[dofs] = False
-        with np.errstate(divide="ignore"):
-            self.inverse_diagonal = 1.0 / self.mat.AsVector().FV().NumPy()[disc.diag_index][self.free_mask]
         self.cond = 1.0 + c * disc.stiffness_bound  # bound of the condition number
         self.uses = uses  # solves so far (a resumed run carries them over)
         self.direct = disc.linear == "direct" and self.cond > CG_FIRST_UNTIL
-        self.inv = self._factorize() if self.direct else self._cg()
-        self.rhs = self.mat.CreateColVector()
-        self.sol = self.mat.CreateColVector()
-        self._blocks = None  # scipy CSR blocks, for solve_many
+        self._mat = None  # made when first needed: the rates of ROS2's stages never need it
+        self.inv = self._factorize() if self.direct else None
+
+    @property
+    def mat(self):
+        """The NGSolve matrix M_L + cK (with its work vectors and inverse diagonal)."""
+        if self._mat is None:
+            disc = self.disc
+            kvals, mvals = disc.operator_values(self.region)
+            self._mat = disc.stiffness.CreateMatrix()
+            self._mat.AsVector().FV().NumPy()[:] = mvals + self.c * kvals
+            with np.errstate(divide="ignore"):
+                self.inverse_diagonal = (
+                    1.0 / self._mat.AsVector().FV().NumPy()[disc.diag_index][self.free_mask]
+                )
+            self.rhs = self._mat.CreateColVector()
+            self.sol = self._mat.CreateColVector()
+        return self._mat
 
     def _factorize(self):
         with parallel():
@@ -443,70 +536,10 @@ class _System:
         ``guess``: where CG starts (e.g. the same stage's rate of the step before). It stops
         at the same residual as from zero: the tolerance times the residual of x = 0,
         :math:`\|b\|_{P}`, with P the Jacobi preconditioner."""
-        self._count(1)
-        return self._solve(b, g, rate, guess)
+        self.count(1)
+        return self.solve(b, g, rate, guess)
 
-    def solve_many(
-        self, b: np.ndarray, g: list[np.ndarray | None], rate: float, guess: np.ndarray | None = None
-    ) -> np.ndarray:
-        r"""Row j of the result is ``self(b[j], g[j], rate, guess[j])``: the rates of species
-        that share this system (same c, domain and Dirichlet vertices), solved together.
-
-        While the system is on CG, the rows are solved by one Jacobi-preconditioned CG per
-        row, run in lockstep, each with its own step lengths and its own stopping test
-        (:math:`\|r_j\|_P \le` ``rate`` :math:`\cdot \|b_j\|_P`, as in :meth:`__call__`):
-        each iteration is one ``scipy.sparse`` product with the block of right-hand sides.
-        On ``limb_network``'s fixed 108k-tetrahedron bud (22.6k vertices, one thread) the
-        nine species with D = 5 took 14 ms per stage this way against 34 ms with NGSolve's
-        ``CGSolver`` one by one, and a single row costs less too (AER-FGF 13.2 against
-        13.9 ms, RA 11.4 against 16.3 ms), so every stage's CG goes this way. A row that
-        does not converge in ``CG_MAXITER`` iterations is solved again alone by
-        :meth:`__call__`'s route (which falls back to a factorization).
-        """
-        k = len(b)
-        self._count(k)
-        rows = range(k)
-        if self.direct:
-            return np.array(
-                [self._solve(b[j], g[j], rate, None if guess is None else guess[j]) for j in rows]
-            )
-        free, dofs = self.free_mask, self.dofs
-        a_ff, a_fd = self._free_blocks()
-        rhs = np.ascontiguousarray(b[:, free].T)  # (free vertices, k)
-        given = [j for j in rows if g[j] is not None and len(dofs)]
-        if given:
-            prescribed = np.zeros((len(dofs), k))
-            prescribed[:, given] = np.array([g[j] for j in given]).T
-            rhs -= a_fd @ prescribed
-        dinv = self.inverse_diagonal[:, None]
-        target = rate * np.sqrt(np.einsum("ij,ij->j", rhs * dinv, rhs))  # rate · ‖b_j‖_P
-        x = np.zeros_like(rhs)
-        if guess is not None:  # rows with nothing to solve (or NaN) start from zero
-            warm = target > 0
-            x[:, warm] = guess[warm][:, free].T
-        active, _ = jacobi_cg(a_ff, self.inverse_diagonal, rhs, x, target, CG_MAXITER)
-        # mass to rounding, as _conserve: add M_L^-1 times the true residual
-        m = self.disc.species_mass[self.species][free]
-        rho = rhs - a_ff @ x
-        x += np.divide(rho, m[:, None], out=np.zeros_like(rho), where=m[:, None] > 0)
-        out = np.zeros((k, self.disc.nv))
-        out[:, free] = x.T
-        for j in rows:
-            if not np.isfinite(target[j]):
-                out[j] = np.nan
-            elif active[j]:
-                out[j] = self._solve(b[j], g[j], rate, None if guess is None else guess[j])
-            elif g[j] is not None:
-                out[j, dofs] = g[j]
-        return out
-
-    def _free_blocks(self):
-        """The free-free and free-prescribed blocks of M_L + cK as ``scipy.sparse`` CSR."""
-        if self._blocks is None:
-            self._blocks = self.disc.free_blocks(self.mat.AsVector().FV().NumPy(), self.dofs)
-        return self._blocks
-
-    def _count(self, n: int) -> None:
+    def count(self, n: int) -> None:
         """n more solves; a long-lived system that started with CG is factorized now."""
         disc = self.disc
         self.uses += n
@@ -519,15 +552,17 @@ class _System:
         ):
             self.inv, self.direct = self._factorize(), True
 
-    def _solve(
+    def solve(
         self, b: np.ndarray, g: np.ndarray | None, rate: float | None, guess: np.ndarray | None
     ) -> np.ndarray:
-        disc, dofs = self.disc, self.dofs
+        disc, dofs, mat = self.disc, self.dofs, self.mat
+        if self.inv is None:
+            self.inv = self._cg()
         x = np.zeros(disc.nv) if g is None or len(dofs) == 0 else _with(dofs, g, disc.nv)
         if len(dofs):
             # move the prescribed part to the right-hand side
             self.sol.FV().NumPy()[:] = x
-            self.rhs.data = self.mat * self.sol
+            self.rhs.data = mat * self.sol
             r = b - self.rhs.FV().NumPy()
         else:
             r = b
@@ -596,26 +631,35 @@ class _System:
 
 
 def jacobi_cg(
-    a, inverse_diagonal: np.ndarray, b: np.ndarray, x: np.ndarray, target: np.ndarray, maxiter: int
+    apply: Callable[[np.ndarray, np.ndarray | slice], np.ndarray],
+    inverse_diagonal: np.ndarray,
+    b: np.ndarray,
+    x: np.ndarray,
+    target: np.ndarray,
+    maxiter: int,
 ) -> tuple[np.ndarray, int]:
-    r"""Solve :math:`A x_j = b_j` for the k columns of ``b`` (n, k) by Jacobi-preconditioned
-    CG, one per column run in lockstep: each iteration is one product of the sparse ``a``
-    (anything with ``@``, e.g. ``scipy.sparse`` CSR) with an (n, k) block, and each column
-    has its own step lengths
+    r"""Solve :math:`A_j x_j = b_j` for the k columns of ``b`` (n, k) by Jacobi-preconditioned
+    CG, one per column run in lockstep, each with its own step lengths
 
     .. math::
 
-        \alpha_j = \frac{r_j \cdot P r_j}{p_j \cdot A p_j}, \qquad
-        \beta_j = \frac{r_j' \cdot P r_j'}{r_j \cdot P r_j}, \qquad P = \operatorname{diag}(A)^{-1},
+        \alpha_j = \frac{r_j \cdot P_j r_j}{p_j \cdot A_j p_j}, \qquad
+        \beta_j = \frac{r_j' \cdot P_j r_j'}{r_j \cdot P_j r_j}, \qquad
+        P_j = \operatorname{diag}(A_j)^{-1},
 
-    and stops once :math:`\|r_j\|_P = \sqrt{r_j \cdot P r_j} \le` ``target[j]`` (the test
-    of NGSolve's ``CGSolver``, with its ``atol``). ``x`` (n, k) is the start and is
-    overwritten with the solution. Returns which columns are still above their target
-    after ``maxiter`` iterations (a column with NaN never is; it stays NaN), and the
-    number of iterations run.
+    stopping once :math:`\|r_j\|_{P_j} = \sqrt{r_j \cdot P_j r_j} \le` ``target[j]`` (the
+    test of NGSolve's ``CGSolver`` with its ``atol``). ``apply(p, columns)`` returns
+    :math:`A_j p_j` for the block ``p`` of the given columns (an index array, or a slice
+    for all): one sparse product serves the whole block, and the columns that have
+    converged drop out of it. ``inverse_diagonal`` is (n, k), or (n,) for one A. ``x``
+    (n, k) is the start and is overwritten with the solution. Returns which columns are
+    still above their target after ``maxiter`` iterations (a column with NaN never is;
+    it stays NaN), and the number of iterations run.
     """
-    dinv = inverse_diagonal[:, None]
-    r = b - a @ x if x.any() else b.copy()
+    dinv = np.broadcast_to(
+        inverse_diagonal if inverse_diagonal.ndim == 2 else inverse_diagonal[:, None], b.shape
+    )
+    r = b - apply(x, slice(None)) if x.any() else b.copy()
     z = dinv * r
     p = z.copy()
     rz = np.einsum("ij,ij->j", r, z)
@@ -623,15 +667,18 @@ def jacobi_cg(
     iterations = 0
     with np.errstate(divide="ignore", invalid="ignore"):
         while active.any() and iterations < maxiter:
-            q = a @ p
-            alpha = np.where(active, rz / np.einsum("ij,ij->j", p, q), 0.0)
-            x += alpha * p
-            r -= alpha * q
-            z = dinv * r
-            rz_new = np.einsum("ij,ij->j", r, z)
-            p = z + np.where(active, rz_new / rz, 0.0) * p
-            rz = np.where(active, rz_new, rz)
-            active &= np.sqrt(rz) > target
+            cols = slice(None) if active.all() else np.flatnonzero(active)
+            pa = p[:, cols]
+            q = apply(pa, cols)
+            alpha = rz[cols] / np.einsum("ij,ij->j", pa, q)
+            x[:, cols] += alpha * pa
+            ra = r[:, cols] - alpha * q
+            r[:, cols] = ra
+            za = dinv[:, cols] * ra
+            rz_new = np.einsum("ij,ij->j", ra, za)
+            p[:, cols] = za + (rz_new / rz[cols]) * pa
+            rz[cols] = rz_new
+            active[cols] = np.sqrt(rz_new) > target[cols]
             iterations += 1
     return active, iterations
 

@@ -561,15 +561,14 @@ class ROS2(Scheme):
         z = rhs if reaction is None else reaction.solve(rhs)
         gh = _ladder_ceil(gh)
         guess = self.last_rates[stage]  # a remesh builds a new scheme, so it fits this mesh
-        shared: dict[int, tuple] = {}  # species that share a system are solved together
+        rows = [i for i, d in enumerate(self.D) if d > 0]
         for i, d in enumerate(self.D):
-            if d > 0:
-                system = disc.solver(gh * d, i)
-                shared.setdefault(id(system), (system, []))[1].append(i)
-            elif fixed[i] is not None:
+            if d == 0 and fixed[i] is not None:
                 z[i, disc.dirichlet[i][0]] = fixed[i]
-        for system, rows in shared.values():
-            z[rows] = system.solve_many(
+        if rows:
+            z[rows] = disc.solve_rates(
+                [gh * self.D[i] for i in rows],
+                rows,
                 disc.species_mass[rows] * z[rows],
                 [fixed[i] for i in rows],
                 self.rate_tol,

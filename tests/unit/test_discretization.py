@@ -310,11 +310,12 @@ def test_the_jacobian_at_some_vertices_is_that_of_the_whole_mesh_there(two_tissu
     np.testing.assert_array_equal(kin.live_jacobian(0.3, u[:, pick], pick), full[pick])
 
 
-def test_species_sharing_a_system_are_solved_together_as_one_by_one(disc):
-    """solve_many runs one CG per row in lockstep: each row is what the row's own CG
-    gives (to rounding), with its Dirichlet values, its mass exact, a zero row zero and
-    a row with NaN NaN (a step that failed must not look finite)."""
-    c = 0.02
+def test_stage_rates_are_solved_together_as_one_by_one(disc):
+    """solve_rates runs one CG per row in lockstep, with one sparse product for rows of
+    any c on the same domain and Dirichlet set: each row is what the row's own CG gives
+    (to rounding), with its Dirichlet values, its mass exact, a zero row zero and a row
+    with NaN NaN (a step that failed must not look finite)."""
+    cs = [0.02, 0.05, 0.02, 0.3]
     dofs = disc.dirichlet[0][0]
     rng = np.random.default_rng(5)
     b = disc.mass * rng.random((4, disc.nv))
@@ -323,31 +324,33 @@ def test_species_sharing_a_system_are_solved_together_as_one_by_one(disc):
     g = [1 + disc.points[dofs, 1], None, None, None]
     guess = rng.random((4, disc.nv))
     for start in (None, guess):
-        together = disc.solver(c, 0).solve_many(b, g, RATE_TOL, start)
+        together = disc.solve_rates(cs, [0] * 4, b, g, RATE_TOL, start)
         for j in range(2):
-            alone = disc.solver(c, 0)(b[j], g[j], rate=RATE_TOL, guess=None if start is None else start[j])
+            alone = disc.solver(cs[j], 0)(
+                b[j], g[j], rate=RATE_TOL, guess=None if start is None else start[j]
+            )
             assert np.abs(together[j] - alone).max() < 1e-12 * np.abs(alone).max()
-            exact = dense_solve(disc, c, b[j], dofs, np.zeros(len(dofs)) if g[j] is None else g[j])
+            exact = dense_solve(disc, cs[j], b[j], dofs, np.zeros(len(dofs)) if g[j] is None else g[j])
             assert np.abs(together[j] - exact).max() < 10 * RATE_TOL * np.abs(exact).max()
         np.testing.assert_array_equal(together[0, dofs], g[0])
         np.testing.assert_array_equal(together[1, dofs], 0.0)
         np.testing.assert_array_equal(together[2], 0.0)
         assert np.isnan(together[3]).all()
         # without Dirichlet vertices (species 1), M_L + cK keeps mass: sum(m x) = sum(b)
-        kept = disc.solver(c, 1).solve_many(
-            b[:2], [None, None], RATE_TOL, start if start is None else start[:2]
+        kept = disc.solve_rates(
+            cs[:2], [1, 1], b[:2], [None, None], RATE_TOL, None if start is None else start[:2]
         )
         assert np.abs(kept @ disc.mass - b[:2].sum(axis=1)).max() < 1e-14 * b[:2].sum()
 
 
-def test_a_shared_solve_at_its_iteration_limit_falls_back_row_by_row(monkeypatch, disc):
+def test_a_stage_solve_at_its_iteration_limit_falls_back_row_by_row(monkeypatch, disc):
     from ngorgano.numerics import discretization
 
     monkeypatch.setattr(discretization, "CG_MAXITER", 2)
     c = 0.03  # a system made after the limit is set
     b = disc.mass * np.random.default_rng(6).random((2, disc.nv))
     before = len(disc.fallbacks)
-    x = disc.solver(c, 1).solve_many(b, [None, None], RATE_TOL)
+    x = disc.solve_rates([c, c], [1, 1], b, [None, None], RATE_TOL)
     # the first row solved alone stops at the limit too and factorizes; the second uses the factor
     assert [f["iterations"] for f in disc.fallbacks[before:]] == [2]
     exact = np.array([dense_solve(disc, c, row) for row in b])
