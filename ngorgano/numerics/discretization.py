@@ -454,8 +454,11 @@ class Discretization:
             prescribed[:, given] = np.array([g[j] for j in given]).T
             rhs -= (k_fd @ prescribed) * c
 
-        def apply(p: np.ndarray, cols) -> np.ndarray:
-            return m * p + (k_ff @ p) * c[cols]
+        def apply(p: np.ndarray, cols: np.ndarray) -> np.ndarray:
+            q = k_ff @ p
+            q *= c[cols]
+            q += m * p
+            return q
 
         with np.errstate(divide="ignore"):
             dinv = 1.0 / (m + kvals[self.diag_index][free][:, None] * c)
@@ -466,7 +469,7 @@ class Discretization:
             x[:, warm] = guess[warm][:, free].T
         active, _ = jacobi_cg(apply, dinv, rhs, x, target, CG_MAXITER)
         # mass to rounding, as _System._conserve: add M_L^-1 times the true residual
-        rho = rhs - apply(x, slice(None))
+        rho = rhs - apply(x, np.arange(len(systems)))
         x += np.divide(rho, m, out=np.zeros_like(rho), where=m > 0)
         out = np.zeros((len(systems), self.nv))
         out[:, free] = x.T
@@ -631,7 +634,7 @@ class _System:
 
 
 def jacobi_cg(
-    apply: Callable[[np.ndarray, np.ndarray | slice], np.ndarray],
+    apply: Callable[[np.ndarray, np.ndarray], np.ndarray],
     inverse_diagonal: np.ndarray,
     b: np.ndarray,
     x: np.ndarray,
@@ -649,37 +652,53 @@ def jacobi_cg(
 
     stopping once :math:`\|r_j\|_{P_j} = \sqrt{r_j \cdot P_j r_j} \le` ``target[j]`` (the
     test of NGSolve's ``CGSolver`` with its ``atol``). ``apply(p, columns)`` returns
-    :math:`A_j p_j` for the block ``p`` of the given columns (an index array, or a slice
-    for all): one sparse product serves the whole block, and the columns that have
-    converged drop out of it. ``inverse_diagonal`` is (n, k), or (n,) for one A. ``x``
+    :math:`A_j p_j` for the block ``p`` of the given columns (an index array): one sparse
+    product serves the whole block, and the columns that have converged drop out of it.
+    ``inverse_diagonal`` is (n, k), or (n,) for one A. ``x``
     (n, k) is the start and is overwritten with the solution. Returns which columns are
     still above their target after ``maxiter`` iterations (a column with NaN never is;
     it stays NaN), and the number of iterations run.
     """
+    k = b.shape[1]
     dinv = np.broadcast_to(
         inverse_diagonal if inverse_diagonal.ndim == 2 else inverse_diagonal[:, None], b.shape
     )
-    r = b - apply(x, slice(None)) if x.any() else b.copy()
+    r = b - apply(x, np.arange(k)) if x.any() else b.copy()
     z = dinv * r
-    p = z.copy()
     rz = np.einsum("ij,ij->j", r, z)
-    active = np.sqrt(rz) > target
+    cols = np.flatnonzero(np.sqrt(rz) > target)
+    # the columns still iterating, compacted: a converged one is written back and dropped,
+    # so that each iteration touches contiguous (n, active) arrays only
+    xw, rw, pw, dw, rzw, tw = x[:, cols], r[:, cols], z[:, cols], dinv[:, cols], rz[cols], target[cols]
     iterations = 0
     with np.errstate(divide="ignore", invalid="ignore"):
-        while active.any() and iterations < maxiter:
-            cols = slice(None) if active.all() else np.flatnonzero(active)
-            pa = p[:, cols]
-            q = apply(pa, cols)
-            alpha = rz[cols] / np.einsum("ij,ij->j", pa, q)
-            x[:, cols] += alpha * pa
-            ra = r[:, cols] - alpha * q
-            r[:, cols] = ra
-            za = dinv[:, cols] * ra
-            rz_new = np.einsum("ij,ij->j", ra, za)
-            p[:, cols] = za + (rz_new / rz[cols]) * pa
-            rz[cols] = rz_new
-            active[cols] = np.sqrt(rz_new) > target[cols]
+        while len(cols) and iterations < maxiter:
+            q = apply(pw, cols)
+            alpha = rzw / np.einsum("ij,ij->j", pw, q)
+            xw += alpha * pw
+            rw -= alpha * q
+            zw = dw * rw
+            rz_new = np.einsum("ij,ij->j", rw, zw)
+            pw *= rz_new / rzw
+            pw += zw
+            rzw = rz_new
             iterations += 1
+            done = ~(np.sqrt(rzw) > tw)
+            if done.any():
+                x[:, cols[done]] = xw[:, done]
+                keep = ~done
+                cols, xw, rw, pw, dw, rzw, tw = (
+                    cols[keep],
+                    xw[:, keep],
+                    rw[:, keep],
+                    pw[:, keep],
+                    dw[:, keep],
+                    rzw[keep],
+                    tw[keep],
+                )
+    x[:, cols] = xw
+    active = np.zeros(k, bool)
+    active[cols] = True
     return active, iterations
 
 
