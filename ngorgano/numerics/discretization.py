@@ -205,9 +205,9 @@ class Discretization:
 
     def free_blocks(self, values: np.ndarray, prescribed: np.ndarray) -> tuple:
         """The free-free and free-prescribed blocks, as ``scipy.sparse`` CSR, of the matrix
-        with ``values`` on :attr:`stiffness`'s pattern (where each block's entries sit in
-        the values is worked out once per set ``prescribed``; then a block costs one
-        gather, since systems are rebuilt whenever the vertices move)."""
+        with ``values`` on :attr:`stiffness`'s pattern. Where each block's entries sit in
+        ``values`` is found once per set ``prescribed``; after that a block costs one
+        gather (systems are rebuilt whenever the vertices move)."""
         import scipy.sparse as sp  # noqa: PLC0415 - the stage solves' CG needs it
 
         key = np.asarray(prescribed, np.int64).tobytes()
