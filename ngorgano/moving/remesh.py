@@ -393,9 +393,15 @@ def volume_mesh(mesh, surface: Triangulation, maxh: float):
     return ngs.Mesh(new)
 
 
-def _signed_quality(points: np.ndarray, tets: np.ndarray, orientation: np.ndarray) -> np.ndarray:
-    """Element quality, negative for an element turned inside out."""
-    return signed_quality(points, tets) * orientation
+def _star_worst(
+    corners: np.ndarray, at_v: np.ndarray, orientation: np.ndarray, trials: np.ndarray
+) -> np.ndarray:
+    """The worst quality of a vertex's elements (``corners`` (k, 4, 3), the vertex where
+    ``at_v``) with the vertex at each of ``trials`` (m, 3); negative for an element turned
+    inside out against its ``orientation``."""
+    c = np.repeat(corners[None], len(trials), axis=0)
+    c[:, at_v] = trials[:, None, :]
+    return (signed_quality_of(c.reshape(-1, 4, 3)).reshape(len(trials), -1) * orientation).min(axis=1)
 
 
 def improve_slivers(
@@ -414,7 +420,7 @@ def improve_slivers(
     which are put back onto the curved shape after every move. Vertices flagged ``fixed``
     and not in ``surface`` never move. Works in place on ``points``; returns the number
     of moves."""
-    orientation = np.sign(_signed_quality(points, tets, np.ones(len(tets))))
+    orientation = np.sign(signed_quality(points, tets))
     order = np.argsort(tets.ravel(), kind="stable") // 4
     starts = np.concatenate([[0], np.cumsum(np.bincount(tets.ravel(), minlength=len(points)))])
     slot = np.full(len(points), -1)
@@ -436,10 +442,7 @@ def improve_slivers(
             at_v = around == v
 
             def worst(trials: np.ndarray, corners=corners, at_v=at_v, sign=sign) -> np.ndarray:
-                """The worst quality of v's elements with v at each of ``trials`` (m, 3)."""
-                c = np.repeat(corners[None], len(trials), axis=0)
-                c[:, at_v] = trials[:, None, :]
-                return (signed_quality_of(c.reshape(-1, 4, 3)).reshape(len(trials), -1) * sign).min(axis=1)
+                return _star_worst(corners, at_v, sign, trials)
 
             p0 = points[v].copy()
             best = float(worst(p0[None])[0])

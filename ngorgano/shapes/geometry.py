@@ -329,8 +329,7 @@ def barycentric_gradients(points: np.ndarray, tets: np.ndarray) -> tuple[np.ndar
     The gradient of a P1 field on the element is :math:`\sum_i u_i\nabla\lambda_i`; the
     stiffness and the recovered gradients of a remesh both use these.
     """
-    p = points[tets]
-    e1, e2, e3 = p[:, 1] - p[:, 0], p[:, 2] - p[:, 0], p[:, 3] - p[:, 0]
+    e1, e2, e3 = _edges(points, tets)
     c23, c31, c12 = _cross(e2, e3), _cross(e3, e1), _cross(e1, e2)
     det = np.einsum("ij,ij->i", e1, c23)
     g = np.stack([c23, c31, c12], axis=1) / det[:, None, None]  # (ne, 3 vertices, 3 coords)
