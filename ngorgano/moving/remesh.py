@@ -27,6 +27,7 @@ non-negative.
 from __future__ import annotations
 
 import os
+import tempfile
 import time as _clock
 from dataclasses import dataclass, field
 
@@ -385,12 +386,89 @@ def volume_mesh(mesh, surface: Triangulation, maxh: float):
             new.AddElements(dim=2, index=k + 1, data=np.ascontiguousarray(tris, np.int32), base=0)
     for d in range(old.GetNDomains()):
         new.SetMaterial(d + 1, old.GetMaterial(d + 1))
-    with _captured() as log:  # Netgen writes its messages to the terminal
-        new.GenerateVolumeMesh(nm.MeshingParameters(maxh=maxh, **VOLUME_OPTIONS))
-    if new.ne == 0:
-        said = [line.strip() for line in log.text.splitlines() if "failed" in line or "Stop" in line]
-        raise RuntimeError(said[-1] if said else "Netgen produced no tetrahedra")
+    with tempfile.TemporaryFile(mode="w+b") as log:  # Netgen writes its messages to the terminal
+        try:
+            new = isolated(_fill, new, maxh, log)
+        except RuntimeError as exc:
+            last = [line.strip() for line in _read(log).splitlines() if line.strip()]
+            raise RuntimeError(f"{exc}: {last[-1][:200]}" if last else str(exc)) from None
+        if new.ne == 0:
+            said = [line.strip() for line in _read(log).splitlines() if "failed" in line or "Stop" in line]
+            raise RuntimeError(said[-1] if said else "Netgen produced no tetrahedra")
     return ngs.Mesh(new)
+
+
+def _fill(ngmesh, maxh: float, log):
+    """Netgen's volume mesher on a surface mesh, its messages written to the file ``log``."""
+    import netgen.meshing as nm
+
+    with _captured(log):
+        ngmesh.GenerateVolumeMesh(nm.MeshingParameters(maxh=maxh, **VOLUME_OPTIONS))
+    return ngmesh
+
+
+def _read(file) -> str:
+    file.seek(0)
+    return file.read().decode(errors="replace")
+
+
+def isolated(work, *args):
+    """``work(*args)`` in a forked child process, its result pickled back through a pipe.
+
+    Netgen's mesher aborts the whole process on some internal errors (``SIGABRT`` from a
+    failed assertion deep in a volume meshing that runs fine on a second try). In a child,
+    such a crash (or an exception) becomes a :class:`RuntimeError` here, which the remesh
+    retries like any other failed meshing, instead of the end of the run. The result must
+    pickle (Netgen meshes do, exactly). Where the system cannot fork, runs ``work`` here.
+
+    Raises
+    ------
+    RuntimeError
+        When the child raises (the message is its exception's), is killed by a signal (the
+        message names it) or exits without a result.
+    """
+    if not hasattr(os, "fork"):  # pragma: no cover - Windows
+        return work(*args)
+    import faulthandler
+    import pickle
+    import signal
+
+    read, write = os.pipe()
+    pid = os.fork()
+    if pid == 0:  # pragma: no cover - the child: coverage does not follow it
+        os.close(read)
+        faulthandler.disable()  # its crash is reported by the parent, not dumped from here
+        code = 0
+        try:
+            try:
+                payload = pickle.dumps((True, work(*args)), protocol=pickle.HIGHEST_PROTOCOL)
+            except BaseException as exc:  # noqa: BLE001 - everything goes back to the parent
+                payload = pickle.dumps((False, str(exc).strip() or type(exc).__name__))
+            with os.fdopen(write, "wb") as pipe:
+                pipe.write(payload)
+        except BaseException:  # noqa: BLE001
+            code = 1
+        finally:
+            os._exit(code)
+    os.close(write)
+    with os.fdopen(read, "rb") as pipe:
+        data = pipe.read()
+    _, status = os.waitpid(pid, 0)
+    if os.WIFSIGNALED(status):
+        number = os.WTERMSIG(status)
+        try:
+            name = signal.Signals(number).name
+        except ValueError:
+            name = f"signal {number}"
+        raise RuntimeError(f"Netgen crashed with {name}")
+    if not data:
+        raise RuntimeError(
+            f"Netgen's process ended with status {os.waitstatus_to_exitcode(status)} and no mesh"
+        )
+    ok, value = pickle.loads(data)  # noqa: S301 - our own child's bytes
+    if not ok:
+        raise RuntimeError(value)
+    return value
 
 
 def _star_worst(
@@ -516,28 +594,25 @@ def improve_mesh(mesh) -> int:
 
 class _captured:
     """Redirect the process's stdout and stderr (file descriptors 1 and 2, where Netgen's
-    C++ code writes) into a temporary file; ``text`` holds what was written."""
+    C++ code writes) into the binary ``file``."""
+
+    def __init__(self, file):
+        self._file = file
 
     def __enter__(self):
         import sys
-        import tempfile
 
         for stream in (sys.stdout, sys.stderr):
             stream.flush()
-        self._file = tempfile.TemporaryFile(mode="w+b")
         self._saved = [os.dup(1), os.dup(2)]
         os.dup2(self._file.fileno(), 1)
         os.dup2(self._file.fileno(), 2)
-        self.text = ""
         return self
 
     def __exit__(self, *exc):
         for fd, saved in zip((1, 2), self._saved, strict=True):
             os.dup2(saved, fd)
             os.close(saved)
-        self._file.seek(0)
-        self.text = self._file.read().decode(errors="replace")
-        self._file.close()
         return False
 
 

@@ -241,6 +241,47 @@ def test_meshing_retry_succeeds_and_is_recorded(monkeypatch):
     ]
 
 
+def test_a_mesher_that_crashes_its_process_is_retried(tmp_path, monkeypatch):
+    """Netgen aborts the process on some internal errors; the volume meshing runs in a child
+    process, so such a crash is one failed attempt, retried like any other."""
+    import os
+
+    import ngorgano.moving.remesh as rm
+
+    real = rm._fill
+    marker = tmp_path / "crashed"
+
+    def crashing_once(ngmesh, maxh, log):  # runs in the child: the marker tells the second try
+        if not marker.exists():
+            marker.touch()
+            os.abort()
+        return real(ngmesh, maxh, log)
+
+    monkeypatch.setattr(rm, "_fill", crashing_once)
+    case = Case.from_dict({**GROWING_SPHERE, "time": {"t_end": 0.6, "dt": 0.01, "rtol": 1e-4}})
+    sim = Simulation(case)
+    sim.run()
+    assert sim.stats.remeshes == 1
+    assert sim.remesh_events[0].retries == [
+        "volume meshing failed (Netgen crashed with SIGABRT); retrying with 0.7 x the size near the worst elements"
+    ]
+    assert element_quality(sim.disc.points, sim.disc.tets).min() > 0.25
+
+
+def test_isolated_work_returns_its_result_or_says_how_it_ended():
+    import os
+
+    from ngorgano.moving.remesh import isolated
+
+    assert isolated(divmod, 17, 5) == (3, 2)
+    with pytest.raises(RuntimeError, match=r"^integer division or modulo by zero$"):
+        isolated(divmod, 1, 0)
+    with pytest.raises(RuntimeError, match=r"^Netgen crashed with SIGKILL$"):
+        isolated(lambda: os.kill(os.getpid(), 9))  # the child kills itself
+    with pytest.raises(RuntimeError, match=r"^Netgen's process ended with status 4 and no mesh$"):
+        isolated(os._exit, 4)
+
+
 def test_remeshing_off_stops_at_the_threshold():
     """v = (2x², 0, 0) stretches the +x side until the quality falls below 0.3."""
     shear = {"kind": "velocity", "velocity": ["2*x*x", "0", "0"]}
