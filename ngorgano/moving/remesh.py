@@ -438,6 +438,7 @@ def isolated(work, *args):
     if pid == 0:  # pragma: no cover - the child: coverage does not follow it
         os.close(read)
         faulthandler.disable()  # its crash is reported by the parent, not dumped from here
+        signal.signal(signal.SIGINT, signal.SIG_DFL)  # Ctrl-C ends it with the run
         code = 0
         try:
             try:
@@ -451,8 +452,13 @@ def isolated(work, *args):
         finally:
             os._exit(code)
     os.close(write)
-    with os.fdopen(read, "rb") as pipe:
-        data = pipe.read()
+    try:
+        with os.fdopen(read, "rb") as pipe:
+            data = pipe.read()
+    except BaseException:  # an interrupted run leaves no child behind
+        os.kill(pid, signal.SIGKILL)
+        os.waitpid(pid, 0)
+        raise
     _, status = os.waitpid(pid, 0)
     if os.WIFSIGNALED(status):
         number = os.WTERMSIG(status)

@@ -282,6 +282,30 @@ def test_isolated_work_returns_its_result_or_says_how_it_ended():
         isolated(os._exit, 4)
 
 
+def test_an_interrupted_isolated_work_leaves_no_child_behind():
+    import os
+    import signal
+    import time
+
+    from ngorgano.moving.remesh import isolated
+
+    class Interrupted(Exception):
+        pass
+
+    def interrupt(*_):
+        raise Interrupted
+
+    previous = signal.signal(signal.SIGALRM, interrupt)
+    signal.setitimer(signal.ITIMER_REAL, 0.3)  # not inherited by the child
+    try:
+        with pytest.raises(Interrupted):
+            isolated(time.sleep, 60)
+    finally:
+        signal.signal(signal.SIGALRM, previous)
+    with pytest.raises(ChildProcessError):  # the child was killed and reaped
+        os.waitpid(-1, os.WNOHANG)
+
+
 def test_remeshing_off_stops_at_the_threshold():
     """v = (2x², 0, 0) stretches the +x side until the quality falls below 0.3."""
     shear = {"kind": "velocity", "velocity": ["2*x*x", "0", "0"]}
