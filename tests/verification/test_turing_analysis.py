@@ -242,9 +242,11 @@ def test_three_species_with_a_complex():
 
 OPEN = pytest.mark.xfail(
     strict=True,
-    reason="known gap: at d = 50 from 1% noise the spots keep splitting after they form (peak 8.7 "
-    "-> 7.4), and there the default run is 4.9% and 7.9% of R's range off the reference (rtol = 1e-4: "
-    "3.4% and 5.0%; a rate accuracy of 1e-3: 2.8% and 4.1%) where 2% is required; see the README",
+    reason="known gap: at d = 50 from 1% noise the spots keep splitting after they form (peak 8.25 "
+    "-> 8.66 -> 8.17 ... 7.4), and a frame after they form the default run is 4.9% (R) and 6.2% (L) of "
+    "the range off the reference (1.3% and 1.7% in the frame where they form), where 2% is required; "
+    "mostly the factored W's splitting error (the exact W at the defaults: 2.25%, at 3.5x the time; "
+    "the factored W at rtol = 1e-4: 4.3%, at 2e-5: 0.6%); see the README",
 )
 
 
@@ -252,7 +254,8 @@ ORGAN_GAP = pytest.mark.xfail(
     strict=True,
     reason="known gap: on the lung bud at d = 50 from 1e-4 noise the default run is 2.4% of R's range "
     "off the reference in the frame where the pattern reaches its height (1.6% a frame later; the "
-    "final max and deviation agree to 0.3%), where 2% is required",
+    "final max and deviation agree to 0.3%), where 2% is required; the exact W gives 0.8% and 1.3% "
+    "at 6.6x the time",
 )
 
 
