@@ -18,11 +18,15 @@ noticing. The limiter bounds the step so that the scheme's own one-step amplific
 fastest growing mode at each vertex, :math:`\mu(h)`, follows the exact one:
 
 .. math:: \big|\ln|\mu(h)| - h\,\sigma_v\big| \le \varepsilon\, h\,\sigma_{\max},
-          \qquad \varepsilon = 0.003,
+          \qquad \varepsilon = 0.001,
 
-so the growth rate of every mode that matters is right to 0.3% of the fastest one, whatever
-the amplitude of the perturbation (with 1%, a pattern grown from 1% noise on a box was 3% of
-its range off a reference run when it had formed; with 0.3%, 1.5 to 1.75%).
+so the growth rate of every mode that matters is right to 0.1% of the fastest one, whatever
+the amplitude of the perturbation. A pattern that grows from noise of amplitude a has grown
+by about ln(1/a) + 10 e-folds when it forms (19 from 10⁻⁴), and a rate error of ε·σ_max
+can shift its amplitude by that many times ε: on the lung bud from 10⁻⁴ noise (d = 20) the
+default run was 4.7% of the range off a reference at rtol = 10⁻⁷ when the pattern formed
+with ε = 0.003, and 1.7% with ε = 0.001, in 474 steps instead of 430; tightening rtol instead
+did not help (1.8%, 2.5% and 1.9% at rtol 10⁻³, 10⁻⁴ and 10⁻⁵, the last in 2608 steps).
 
 The limit is not lifted once a pattern has formed. The frozen-coefficient rates of a formed,
 nonlinear pattern overestimate its growth (about 40 on the ball of the README's pattern
@@ -52,7 +56,7 @@ import math
 import numpy as np
 
 #: relative accuracy of the growth rate per step (of the fastest growing mode's rate)
-RATE_ACCURACY = 0.003
+RATE_ACCURACY = 0.001
 #: the growth over the whole run below which a mode is ignored (σ·t_end)
 NEGLIGIBLE_GROWTH = 0.01
 #: the state may change by this fraction of its range before the rates are recomputed

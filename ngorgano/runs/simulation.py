@@ -27,7 +27,7 @@ from ..shapes.geometry import build_mesh, build_mesh_timed, element_quality, mes
 from ..shapes.meshcache import MeshSource
 from ..spec.case import Case
 from .diagnosis import Diagnosis, changed_most, failure
-from .stepcontrol import LADDER, StepControl, output_times
+from .stepcontrol import LADDER, PATTERN_FLOOR, StepControl, output_times
 
 
 @dataclass
@@ -234,6 +234,19 @@ class Simulation:
         for obs in self.observers:
             obs.finish(self, "completed", None)
 
+    def _pattern(self, u_new: np.ndarray) -> np.ndarray | None:
+        """While modes grow, each species' range over its domain (the larger of the step's
+        start and end), against which the step control weighs its error; else None."""
+        if self.limiter is None or not self.limiter.growing():
+            return None
+        out = np.zeros(len(self.names))
+        for i, inactive in enumerate(self.disc.inactive):
+            for v in (self.u[i], u_new[i]):
+                live = np.delete(v, inactive) if len(inactive) else v
+                if len(live):
+                    out[i] = max(out[i], float(np.ptp(live)), PATTERN_FLOOR * float(np.abs(live).max()))
+        return out
+
     def _loop(self) -> None:
         # Long on purpose: the time loop: the growing-mode limit, the attempt, acceptance and
         # rejection share their state, and splitting it would pass that state around.
@@ -283,7 +296,7 @@ class Simulation:
                     norm, worst = max(0.5, geo_norm), 0
                 else:
                     norm, worst, ratio2 = steps.error_norm(
-                        result.error, self.u, result.u, h, self._active_count
+                        result.error, self.u, result.u, h, self._active_count, self._pattern(result.u)
                     )
                     if geo_norm > norm:  # the vertex positions limit the step, not a species
                         norm, ratio2 = geo_norm, None

@@ -19,6 +19,20 @@ output interval is split into equal steps, so the step lands exactly on every ou
 and the same few step sizes recur: factorized matrices are reused instead of rebuilt after
 every small change. Model time is computed as ``t_start + j*h`` inside a run of equal
 steps, never accumulated over the whole run.
+
+While modes grow (:meth:`~ngorgano.numerics.stability.ModeLimiter.growing`), the error is
+weighed against the pattern rather than the level: :math:`\max(|u_{i,v}|, |\hat u_{i,v}|)`
+above becomes its minimum with the species' range over its domain,
+:math:`\max_v u_{i,v} - \min_v u_{i,v}` (the larger of the step's start and end), or
+:data:`PATTERN_FLOOR` times its largest value if that is more. A Turing seed of 1% on a
+state of 1 is what the run is about; weighed against the level, the controller accepts an
+error of 10⁻³ per step on a perturbation of 10⁻², and the growth amplifies it. On
+``turing_sphere`` the default run was 21% of the range off a reference at rtol = 10⁻⁶ when
+the spots formed, and its final max R 5.1%; weighed against the pattern (and with the
+growth rates to 0.1%, :mod:`ngorgano.numerics.stability`), 0.70% and 0.06%, in 1333 steps
+instead of 1322. The floor keeps a seed of 10⁻⁴ from being held to 10⁻⁷ of the level,
+which made such runs worse, not better (the lung bud at d = 20: 2.25% off the reference
+without it, 1.29% with it).
 """
 
 from __future__ import annotations
@@ -41,6 +55,9 @@ SCALE_FLOOR = 1e-6
 TAIL = 0.01
 #: a species' size is at least what it reaches in this many output intervals at its present rate
 HORIZON = 10
+#: while modes grow, a species' error is weighed against its range, but at least this
+#: fraction of its largest value
+PATTERN_FLOOR = 0.01
 
 
 def ladder_floor(h: float) -> float:
@@ -100,12 +117,23 @@ class StepControl:
         return np.where(np.isnan(self.species_atol), scaled, self.species_atol)
 
     def error_norm(
-        self, err: np.ndarray, u: np.ndarray, u_new: np.ndarray, h: float, active: np.ndarray
+        self,
+        err: np.ndarray,
+        u: np.ndarray,
+        u_new: np.ndarray,
+        h: float,
+        active: np.ndarray,
+        pattern: np.ndarray | None = None,
     ) -> tuple[float, int, np.ndarray]:
         """The weighted RMS norm of the error ``err`` of a step of size ``h`` from ``u`` to
         ``u_new`` (the mean over the ``active`` vertices of each species), the species that
-        dominates it, and the squared error relative to its tolerance at every vertex, (ns, nv)."""
-        scale = self.atol(u, u_new, h)[:, None] + self.time.rtol * np.maximum(np.abs(u), np.abs(u_new))
+        dominates it, and the squared error relative to its tolerance at every vertex, (ns, nv).
+        ``pattern``: while modes grow, each species' range over its domain (ns,), against
+        which its error is weighed where that is less than its value (see the module)."""
+        size = np.maximum(np.abs(u), np.abs(u_new))
+        if pattern is not None:
+            size = np.minimum(size, pattern[:, None])
+        scale = self.atol(u, u_new, h)[:, None] + self.time.rtol * size
         with np.errstate(invalid="ignore"):  # 0/0: a species that is zero and stays so
             ratio2 = np.nan_to_num((err / scale) ** 2, nan=0.0)
         per_species = ratio2.sum(axis=1) / active

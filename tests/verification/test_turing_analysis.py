@@ -240,30 +240,8 @@ def test_three_species_with_a_complex():
 # ---------------------------------------------------------------------------- default settings pattern
 
 
-OPEN = pytest.mark.xfail(
-    strict=True,
-    reason="known gap: at d = 50 from 1% noise the spots keep splitting after they form (peak 8.25 "
-    "-> 8.66 -> 8.17 ... 7.4), and a frame after they form the default run is 4.9% (R) and 6.2% (L) of "
-    "the range off the reference (1.3% and 1.7% in the frame where they form), where 2% is required; "
-    "mostly the factored W's splitting error (the exact W at the defaults: 2.25%, at 3.5x the time; "
-    "the factored W at rtol = 1e-4: 4.3%, at 2e-5: 0.6%); see the README",
-)
-
-
-ORGAN_GAP = pytest.mark.xfail(
-    strict=True,
-    reason="known gap: on the lung bud at d = 50 from 1e-4 noise the default run is 2.4% of R's range "
-    "off the reference in the frame where the pattern reaches its height (1.6% a frame later; the "
-    "final max and deviation agree to 0.3%), where 2% is required; the exact W gives 0.8% and 1.3% "
-    "at 6.6x the time",
-)
-
-
-def matrix(gap: tuple[float, float], mark) -> list:
-    """The (d, noise) pairs of the matrix, d = 10, 20, 50 and noise 1e-2, 1e-4; ``gap`` marked
-    with ``mark``."""
-    pairs = [(d, noise) for d in (10.0, 20.0, 50.0) for noise in (1e-2, 1e-4)]
-    return [pytest.param(*p, marks=mark) if p == gap else p for p in pairs]
+#: the (d, noise) pairs of the matrix
+MATRIX = [(d, noise) for d in (10.0, 20.0, 50.0) for noise in (1e-2, 1e-4)]
 
 
 def pattern_against_reference(
@@ -290,8 +268,15 @@ def pattern_against_reference(
         frames = Snapshots()
         result = ngorgano.run(case, observers=[frames])
         runs[label] = (np.array(frames.u), result)
-    u, ref = runs["default"][0], runs["reference"][0]
-    mass = runs["reference"][1].simulation.disc.mass
+    check_against_reference(
+        runs["default"][0], runs["reference"][0], runs["reference"][1].simulation.disc.mass
+    )
+
+
+def check_against_reference(u: np.ndarray, ref: np.ndarray, mass: np.ndarray) -> None:
+    """Frames ``u`` (frames, species, vertices) against the reference's: every species within
+    2% of its range in the frame where R's pattern first reaches 90% of its height and in
+    the next; R's final max and mass-weighted deviation from its mean within 2%."""
     peak = ref[:, 0].max(axis=1)
     formed = int(np.argmax(peak >= 0.9 * peak.max()))  # the first frame with the pattern's height
     assert 0 < formed < len(peak) - 2
@@ -310,7 +295,20 @@ def pattern_against_reference(
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize(("d", "noise"), matrix((50.0, 1e-2), OPEN), ids=lambda v: f"{v:g}")
+def test_turing_sphere_at_default_settings_patterns_like_the_reference():
+    # the built-in case as it ships (it sets no tolerance) against rtol = 1e-6 (18k steps)
+    runs = {}
+    for label, overrides in (("default", []), ("reference", ["time.rtol=1e-6"])):
+        frames = Snapshots()
+        result = ngorgano.run("turing_sphere", overrides=overrides, observers=[frames])
+        runs[label] = (np.array(frames.u), result)
+    check_against_reference(
+        runs["default"][0], runs["reference"][0], runs["reference"][1].simulation.disc.mass
+    )
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize(("d", "noise"), MATRIX, ids=lambda v: f"{v:g}")
 def test_default_settings_pattern_like_the_reference(d, noise):
     # the unit cube; the run lasts until the pattern has formed and a while after
     geometry = {"kind": "box", "min": [0, 0, 0], "max": [1, 1, 1], "maxh": 0.1}
@@ -318,7 +316,7 @@ def test_default_settings_pattern_like_the_reference(d, noise):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize(("d", "noise"), matrix((50.0, 1e-4), ORGAN_GAP), ids=lambda v: f"{v:g}")
+@pytest.mark.parametrize(("d", "noise"), MATRIX, ids=lambda v: f"{v:g}")
 def test_on_the_lung_bud_default_settings_pattern_like_the_reference(d, noise):
     # both species in both tissues, lengths in µm (wavelength 86-100 µm), maxh 25: 1693 vertices
     pattern_against_reference({"preset": "lung_bud", "maxh": 25.0}, 1.0, 60.0, 10.0, d, noise)
