@@ -236,7 +236,8 @@ class Simulation:
 
     def _pattern(self, u_new: np.ndarray) -> np.ndarray | None:
         """While modes grow, each species' range over its domain (the larger of the step's
-        start and end), against which the step control weighs its error; else None."""
+        start and end, at least ``PATTERN_FLOOR`` times its largest value), against which
+        the step control weighs its error; else None."""
         if self.limiter is None or not self.limiter.growing():
             return None
         out = np.zeros(len(self.names))
