@@ -37,7 +37,7 @@ def corpus(tmp_path_factory) -> Path:
     # 1. duplicates + a hole (two triangles at +x) + a flipped patch (six at +y)
     hole = nearest(points, tris, [RADIUS, 0, 0], 2)
     patch = nearest(points, tris, [0, RADIUS, 0], 6)
-    dups = nearest(points, tris, [0, 0, -RADIUS], 3)
+    dups = nearest(points, tris, [3, 1, -9.4], 3)  # off the pole: the nearest three are unique
     broken = tris.copy()
     broken[patch] = broken[patch][:, [0, 2, 1]]
     broken = np.vstack([np.delete(broken, hole, axis=0), tris[dups]])
@@ -75,7 +75,7 @@ def test_every_problem_in_one_message_in_the_files_units(corpus: Path) -> None:
     points, tris = ball()
     assert line == (
         f"error: broken.toml: geometry.file: {corpus / 'broken.stl'}: 3 problems: "
-        "3 duplicate triangles (the same three vertices as another; e.g. at (-0.714, -0.5479, -9.938)); "
+        "3 duplicate triangles (the same three vertices as another; e.g. at (2.93, 1.026, -9.477)); "
         "open surface: 4 edges belong to only one triangle, around 1 hole "
         "(e.g. the edge from (9.977, 0, -0.6824) to (9.637, -2.582, 0.6824)); "
         "inconsistently oriented surface: 8 edges are traversed in the same direction by both of their "
