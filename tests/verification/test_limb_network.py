@@ -24,7 +24,7 @@ from clitools import centroid, domain_vertices
 
 from ngorgano.io import read_frame
 
-pytestmark = pytest.mark.slow
+pytestmark = [pytest.mark.slow, pytest.mark.xdist_group("limb_network")]  # one shared run
 
 
 def field(frame: pv.UnstructuredGrid, name: str) -> np.ndarray:
