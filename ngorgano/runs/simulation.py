@@ -159,7 +159,10 @@ class Simulation:
                 f"(growth.kind = '{case.growth.kind}'); use ros2 or imex"
             )
         self._orientation = np.sign(self.disc.signed_volumes)
-        self._active_count = np.array([self.disc.nv - len(x) for x in self.disc.inactive], float)
+        #: per species the vertices of its domain, (ns, nv)
+        self._live = np.ones((len(self.names), self.disc.nv), bool)
+        for i, inactive in enumerate(self.disc.inactive):
+            self._live[i, inactive] = False
 
     def measure(self, quality: np.ndarray | None = None) -> None:
         """Volume, boundary area and worst element quality of the current mesh."""
@@ -234,18 +237,26 @@ class Simulation:
         for obs in self.observers:
             obs.finish(self, "completed", None)
 
-    def _pattern(self, u_new: np.ndarray) -> np.ndarray | None:
-        """While modes grow, each species' range over its domain (the larger of the step's
-        start and end, at least ``PATTERN_FLOOR`` times its largest value), against which
-        the step control weighs its error; else None."""
+    def _pattern(self, u_new: np.ndarray, h: float) -> np.ndarray | None:
+        r"""While modes grow, the size against which the step control weighs each species'
+        error, (ns,); else None.
+
+        .. math:: p_i = \max\Big(\operatorname{range}_i u,\ \mathrm{PATTERN\_FLOOR}\,\max_v |u_{i,v}|,\
+                  \frac{|\Delta \bar u_i|}{h\,\sigma_\max}\Big)
+
+        over the species' domain, the larger of the step's start and end: its pattern, a
+        floor, and how far its mean moves in one growth time :math:`1/\sigma_\max` at the
+        step's rate (a species in a bulk transient, its mean moving faster than the pattern
+        grows, is weighed against its level as before)."""
         if self.limiter is None or not self.limiter.growing():
             return None
         out = np.zeros(len(self.names))
-        for i, inactive in enumerate(self.disc.inactive):
-            for v in (self.u[i], u_new[i]):
-                live = np.delete(v, inactive) if len(inactive) else v
-                if len(live):
-                    out[i] = max(out[i], float(np.ptp(live)), PATTERN_FLOOR * float(np.abs(live).max()))
+        for i, live in enumerate(self._live):
+            start, end = self.u[i, live], u_new[i, live]
+            if len(start):
+                drift = abs(float(end.mean() - start.mean())) / (h * self.limiter.sigma_max)
+                floor = PATTERN_FLOOR * max(np.abs(start).max(), np.abs(end).max())
+                out[i] = max(np.ptp(start), np.ptp(end), floor, drift)
         return out
 
     def _loop(self) -> None:
@@ -297,7 +308,7 @@ class Simulation:
                     norm, worst = max(0.5, geo_norm), 0
                 else:
                     norm, worst, ratio2 = steps.error_norm(
-                        result.error, self.u, result.u, h, self._active_count, self._pattern(result.u)
+                        result.error, self.u, result.u, h, self._live, self._pattern(result.u, h)
                     )
                     if geo_norm > norm:  # the vertex positions limit the step, not a species
                         norm, ratio2 = geo_norm, None

@@ -24,7 +24,9 @@ While modes grow (:meth:`~ngorgano.numerics.stability.ModeLimiter.growing`), the
 weighed against the pattern rather than the level: :math:`\max(|u_{i,v}|, |\hat u_{i,v}|)`
 above becomes its minimum with the species' range over its domain,
 :math:`\max_v u_{i,v} - \min_v u_{i,v}` (the larger of the step's start and end), or
-:data:`PATTERN_FLOOR` times its largest value if that is more. A Turing seed of 1% on a
+:data:`PATTERN_FLOOR` times its largest value, or how far its mean moves in one growth time
+:math:`1/\sigma_\max` at the step's rate, if either is more
+(:meth:`~ngorgano.runs.simulation.Simulation._pattern`). A Turing seed of 1% on a
 state of 1 is what the run is about; weighed against the level, the controller accepts an
 error of 10⁻³ per step on a perturbation of 10⁻², and the growth amplifies it. On
 ``turing_sphere`` the default run was 21% of the range off a reference at rtol = 10⁻⁶ when
@@ -32,7 +34,10 @@ the spots formed, and its final max R 5.1%; weighed against the pattern (and wit
 growth rates to 0.1%, :mod:`ngorgano.numerics.stability`), 0.70% and 0.06%, in 1333 steps
 instead of 1322. The floor keeps a seed of 10⁻⁴ from being held to 10⁻⁷ of the level,
 which made such runs worse, not better (the lung bud at d = 20: 2.25% off the reference
-without it, 1.29% with it).
+without it, 1.29% with it). The mean's move keeps a bulk transient, such as the receptor
+of ``lung_growth`` falling from 1 to 0.12 in its first ten time units while its 1% noise
+is all the pattern there is, from being held to the noise: 207 steps there weighed
+against the range, 135 with the move, 126 against the level.
 """
 
 from __future__ import annotations
@@ -122,21 +127,21 @@ class StepControl:
         u: np.ndarray,
         u_new: np.ndarray,
         h: float,
-        active: np.ndarray,
+        live: np.ndarray,
         pattern: np.ndarray | None = None,
     ) -> tuple[float, int, np.ndarray]:
         """The weighted RMS norm of the error ``err`` of a step of size ``h`` from ``u`` to
-        ``u_new`` (the mean over the ``active`` vertices of each species), the species that
-        dominates it, and the squared error relative to its tolerance at every vertex, (ns, nv).
-        ``pattern``: while modes grow, each species' range over its domain (ns,), against
-        which its error is weighed where that is less than its value (see the module)."""
+        ``u_new`` (the mean over each species' ``live`` vertices, a mask (ns, nv)), the species
+        that dominates it, and the squared error relative to its tolerance at every vertex,
+        (ns, nv). ``pattern``: while modes grow, each species' range over its domain (ns,),
+        against which its error is weighed where that is less than its value (see the module)."""
         size = np.maximum(np.abs(u), np.abs(u_new))
         if pattern is not None:
             size = np.minimum(size, pattern[:, None])
         scale = self.atol(u, u_new, h)[:, None] + self.time.rtol * size
         with np.errstate(invalid="ignore"):  # 0/0: a species that is zero and stays so
             ratio2 = np.nan_to_num((err / scale) ** 2, nan=0.0)
-        per_species = ratio2.sum(axis=1) / active
+        per_species = ratio2.sum(axis=1) / live.sum(axis=1)
         return float(math.sqrt(per_species.mean())), int(np.argmax(per_species)), ratio2
 
     def land(self, t: float, h: float, t_land: float | None) -> float:

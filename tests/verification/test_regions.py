@@ -263,8 +263,8 @@ def test_epithelial_species_on_the_lung_bud_keeps_its_mass_in_the_epithelium():
 
 def test_the_pattern_a_growing_run_weighs_errors_against_is_each_species_range_in_its_tissue(mesh):
     """While modes grow, the step control weighs a species' error against its range over its
-    own domain (its zeros outside do not count), at least PATTERN_FLOOR of its largest value;
-    when nothing grows, against its value as always (None)."""
+    own domain (its zeros outside do not count), at least PATTERN_FLOOR of its largest value
+    and at least how far its mean moves in one growth time; when nothing grows, against its value as always (None)."""
     from ngorgano.runs.stepcontrol import PATTERN_FLOOR
 
     turing = {"R": "100*(0.1 - R + R^2*L)", "L": "100*(0.9 - R^2*L)"}
@@ -278,13 +278,22 @@ def test_the_pattern_a_growing_run_weighs_errors_against_is_each_species_range_i
     inside = np.delete(sim.u[0], sim.disc.inactive[0])
     later = sim.u.copy()
     later[1] += 1e-3 * sim.disc.points[:, 1]  # L's range: 2e-3 times the extent in y
-    pattern = sim._pattern(later)
+    h = 1e-3
+    pattern = sim._pattern(later, h)
     assert pattern[0] == pytest.approx(np.ptp(inside))  # 0.05 times the core's extent in x
     assert pattern[0] < 0.1 * np.ptp(sim.u[0])  # not from 0 (outside) to 1.05
     assert pattern[1] == pytest.approx(PATTERN_FLOOR * np.abs(later[1]).max())  # 2e-3 < 1% of 0.9
+    # a species whose mean moves faster than the pattern grows is weighed by that move in
+    # one growth time 1/sigma_max (here more than its level: as if nothing grew)
+    bulk = sim.u.copy()
+    bulk[1] -= 0.05  # L uniform: its mean moves by 0.05 in this step
+    drift = 0.05 / (h * sim.limiter.sigma_max)
+    assert drift > np.abs(bulk[1]).max()
+    assert sim._pattern(bulk, h)[1] == pytest.approx(drift)
+    assert sim._pattern(bulk, h)[0] == pattern[0]
     still = case(
         {"R": Species(D=0.15, initial="1 + 0.01*x"), "L": Species(D=3.0, initial=0.9)}, {"R": "-R", "L": "-L"}
     )
     quiet = Simulation(still, mesh=mesh)
     quiet.limiter.analyse(0.0, quiet.u)
-    assert not quiet.limiter.growing() and quiet._pattern(quiet.u) is None
+    assert not quiet.limiter.growing() and quiet._pattern(quiet.u, h) is None
