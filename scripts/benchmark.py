@@ -318,7 +318,7 @@ def pattern(spec=PATTERN):
     rates = turing_rates(sim.case.parameters)
     u0 = sim.initial_state()
     best = None
-    for dt in (4e-3, 2e-3, 1e-3, 5e-4, 2.5e-4):
+    for dt in (4e-3 / 2**k for k in range(8)):  # halved until it gives the pattern, to 3.125e-5
         u, w, n = semi_implicit(mesh, list(sim.case.diffusivity.values()), rates, u0, spec["t_end"], dt)
         rows.append(judged("semi-implicit", f"dt={dt:g}", u, w, n))
         if rows[-1]["error"] <= spec["target"]:
