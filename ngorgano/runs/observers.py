@@ -36,7 +36,7 @@ def package_versions() -> dict[str, str]:
     from importlib.metadata import PackageNotFoundError, version
 
     out = {"python": platform.python_version()}
-    for pkg in ("ngorgano", "ngsolve", "netgen-mesher", "numpy", "pyvista", "meshio"):
+    for pkg in ("ngorgano", "ngsolve", "netgen-mesher", "numpy", "scipy", "pyvista", "vtk", "meshio"):
         try:
             out[pkg] = version(pkg)
         except PackageNotFoundError:
