@@ -159,10 +159,9 @@ class Simulation:
                 f"(growth.kind = '{case.growth.kind}'); use ros2 or imex"
             )
         self._orientation = np.sign(self.disc.signed_volumes)
-        #: per species the vertices of its domain, (ns, nv)
-        self._live = np.ones((len(self.names), self.disc.nv), bool)
-        for i, inactive in enumerate(self.disc.inactive):
-            self._live[i, inactive] = False
+        #: per species the vertices of its domain, (ns, nv), and how many they are
+        self._live = self.disc.species_mass > 0
+        self._active_count = self._live.sum(axis=1).astype(float)
 
     def measure(self, quality: np.ndarray | None = None) -> None:
         """Volume, boundary area and worst element quality of the current mesh."""
@@ -308,7 +307,7 @@ class Simulation:
                     norm, worst = max(0.5, geo_norm), 0
                 else:
                     norm, worst, ratio2 = steps.error_norm(
-                        result.error, self.u, result.u, h, self._live, self._pattern(result.u, h)
+                        result.error, self.u, result.u, h, self._active_count, self._pattern(result.u, h)
                     )
                     if geo_norm > norm:  # the vertex positions limit the step, not a species
                         norm, ratio2 = geo_norm, None

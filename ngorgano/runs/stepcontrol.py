@@ -127,21 +127,21 @@ class StepControl:
         u: np.ndarray,
         u_new: np.ndarray,
         h: float,
-        live: np.ndarray,
+        active: np.ndarray,
         pattern: np.ndarray | None = None,
     ) -> tuple[float, int, np.ndarray]:
         """The weighted RMS norm of the error ``err`` of a step of size ``h`` from ``u`` to
-        ``u_new`` (the mean over each species' ``live`` vertices, a mask (ns, nv)), the species
-        that dominates it, and the squared error relative to its tolerance at every vertex,
-        (ns, nv). ``pattern``: while modes grow, each species' range over its domain (ns,),
-        against which its error is weighed where that is less than its value (see the module)."""
+        ``u_new`` (the mean over the ``active`` vertices of each species), the species that
+        dominates it, and the squared error relative to its tolerance at every vertex, (ns, nv).
+        ``pattern``: while modes grow, each species' range over its domain (ns,), against
+        which its error is weighed where that is less than its value (see the module)."""
         size = np.maximum(np.abs(u), np.abs(u_new))
         if pattern is not None:
             size = np.minimum(size, pattern[:, None])
         scale = self.atol(u, u_new, h)[:, None] + self.time.rtol * size
         with np.errstate(invalid="ignore"):  # 0/0: a species that is zero and stays so
             ratio2 = np.nan_to_num((err / scale) ** 2, nan=0.0)
-        per_species = ratio2.sum(axis=1) / live.sum(axis=1)
+        per_species = ratio2.sum(axis=1) / active
         return float(math.sqrt(per_species.mean())), int(np.argmax(per_species)), ratio2
 
     def land(self, t: float, h: float, t_land: float | None) -> float:

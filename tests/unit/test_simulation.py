@@ -105,14 +105,14 @@ def test_while_modes_grow_errors_are_weighed_against_the_pattern():
     u = np.array([[1.0, 1.02, 0.99], [3.0, 4.5, 6.0]])  # a 1% seed on a level of 1; a gradient
     steps.observe(u)
     err = np.full((2, 3), 1e-4)
-    live = np.ones((2, 3), bool)
+    active = np.array([3.0, 3.0])
     # at the level's weight, rtol*|u|: 1e-4 is a tenth of the tolerance of the seed
-    norm, _, ratio2 = steps.error_norm(err, u, u, 0.01, live)
+    norm, _, ratio2 = steps.error_norm(err, u, u, 0.01, active)
     assert ratio2[0] == pytest.approx((1e-4 / (1e-6 + 1e-3 * np.abs(u[0]))) ** 2)
     # against the pattern (the species' range, where it is less than the value): 1e-4 is
     # about three times the seed's tolerance; the gradient's range (3) is at most its value
     pattern = np.ptp(u, axis=1)
-    norm_p, worst, ratio2 = steps.error_norm(err, u, u, 0.01, live, pattern)
+    norm_p, worst, ratio2 = steps.error_norm(err, u, u, 0.01, active, pattern)
     assert ratio2[0] == pytest.approx((1e-4 / (1e-6 + 1e-3 * 0.03)) ** 2)
     assert ratio2[1] == pytest.approx((1e-4 / (1e-6 + 1e-3 * 3.0)) ** 2)
     assert worst == 0 and norm_p > 1 > norm
