@@ -26,8 +26,9 @@ zero from dividing by zero at t = 0. Tight runs (``rtol = 1e-8``, ``atol = 1e-12
 within 1e-6 of it at every output time, in the history and at every vertex of every frame.
 ROS2's global error here is about its rtol: on hand-written cases with the same ODEs the
 worst error over the corpus was 4e-8 at rtol = 1e-8 (5-11 s a model), and rtol = 1e-9 took
-~28 s a model for 1e-9, so 1e-8 keeps a factor 25 and the default suite. Runs at the default
-time settings must be within 1e-2 (measured on those cases: at most 4e-3, rate rules).
+~28 s a model for 1e-9, so 1e-8 keeps a factor 25. The tight runs (20-44 s a model, about 5.5
+minutes for the corpus) are marked slow; the runs at the default time settings, in the default
+suite, must be within 1e-2 (measured on those cases: at most 4e-3, rate rules).
 """
 
 from __future__ import annotations
@@ -650,6 +651,7 @@ def test_reference_against_exact_solutions():
 # imported models against the reference
 
 
+@pytest.mark.slow  # 20-44 s a model at rtol = 1e-8; the default-time runs below stay in the default suite
 @pytest.mark.parametrize("name", list(MODELS))
 def test_import_matches_reference(name, workdir):
     run_dir = run(name, workdir, *TIGHT)
