@@ -52,6 +52,7 @@ the last analysis (:data:`REFRESH_STABLE` if nothing grew then). ``[time] resolv
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 
 import numpy as np
 
@@ -243,18 +244,23 @@ class ModeLimiter:
         self._cache[key] = ok
         return ok
 
-    def limit(self, t: float, u: np.ndarray, h: float, ladder: float) -> tuple[float, int]:
+    def limit(
+        self, t: float, u: np.ndarray, h: float, ladder: float, reach: Callable[[int], float] | None = None
+    ) -> tuple[float, int]:
         """The largest step on the ladder ``h, h/ladder, h/ladder**2, ...`` that resolves the
         growing modes of ``u``, and the scheme variant that takes it (``h`` and the
-        default variant when nothing grows or ``h`` already resolves them)."""
+        default variant when nothing grows or ``h`` already resolves them). ``reach(v)``: the
+        longest step the error control expects to accept with variant ``v``
+        (:meth:`~ngorgano.runs.stepcontrol.StepControl.reach`); a variant is offered no
+        longer step."""
         if self._stale(u):
             self.analyse(t, u)
         if not self.growing() or self.resolves(h, 0):
             return h, 0
         best, choice = 0.0, 0
         for variant in range(len(self.scheme.variants)):
-            step = h
-            while not self.resolves(step, variant) and step * self.sigma_max > 1e-6:
+            step, longest = h, math.inf if reach is None else reach(variant)
+            while (step > longest or not self.resolves(step, variant)) and step * self.sigma_max > 1e-6:
                 step /= ladder
             if step > best * (1 + 1e-12):
                 best, choice = step, variant

@@ -273,7 +273,9 @@ class Simulation:
                 h_target = steps.target
                 h_try, self.scheme.variant = h_target, 0
                 if self.limiter is not None:  # resolve the growing modes of the state
-                    h_try, self.scheme.variant = self.limiter.limit(self.t, self.u, h_target, LADDER)
+                    h_try, self.scheme.variant = self.limiter.limit(
+                        self.t, self.u, h_target, LADDER, steps.reach
+                    )
                 n = max(1, math.ceil(remaining / h_try * (1 - 1e-9)))
                 h = remaining / n
                 x_old = self.disc.points
@@ -309,6 +311,7 @@ class Simulation:
                     norm, worst, ratio2 = steps.error_norm(
                         result.error, self.u, result.u, h, self._active_count, self._pattern(result.u, h)
                     )
+                    steps.tried(self.scheme.variant, h, norm)
                     if geo_norm > norm:  # the vertex positions limit the step, not a species
                         norm, ratio2 = geo_norm, None
                 limiter = worst if bad is not None or ratio2 is not None else None  # None: no species to name

@@ -38,6 +38,16 @@ without it, 1.29% with it). The mean's move keeps a bulk transient, such as the 
 of ``lung_growth`` falling from 1 to 0.12 in its first ten time units while its 1% noise
 is all the pattern there is, from being held to the noise: 207 steps there weighed
 against the range, 135 with the move, 126 against the level.
+
+A scheme may step with another variant than the one whose error set the step
+(:class:`~ngorgano.numerics.stability.ModeLimiter` picks ROS2's γ = 1 − 1/√2 when that
+resolves the growing modes in a longer step). Its error constant differs, so the controller
+remembers, per variant, :math:`c_v = \|e\|/h^2` of its last attempt relative to the
+default's, and offers a variant other than the one of the last attempt only the steps at which
+:math:`(c_v/c_0)\,c_0^{\mathrm{last}}\,h^2 \le 1` (:meth:`StepControl.reach`), for
+:data:`VARIANT_MEMORY` accepted steps. Without it, late in ``lung_growth`` (noise seed 2,
+t = 150–160) the variant's longer step failed the error test after every accepted step of the
+default: 407 rejections against 506 accepted steps.
 """
 
 from __future__ import annotations
@@ -63,6 +73,9 @@ HORIZON = 10
 #: while modes grow, a species' error is weighed against its range, but at least this
 #: fraction of its largest value
 PATTERN_FLOOR = 0.01
+#: accepted steps for which a scheme variant's error, relative to the default variant's,
+#: is remembered (see :meth:`StepControl.reach`)
+VARIANT_MEMORY = 20
 
 
 def ladder_floor(h: float) -> float:
@@ -107,6 +120,11 @@ class StepControl:
         self.species_atol = np.array([np.nan if a is None else a for a in atol], float)
         #: per species the largest |u| so far (see :meth:`observe`)
         self.sizes = np.zeros(len(atol))
+        #: per scheme variant, ||e||/h² of its last attempt; per variant but the default, that
+        #: relative to the default's and the accepted steps since (see :meth:`reach`)
+        self.constants: dict[int, float] = {}
+        self.relative: dict[int, list[float]] = {}
+        self.last_variant = 0
 
     def observe(self, u: np.ndarray) -> None:
         """Take the largest values of an accepted state ``u`` (ns, nv) into the species' sizes."""
@@ -144,6 +162,30 @@ class StepControl:
         per_species = ratio2.sum(axis=1) / active
         return float(math.sqrt(per_species.mean())), int(np.argmax(per_species)), ratio2
 
+    def tried(self, variant: int, h: float, norm: float) -> None:
+        """Remember the error ``norm`` of an attempt of size ``h`` with the scheme's ``variant``
+        (before :meth:`accepted` or :meth:`rejected`)."""
+        if not math.isfinite(norm) or norm <= 0:
+            return
+        self.constants[variant] = norm / h**2
+        self.last_variant = variant
+        if variant and 0 in self.constants:
+            self.relative[variant] = [norm / h**2 / self.constants[0], 0.0]
+
+    def reach(self, variant: int) -> float:
+        r"""The longest step the error test is expected to accept with the scheme's
+        ``variant`` (inf when there is nothing to go by):
+        :math:`h \le (r_v\,c_0)^{-1/2}`, with :math:`c_0 = \|e\|/h^2` of the default's last
+        attempt and :math:`r_v` the variant's constant relative to it, measured in the last
+        :data:`VARIANT_MEMORY` accepted steps. The variant of the last attempt is free: the
+        target already follows its error."""
+        if variant == self.last_variant or variant not in self.relative:
+            return math.inf
+        ratio, age = self.relative[variant]
+        if age >= VARIANT_MEMORY:
+            return math.inf
+        return 1.0 / math.sqrt(ratio * self.constants[0])
+
     def land(self, t: float, h: float, t_land: float | None) -> float:
         """Model time after an accepted step of size ``h`` from ``t`` (``t_land`` when the
         step ends an output interval)."""
@@ -158,6 +200,8 @@ class StepControl:
         """Propose the next step after accepting one of size ``h`` with error ``norm``."""
         fac = 5.0 if norm == 0 else min(5.0, 0.9 * norm**-0.5)
         proposal = min(h * fac, self.dt_max)
+        for memory in self.relative.values():
+            memory[1] += 1
         if proposal >= 1.25 * self.target or proposal < h:
             self.target = min(ladder_floor(proposal), self.dt_max)
 
@@ -169,7 +213,14 @@ class StepControl:
 
     def state(self) -> dict:
         """The controller's memory, as plain data (for checkpoints)."""
-        return {"segment": list(self.segment), "h_target": self.target, "sizes": self.sizes.tolist()}
+        return {
+            "segment": list(self.segment),
+            "h_target": self.target,
+            "sizes": self.sizes.tolist(),
+            "variant_constants": {str(k): v for k, v in self.constants.items()},
+            "variant_relative": {str(k): v for k, v in self.relative.items()},
+            "last_variant": self.last_variant,
+        }
 
     def restore(self, state: dict) -> None:
         """Continue from :meth:`state`."""
@@ -178,3 +229,8 @@ class StepControl:
         self.target = state["h_target"]
         if "sizes" in state:
             self.sizes = np.array(state["sizes"], float)
+        self.constants = {int(k): float(v) for k, v in state.get("variant_constants", {}).items()}
+        self.relative = {
+            int(k): [float(r), float(a)] for k, (r, a) in state.get("variant_relative", {}).items()
+        }
+        self.last_variant = int(state.get("last_variant", 0))

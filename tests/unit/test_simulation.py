@@ -118,6 +118,33 @@ def test_while_modes_grow_errors_are_weighed_against_the_pattern():
     assert worst == 0 and norm_p > 1 > norm
 
 
+def test_a_variant_is_offered_the_steps_its_own_error_allows_for_a_while():
+    import math
+
+    from ngorgano.runs.stepcontrol import VARIANT_MEMORY, StepControl
+    from ngorgano.spec.case import TimeSettings
+
+    steps = StepControl(TimeSettings(t_end=1.0, rtol=1e-3, atol=1e-6), 0.1, (None,))
+    assert steps.reach(1) == math.inf  # nothing to go by
+    steps.tried(0, 0.02, 0.25)  # the default: c0 = 625
+    steps.accepted(0.02, 0.25)
+    steps.tried(1, 0.04, 2.0)  # the variant: c1 = 1250, twice the default's
+    steps.rejected(0.04, 2.0)
+    assert steps.relative == {1: [2.0, 0.0]}
+    steps.tried(0, 0.02, 0.36)  # the default again: c0 = 900
+    steps.accepted(0.02, 0.36)
+    assert steps.reach(0) == math.inf  # the variant of the last attempt: its target is its own
+    assert steps.reach(1) == pytest.approx(1 / math.sqrt(2.0 * 900))  # predicted norm 1
+    for _ in range(VARIANT_MEMORY - 2):  # the memory holds for VARIANT_MEMORY accepted steps
+        steps.accepted(0.02, 0.36)
+    assert steps.reach(1) < math.inf
+    steps.accepted(0.02, 0.36)  # forgotten: the variant may try again
+    assert steps.reach(1) == math.inf
+    again = StepControl(TimeSettings(t_end=1.0, rtol=1e-3, atol=1e-6), 0.1, (None,))
+    again.restore(steps.state())  # a checkpoint keeps the memory
+    assert (again.constants, again.relative, again.last_variant) == (steps.constants, steps.relative, 0)
+
+
 def test_a_run_holds_the_blas_libraries_to_its_thread_count_and_restores_them():
     import ngsolve  # noqa: F401 - its OpenBLAS and scipy's: loaded before the limit below
     import scipy.linalg  # noqa: F401
