@@ -81,7 +81,11 @@ def q_grid(q_max: float, length: float, n_per_decade: int = 4) -> np.ndarray:
 
 
 def growth_rates(
-    jac: np.ndarray, D: np.ndarray, q: np.ndarray, blocks: list[np.ndarray] | None = None
+    jac: np.ndarray,
+    D: np.ndarray,
+    q: np.ndarray,
+    blocks: list[np.ndarray] | None = None,
+    floor: np.ndarray | None = None,
 ) -> np.ndarray:
     r"""Largest real part of the eigenvalues of :math:`J_v - q\,\mathrm{diag}(D)`.
 
@@ -92,12 +96,23 @@ def growth_rates(
     D
         (ns,) diffusivities.
     q
-        (nq,) squared wavenumbers.
+        (nq,) squared wavenumbers, the same at every vertex, or (nv, nq), each vertex its own.
     blocks
         The strongly connected components of J's pattern
         (:attr:`~ngorgano.numerics.discretization.VertexKinetics.blocks`): J and the shifted
         matrix are block triangular, so their eigenvalues are those of the diagonal blocks
         (for ``limb_network`` one of 11 species and four single ones instead of one of 15).
+    floor
+        (nv,) rates that matter to the caller: where Gershgorin's discs (rows and columns)
+        put every eigenvalue's real part below the vertex's floor,
+
+        .. math:: \min\Big(\max_i \big(J_{ii} - qD_i + \textstyle\sum_{j\ne i}|J_{ij}|\big),
+                  \max_i \big(J_{ii} - qD_i + \textstyle\sum_{j\ne i}|J_{ji}|\big)\Big)
+                  < \mathrm{floor}_v,
+
+        that bound is returned instead of the rate (three or more species: the eigenvalue
+        solves are skipped there; on ``limb_patterning`` about 90% of them, the fast
+        diffusion of large wavenumbers).
 
     Returns
     -------
@@ -105,19 +120,31 @@ def growth_rates(
     eigenvalue solve.
     """
     if blocks is not None and len(blocks) > 1:
-        return np.max([growth_rates(jac[:, b][:, :, b], D[b], q) for b in blocks], axis=0)
+        return np.max([growth_rates(jac[:, b][:, :, b], D[b], q, floor=floor) for b in blocks], axis=0)
     nv, ns, _ = jac.shape
+    q = q[None, :] if q.ndim == 1 else q
     if ns == 1:
-        return jac[:, 0, 0][:, None] - q[None, :] * D[0]
+        return jac[:, 0, 0][:, None] - q * D[0]
     if ns == 2:
-        a = jac[:, 0, 0][:, None] - q[None, :] * D[0]
-        d = jac[:, 1, 1][:, None] - q[None, :] * D[1]
+        a = jac[:, 0, 0][:, None] - q * D[0]
+        d = jac[:, 1, 1][:, None] - q * D[1]
         bc = (jac[:, 0, 1] * jac[:, 1, 0])[:, None]
         half = 0.5 * (a + d)
         disc = 0.25 * (a - d) ** 2 + bc
         return half + np.sqrt(np.maximum(disc, 0.0))
-    shifted = jac[:, None, :, :] - (q[:, None] * D[None, :])[None, :, :, None] * np.eye(ns)
-    return np.linalg.eigvals(shifted).real.max(axis=-1)
+    shifted = jac[:, None, :, :] - (q[:, :, None] * D)[:, :, :, None] * np.eye(ns)
+    if floor is None:
+        return np.linalg.eigvals(shifted).real.max(axis=-1)
+    diag = np.einsum("vii->vi", jac)
+    centres = diag[:, None, :] - q[:, :, None] * D  # (nv, nq, ns)
+    size = np.abs(jac)
+    rows, columns = size.sum(axis=2) - np.abs(diag), size.sum(axis=1) - np.abs(diag)
+    out = np.minimum((centres + rows[:, None, :]).max(axis=-1), (centres + columns[:, None, :]).max(axis=-1))
+    margin = 1e-10 * size.max(axis=(1, 2))  # rounding: a rate at the floor is solved for
+    solve = ~(out < (np.asarray(floor, float) - margin)[:, None])
+    if solve.any():
+        out[solve] = np.linalg.eigvals(shifted[solve]).real.max(axis=-1)
+    return out
 
 
 def fastest_modes(
@@ -129,20 +156,20 @@ def fastest_modes(
     With ``refine`` > 0 each vertex's maximum is then searched again on a grid of that many
     points between the neighbours of the best grid point.
     """
-    rates = growth_rates(jac, D, q, blocks)
+    first = growth_rates(jac, D, q[:1], blocks)  # a vertex's fastest mode is at least this fast
+    rates = np.concatenate([first, growth_rates(jac, D, q[1:], blocks, floor=first[:, 0])], axis=1)
     best = rates.argmax(axis=1)
     sigma = rates[np.arange(len(best)), best]
     q_best = q[best]
     if refine and len(q) > 2:
         lo = q[np.maximum(best - 1, 0)]
         hi = q[np.minimum(best + 1, len(q) - 1)]
-        s = np.linspace(0.0, 1.0, refine)
-        for v in range(len(best)):
-            fine = lo[v] + (hi[v] - lo[v]) * s
-            r = growth_rates(jac[v : v + 1], D, fine, blocks)[0]
-            k = int(r.argmax())
-            if r[k] > sigma[v]:
-                sigma[v], q_best[v] = r[k], fine[k]
+        fine = lo[:, None] + (hi - lo)[:, None] * np.linspace(0.0, 1.0, refine)[None, :]
+        r = growth_rates(jac, D, fine, blocks, floor=sigma)
+        k = r.argmax(axis=1)
+        r_best, q_fine = r[np.arange(len(k)), k], fine[np.arange(len(k)), k]
+        better = r_best > sigma
+        sigma[better], q_best[better] = r_best[better], q_fine[better]
     return sigma, q_best
 
 
@@ -170,6 +197,8 @@ class ModeLimiter:
         self.sigma_max = -math.inf  # fastest local growth rate of the last analysis
         self._top: tuple[np.ndarray, ...] | None = None
         self._cache: dict[tuple[float, int], bool] = {}
+        #: the answers of :meth:`limit` since the last analysis
+        self._limits: dict[tuple, tuple[float, int]] = {}
 
     def _stale(self, u: np.ndarray) -> bool:
         ref = self._reference
@@ -183,7 +212,7 @@ class ModeLimiter:
         """Local growth rates of the state ``u`` (vertex Jacobians, their fastest modes)."""
         kin = self.scheme.kinetics
         self._reference = u.copy()
-        self._cache = {}
+        self._cache, self._limits = {}, {}
         if kin.empty:
             self.sigma_max, self._top = -math.inf, None
             return
@@ -234,7 +263,8 @@ class ModeLimiter:
         if ok and variant:  # stable for every wavenumber, at the fastest and the stiffest vertices
             both = np.concatenate([jac, stiff])
             nq, nb, ns = len(self.q), len(both), len(D)
-            rates = growth_rates(both, D, self.q, self.scheme.kinetics.blocks)  # (nb, nq)
+            # (nb, nq); only the growing ones count below, max(rate, 0)
+            rates = growth_rates(both, D, self.q, self.scheme.kinetics.blocks, floor=np.zeros(nb))
             amp = scheme.amplification(
                 h, np.repeat(both, nq, axis=0), np.tile(self.q[:, None] * D[None, :], (nb, 1)), variant
             )
@@ -257,13 +287,19 @@ class ModeLimiter:
             self.analyse(t, u)
         if not self.growing() or self.resolves(h, 0):
             return h, 0
+        variants = range(len(self.scheme.variants))
+        reaches = tuple(math.inf if reach is None else reach(v) for v in variants)
+        key = (h, ladder, reaches)
+        if key in self._limits:  # the same question since the last analysis
+            return self._limits[key]
         best, choice = 0.0, 0
-        for variant in range(len(self.scheme.variants)):
-            step, longest = h, math.inf if reach is None else reach(variant)
+        for variant, longest in zip(variants, reaches, strict=True):
+            step = h
             while (step > longest or not self.resolves(step, variant)) and step * self.sigma_max > 1e-6:
                 step /= ladder
             if step > best * (1 + 1e-12):
                 best, choice = step, variant
+        self._limits[key] = (best, choice)
         return best, choice
 
     # ------------------------------------------------------------------ checkpoints
@@ -284,4 +320,4 @@ class ModeLimiter:
         self.sigma_max = float(state["sigma_max"])
         keys = ("top_jac", "top_sigma", "top_q", "stiff_jac")
         self._top = tuple(np.array(state[k]) for k in keys) if "top_jac" in state else None
-        self._cache = {}
+        self._cache, self._limits = {}, {}

@@ -162,6 +162,12 @@ class Simulation:
         #: per species the vertices of its domain, (ns, nv), and how many they are
         self._live = self.disc.species_mass > 0
         self._active_count = self._live.sum(axis=1).astype(float)
+        #: the same as indices (a view where the species lives everywhere, None where nowhere)
+        self._live_index = [
+            slice(None) if live.all() else (np.flatnonzero(live) if live.any() else None)
+            for live in self._live
+        ]
+        self._start_stats: tuple = (None, None)
 
     def measure(self, quality: np.ndarray | None = None) -> None:
         """Volume, boundary area and worst element quality of the current mesh."""
@@ -249,13 +255,25 @@ class Simulation:
         grows, is weighed against its level as before)."""
         if self.limiter is None or not self.limiter.growing():
             return None
+        if self._start_stats[0] is not self.u:  # the step's start: the same for every attempt
+            self._start_stats = (self.u, self._range_stats(self.u))
+        start = self._start_stats[1]
+        end = self._range_stats(u_new)
         out = np.zeros(len(self.names))
-        for i, live in enumerate(self._live):
-            start, end = self.u[i, live], u_new[i, live]
-            if len(start):
-                drift = abs(float(end.mean() - start.mean())) / (h * self.limiter.sigma_max)
-                floor = PATTERN_FLOOR * max(np.abs(start).max(), np.abs(end).max())
-                out[i] = max(np.ptp(start), np.ptp(end), floor, drift)
+        for i, live in enumerate(self._live_index):
+            if live is not None:
+                drift = abs(end[i, 0] - start[i, 0]) / (h * self.limiter.sigma_max)
+                floor = PATTERN_FLOOR * max(start[i, 2], end[i, 2])
+                out[i] = max(start[i, 1], end[i, 1], floor, drift)
+        return out
+
+    def _range_stats(self, u: np.ndarray) -> np.ndarray:
+        """Per species over its domain: mean, range and largest |value|, (ns, 3)."""
+        out = np.zeros((len(self.names), 3))
+        for i, live in enumerate(self._live_index):
+            if live is not None:
+                row = u[i, live]
+                out[i] = float(row.mean()), float(np.ptp(row)), float(np.abs(row).max())
         return out
 
     def _loop(self) -> None:

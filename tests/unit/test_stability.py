@@ -26,6 +26,32 @@ def test_closed_forms_match_eigenvalues():
         np.testing.assert_allclose(got, want, rtol=1e-12, atol=1e-12)
 
 
+def test_a_floor_skips_only_the_rates_gershgorin_puts_below_it():
+    rng = np.random.default_rng(3)
+    jac = rng.normal(size=(200, 4, 4)) * np.array([1.0, 3.0, 0.3, 1.0])  # rows of different scale
+    D = np.array([1.0, 0.5, 0.0, 2.0])  # one species that does not diffuse
+    q = np.concatenate([[0.0], np.geomspace(0.1, 1e3, 12)])
+    exact = growth_rates(jac, D, q)
+    floor = exact[:, 0]
+    rates = growth_rates(jac, D, q, floor=floor)
+    solved = rates == exact
+    assert 0.3 < solved.mean() < 1.0  # the wavenumbers diffusion makes decay are skipped
+    assert (rates[~solved] >= exact[~solved]).all()  # an upper bound where skipped,
+    assert (rates[~solved] < floor[:, None].repeat(len(q), 1)[~solved]).all()  # below the floor
+    # so the fastest modes are those of the full solves, bit for bit
+    best = exact.argmax(axis=1)
+    want_sigma, want_q = exact.max(axis=1), q[best]
+    lo, hi = q[np.maximum(best - 1, 0)], q[np.minimum(best + 1, len(q) - 1)]
+    fine = lo[:, None] + (hi - lo)[:, None] * np.linspace(0.0, 1.0, 9)[None, :]
+    r = growth_rates(jac, D, fine)
+    k = r.argmax(axis=1)
+    better = r[np.arange(len(k)), k] > want_sigma
+    want_sigma[better], want_q[better] = r[np.arange(len(k)), k][better], fine[np.arange(len(k)), k][better]
+    assert better.any()
+    sigma, q_best = fastest_modes(jac, D, q, refine=9)
+    assert np.array_equal(sigma, want_sigma) and np.array_equal(q_best, want_q)
+
+
 def test_fastest_mode_of_the_ligand_receptor_kinetics():
     # d = 20: σ*/γ = 0.2632 at q* = 0.2368 (J/γ with D_R = 1)
     sigma, q = fastest_modes(LR[None], np.array([1.0, 20.0]), np.geomspace(1e-3, 10, 30), refine=401)
