@@ -69,6 +69,8 @@ REFRESH_STABLE = 0.25
 SAMPLE = 512
 #: vertices whose fastest mode is checked against the scheme (the fastest ones)
 TOP_VERTICES = 16
+#: steps of the ladder whose rate test is one batched solve (see :meth:`ModeLimiter.limit`)
+WALK = 8
 
 
 def q_grid(q_max: float, length: float, n_per_decade: int = 4) -> np.ndarray:
@@ -197,8 +199,10 @@ class ModeLimiter:
         self.sigma_max = -math.inf  # fastest local growth rate of the last analysis
         self._top: tuple[np.ndarray, ...] | None = None
         self._cache: dict[tuple[float, int], bool] = {}
-        #: the answers of :meth:`limit` since the last analysis
+        #: the answers of :meth:`limit` since the last analysis, and of its rate and stability tests
         self._limits: dict[tuple, tuple[float, int]] = {}
+        self._followed: dict[tuple[float, int], bool] = {}
+        self._rates: np.ndarray | None = None
 
     def _stale(self, u: np.ndarray) -> bool:
         ref = self._reference
@@ -212,7 +216,7 @@ class ModeLimiter:
         """Local growth rates of the state ``u`` (vertex Jacobians, their fastest modes)."""
         kin = self.scheme.kinetics
         self._reference = u.copy()
-        self._cache, self._limits = {}, {}
+        self._cache, self._limits, self._followed, self._rates = {}, {}, {}, None
         if kin.empty:
             self.sigma_max, self._top = -math.inf, None
             return
@@ -244,13 +248,24 @@ class ModeLimiter:
         """Does a step ``h`` of the scheme's ``variant`` follow every checked growing mode to
         :data:`RATE_ACCURACY` and amplify no mode more than it grows?"""
         key = (h, variant)
-        if key in self._cache:
-            return self._cache[key]
-        jac, sigma, q, stiff = self._top
+        if key not in self._cache:
+            if key not in self._followed:
+                self._follow([h], variant)
+            self._cache[key] = self._followed[key] and (not variant or self._stable(h, variant))
+        return self._cache[key]
+
+    def _follow(self, steps: list[float], variant: int) -> None:
+        """Do steps of the scheme's ``variant`` follow every checked growing mode's rate to
+        :data:`RATE_ACCURACY`? One batched solve for all of ``steps``; the answers go to
+        ``self._followed``."""
+        jac, sigma, q, _ = self._top
         grows = sigma > 0
         jac, sigma, q = jac[grows], sigma[grows], q[grows]
-        scheme, D = self.scheme, self.D
-        mu = np.linalg.eigvals(scheme.amplification(h, jac, q[:, None] * D[None, :], variant))
+        n, k = len(sigma), len(steps)
+        h = np.repeat(np.array(steps), n)  # step by step, each with every checked mode
+        sigma = np.tile(sigma, k)
+        qd = np.tile(q[:, None] * self.D[None, :], (k, 1))
+        mu = np.linalg.eigvals(self.scheme.amplification(h, np.tile(jac, (k, 1, 1)), qd, variant))
         # the eigenvalue that continues the growing mode: the one closest to exp(h*sigma)
         with np.errstate(over="ignore"):  # a blow-up: no eigenvalue continues it (all equally far)
             exact = np.exp(h * sigma)
@@ -258,21 +273,44 @@ class ModeLimiter:
         modulus = np.abs(mu[np.arange(len(pick)), pick])
         with np.errstate(divide="ignore"):
             err = np.abs(np.log(modulus) - h * sigma)
+        slack = RATE_ACCURACY * np.array(steps) * self.sigma_max
+        ok = (err.reshape(k, n) <= slack[:, None]).all(axis=1)
+        self._followed.update(((step, variant), bool(o)) for step, o in zip(steps, ok.tolist(), strict=True))
+
+    def _stable(self, h: float, variant: int) -> bool:
+        """Does a step ``h`` of the scheme's ``variant`` amplify no mode, at any wavenumber, at
+        the fastest and the stiffest vertices, more than it grows (to the rate's slack)?"""
+        jac, sigma, _, stiff = self._top
+        D = self.D
+        both = np.concatenate([jac[sigma > 0], stiff])
+        nq, nb, ns = len(self.q), len(both), len(D)
+        if self._rates is None:  # (nb, nq); only the growing ones count below, max(rate, 0)
+            self._rates = growth_rates(both, D, self.q, self.scheme.kinetics.blocks, floor=np.zeros(nb))
+        amp = self.scheme.amplification(
+            h, np.repeat(both, nq, axis=0), np.tile(self.q[:, None] * D[None, :], (nb, 1)), variant
+        )
+        rho = np.abs(np.linalg.eigvals(amp.reshape(-1, ns, ns))).max(axis=1)
         slack = RATE_ACCURACY * h * self.sigma_max
-        ok = bool((err <= slack).all())
-        if ok and variant:  # stable for every wavenumber, at the fastest and the stiffest vertices
-            both = np.concatenate([jac, stiff])
-            nq, nb, ns = len(self.q), len(both), len(D)
-            # (nb, nq); only the growing ones count below, max(rate, 0)
-            rates = growth_rates(both, D, self.q, self.scheme.kinetics.blocks, floor=np.zeros(nb))
-            amp = scheme.amplification(
-                h, np.repeat(both, nq, axis=0), np.tile(self.q[:, None] * D[None, :], (nb, 1)), variant
-            )
-            rho = np.abs(np.linalg.eigvals(amp.reshape(-1, ns, ns))).max(axis=1)
-            bound = np.exp(h * np.maximum(rates.ravel(), 0.0) + slack)
-            ok = bool((rho <= bound).all())
-        self._cache[key] = ok
-        return ok
+        bound = np.exp(h * np.maximum(self._rates.ravel(), 0.0) + slack)
+        return bool((rho <= bound).all())
+
+    def _walk(self, h: float, variant: int, longest: float, ladder: float) -> float:
+        """The first of the steps ``h, h/ladder, h/ladder**2, ...`` that is at most ``longest``
+        and resolves the growing modes with the scheme's ``variant``, or the first at which
+        ``step * sigma_max`` is down to 1e-6. The rate test runs on :data:`WALK` steps at a
+        time."""
+        step = h
+        while True:
+            rungs = [step]
+            while len(rungs) < WALK and rungs[-1] * self.sigma_max > 1e-6:
+                rungs.append(rungs[-1] / ladder)
+            todo = [r for r in rungs if r <= longest and (r, variant) not in self._followed]
+            if todo:
+                self._follow(todo, variant)
+            for r in rungs:
+                if (r <= longest and self.resolves(r, variant)) or r * self.sigma_max <= 1e-6:
+                    return r
+            step = rungs[-1] / ladder
 
     def limit(
         self, t: float, u: np.ndarray, h: float, ladder: float, reach: Callable[[int], float] | None = None
@@ -294,9 +332,7 @@ class ModeLimiter:
             return self._limits[key]
         best, choice = 0.0, 0
         for variant, longest in zip(variants, reaches, strict=True):
-            step = h
-            while (step > longest or not self.resolves(step, variant)) and step * self.sigma_max > 1e-6:
-                step /= ladder
+            step = self._walk(h, variant, longest, ladder)
             if step > best * (1 + 1e-12):
                 best, choice = step, variant
         self._limits[key] = (best, choice)
@@ -320,4 +356,4 @@ class ModeLimiter:
         self.sigma_max = float(state["sigma_max"])
         keys = ("top_jac", "top_sigma", "top_q", "stiff_jac")
         self._top = tuple(np.array(state[k]) for k in keys) if "top_jac" in state else None
-        self._cache, self._limits = {}, {}
+        self._cache, self._limits, self._followed, self._rates = {}, {}, {}, None

@@ -215,14 +215,16 @@ class Scheme(ABC):
     variants: tuple = (None,)
     variant = 0
 
-    def amplification(self, h: float, jac: np.ndarray, qd: np.ndarray, variant: int = 0) -> np.ndarray | None:
+    def amplification(
+        self, h: float | np.ndarray, jac: np.ndarray, qd: np.ndarray, variant: int = 0
+    ) -> np.ndarray | None:
         r"""One-step amplification matrices of frozen-coefficient modes, or ``None``.
 
         A mode :math:`\hat u\,\phi` with :math:`K\phi = q M_L \phi` evolves by
         :math:`\dot{\hat u} = (J - q\,\mathrm{diag}(D))\hat u`; one step of the scheme
         maps :math:`\hat u` to :math:`\mathcal M(h)\hat u`. ``jac`` is (k, ns, ns), ``qd``
-        is (k, ns) with rows :math:`q D`; the result is (k, ns, ns) for the parameter set
-        ``variants[variant]``. Used by the step
+        is (k, ns) with rows :math:`q D`, ``h`` one step or (k,), one per row; the result is
+        (k, ns, ns) for the parameter set ``variants[variant]``. Used by the step
         control to keep growing modes accurate (:mod:`ngorgano.numerics.stability`).
         """
         return None
@@ -580,12 +582,20 @@ class ROS2(Scheme):
 
     moving = True
 
-    def amplification(self, h: float, jac: np.ndarray, qd: np.ndarray, variant: int = 0) -> np.ndarray:
+    def amplification(
+        self, h: float | np.ndarray, jac: np.ndarray, qd: np.ndarray, variant: int = 0
+    ) -> np.ndarray:
         eye = np.eye(jac.shape[-1])
-        gh = self.variants[variant] * h
+        if np.ndim(h):  # a step per row
+            gh = self.variants[variant] * h
+            w_ladder = np.array([_ladder_ceil(g) for g in gh.tolist()])[:, None]
+            gh, h = gh[:, None, None], h[:, None, None]
+        else:
+            gh = self.variants[variant] * h
+            w_ladder = _ladder_ceil(gh)
         a = jac - qd[:, :, None] * eye
         w_reaction = eye - gh * jac
-        w_diffusion = 1.0 + _ladder_ceil(gh) * qd  # diagonal
+        w_diffusion = 1.0 + w_ladder * qd  # diagonal
 
         def w_solve(rhs):
             if self.coupled is not None:
@@ -634,8 +644,13 @@ class IMEXEuler(_MilneEstimate):
 
     moving = True
 
-    def amplification(self, h: float, jac: np.ndarray, qd: np.ndarray, variant: int = 0) -> np.ndarray:
+    def amplification(
+        self, h: float | np.ndarray, jac: np.ndarray, qd: np.ndarray, variant: int = 0
+    ) -> np.ndarray:
         eye = np.eye(jac.shape[-1])
+        if np.ndim(h):  # a step per row
+            h = np.reshape(h, (-1, 1))
+            return (eye + h[:, :, None] * jac) / (1.0 + h * qd)[:, :, None]
         return (eye + h * jac) / (1.0 + h * qd)[:, :, None]
 
     def step(self, t: float, h: float, u: np.ndarray, moved: Moved | None = None) -> StepResult:
@@ -672,8 +687,11 @@ class ImplicitEulerNewton(_MilneEstimate):
     max_iterations = 12
     tolerance = 1e-10
 
-    def amplification(self, h: float, jac: np.ndarray, qd: np.ndarray, variant: int = 0) -> np.ndarray:
+    def amplification(
+        self, h: float | np.ndarray, jac: np.ndarray, qd: np.ndarray, variant: int = 0
+    ) -> np.ndarray:
         eye = np.eye(jac.shape[-1])
+        h = np.reshape(h, (-1, 1, 1)) if np.ndim(h) else h
         return np.linalg.inv(eye - h * (jac - qd[:, :, None] * eye))
 
     def __init__(self, disc: Discretization, w: str = "auto", rtol: float = 1e-3):

@@ -105,6 +105,17 @@ def test_amplification_is_the_scheme_step_on_a_mode(scheme, w):
             out = sim.scheme.step(0.0, h, np.outer(hat, phi)).u
             amp = sim.scheme.amplification(h, LR[None], (q * D)[None], variant)[0]
             np.testing.assert_allclose(out, np.outer(amp @ hat, phi), atol=1e-9 * np.abs(out).max())
+    # a step per row: the same matrices, bit for bit, as one step at a time
+    rng = np.random.default_rng(0)
+    jac, qd = rng.normal(size=(6, 2, 2)), rng.uniform(0.0, 50.0, (6, 2))
+    steps = np.array([0.01, 0.2, 0.03, 1.0, 0.5, 0.011])
+    for variant in range(len(sim.scheme.variants)):
+        rows = sim.scheme.amplification(steps, jac, qd, variant)
+        one = [
+            sim.scheme.amplification(float(h), jac[i : i + 1], qd[i : i + 1], variant)[0]
+            for i, h in enumerate(steps)
+        ]
+        assert np.array_equal(rows, np.array(one))
 
 
 def test_ros2_amplification_is_its_stability_function():
