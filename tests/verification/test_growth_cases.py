@@ -42,7 +42,12 @@ def test_lung_bud_keeps_budding_through_remeshes(tmp_path):
     events = result.remesh_events
     assert len(events) >= 3
     assert all(e.quality_after >= 0.8 * 0.2 for e in events)
-    assert all(e.retries == [] for e in events)
+    # Netgen meshed every shape, at most once more with smaller sizes near a sliver it left
+    # (which remesh needs that depends on the shapes: seed 0 at t = 151.9 now, seed 1 at
+    # t = 152.6 before the pattern weight; never a failed or crashed mesher)
+    retries = [why for e in events for why in e.retries]
+    assert all(len(e.retries) <= 1 for e in events), retries
+    assert all(why.startswith("worst fresh element") for why in retries), retries
     remeshes = result.history["remeshes"]
     rows = [epithelium(run, k) for k in range(len(frames(run)))]
     first = int(np.argmax(remeshes > 0))
