@@ -198,9 +198,13 @@ class ModeLimiter:
         self._reference: np.ndarray | None = None
         self.sigma_max = -math.inf  # fastest local growth rate of the last analysis
         self._top: tuple[np.ndarray, ...] | None = None
-        self._cache: dict[tuple[float, int], bool] = {}
-        #: the answers of :meth:`limit` since the last analysis, and of its rate and stability tests
+        self._forget()
+
+    def _forget(self) -> None:
+        """Drop the answers that hold for one analysis only: of :meth:`limit`, of
+        :meth:`resolves` and of its rate test, and the rates its stability test compares with."""
         self._limits: dict[tuple, tuple[float, int]] = {}
+        self._cache: dict[tuple[float, int], bool] = {}
         self._followed: dict[tuple[float, int], bool] = {}
         self._rates: np.ndarray | None = None
 
@@ -216,7 +220,7 @@ class ModeLimiter:
         """Local growth rates of the state ``u`` (vertex Jacobians, their fastest modes)."""
         kin = self.scheme.kinetics
         self._reference = u.copy()
-        self._cache, self._limits, self._followed, self._rates = {}, {}, {}, None
+        self._forget()
         if kin.empty:
             self.sigma_max, self._top = -math.inf, None
             return
@@ -356,4 +360,4 @@ class ModeLimiter:
         self.sigma_max = float(state["sigma_max"])
         keys = ("top_jac", "top_sigma", "top_q", "stiff_jac")
         self._top = tuple(np.array(state[k]) for k in keys) if "top_jac" in state else None
-        self._cache, self._limits, self._followed, self._rates = {}, {}, {}, None
+        self._forget()

@@ -586,12 +586,11 @@ class ROS2(Scheme):
         self, h: float | np.ndarray, jac: np.ndarray, qd: np.ndarray, variant: int = 0
     ) -> np.ndarray:
         eye = np.eye(jac.shape[-1])
+        gh = self.variants[variant] * h
         if np.ndim(h):  # a step per row
-            gh = self.variants[variant] * h
             w_ladder = np.array([_ladder_ceil(g) for g in gh.tolist()])[:, None]
             gh, h = gh[:, None, None], h[:, None, None]
         else:
-            gh = self.variants[variant] * h
             w_ladder = _ladder_ceil(gh)
         a = jac - qd[:, :, None] * eye
         w_reaction = eye - gh * jac

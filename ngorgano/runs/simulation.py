@@ -159,13 +159,12 @@ class Simulation:
                 f"(growth.kind = '{case.growth.kind}'); use ros2 or imex"
             )
         self._orientation = np.sign(self.disc.signed_volumes)
-        #: per species the vertices of its domain, (ns, nv), and how many they are
-        self._live = self.disc.species_mass > 0
-        self._active_count = self._live.sum(axis=1).astype(float)
-        #: the same as indices (a view where the species lives everywhere, None where nowhere)
+        live = self.disc.species_mass > 0  # per species the vertices of its domain, (ns, nv)
+        #: per species how many vertices its domain has
+        self._active_count = live.sum(axis=1).astype(float)
+        #: per species its domain's vertices (a view where it lives everywhere, None where nowhere)
         self._live_index = [
-            slice(None) if live.all() else (np.flatnonzero(live) if live.any() else None)
-            for live in self._live
+            slice(None) if row.all() else (np.flatnonzero(row) if row.any() else None) for row in live
         ]
         self._start_stats: tuple = (None, None)
 
