@@ -753,6 +753,13 @@ def _with(dofs: np.ndarray, g: np.ndarray, n: int) -> np.ndarray:
     return x
 
 
+def _among(vertices: np.ndarray, members: np.ndarray, n: int) -> np.ndarray:
+    """Which of ``vertices`` are among ``members`` (indices below ``n``): a boolean per vertex."""
+    flags = np.zeros(n, bool)
+    flags[members] = True
+    return flags[vertices]
+
+
 def dependency_blocks(pattern: np.ndarray) -> list[np.ndarray]:
     """The strongly connected components of the graph "species i depends on species j"
     (``pattern[i, j]``), each after the components it depends on (Tarjan's algorithm).
@@ -875,7 +882,7 @@ class VertexKinetics:
         columns zero at the vertices outside its domain)."""
         jac = self.jacobian(t, u, vertices)
         for i, inactive in enumerate(self.disc.inactive):
-            where = inactive if vertices is None else np.isin(vertices, inactive)
+            where = inactive if vertices is None else _among(vertices, inactive, self.disc.nv)
             jac[where, i, :] = 0.0
             jac[where, :, i] = 0.0
         return jac
@@ -902,5 +909,5 @@ class VertexKinetics:
                 jac[i, j] += val if w is None else w * val
         for i, dofs in enumerate(self.masks):
             if len(dofs):
-                jac[i, :, dofs if vertices is None else np.isin(vertices, dofs)] = 0.0
+                jac[i, :, dofs if vertices is None else _among(vertices, dofs, self.disc.nv)] = 0.0
         return np.moveaxis(jac, 2, 0)

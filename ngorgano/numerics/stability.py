@@ -69,6 +69,10 @@ REFRESH_STABLE = 0.25
 SAMPLE = 512
 #: vertices whose fastest mode is checked against the scheme (the fastest ones)
 TOP_VERTICES = 16
+#: at least this many matrices to test before their eigenvalues' place is decided by the
+#: Routh-Hurwitz conditions (three or four species) instead of computed: fewer are as cheap
+#: in one batched eigenvalue call
+HURWITZ_BATCH = 64
 #: steps of the ladder whose rate test is one batched solve (see :meth:`ModeLimiter.limit`)
 WALK = 8
 
@@ -114,7 +118,12 @@ def growth_rates(
 
         that bound is returned instead of the rate (three or more species: the eigenvalue
         solves are skipped there; on ``limb_patterning`` about 90% of them, the fast
-        diffusion of large wavenumbers).
+        diffusion of large wavenumbers). With three or four species the Routh–Hurwitz
+        conditions then decide for the rest whether every eigenvalue lies left of the floor
+        (:func:`_hurwitz`); where they do, ``floor`` less a rounding margin is returned (on
+        ``complex_formation``, where nothing grows and binding's large off-diagonal entries
+        defeat the discs, all but a few of the solves). Where the rate is at or above the
+        floor, it is the eigenvalues' own.
 
     Returns
     -------
@@ -134,19 +143,73 @@ def growth_rates(
         half = 0.5 * (a + d)
         disc = 0.25 * (a - d) ** 2 + bc
         return half + np.sqrt(np.maximum(disc, 0.0))
-    shifted = jac[:, None, :, :] - (q[:, :, None] * D)[:, :, :, None] * np.eye(ns)
+    eye = np.eye(ns)
     if floor is None:
+        shifted = jac[:, None, :, :] - (q[:, :, None] * D)[:, :, :, None] * eye
         return np.linalg.eigvals(shifted).real.max(axis=-1)
     diag = np.einsum("vii->vi", jac)
-    centres = diag[:, None, :] - q[:, :, None] * D  # (nv, nq, ns)
+    q = np.broadcast_to(q, (nv, q.shape[1]))
     size = np.abs(jac)
     rows, columns = size.sum(axis=2) - np.abs(diag), size.sum(axis=1) - np.abs(diag)
-    out = np.minimum((centres + rows[:, None, :]).max(axis=-1), (centres + columns[:, None, :]).max(axis=-1))
+    by_rows = by_columns = None  # the discs' right ends, (nv, nq), species by species
+    for i in range(ns):
+        centre = diag[:, i, None] - q * D[i]
+        r, c = centre + rows[:, i, None], centre + columns[:, i, None]
+        by_rows = r if by_rows is None else np.maximum(by_rows, r)
+        by_columns = c if by_columns is None else np.maximum(by_columns, c)
+    out = np.minimum(by_rows, by_columns)
     margin = 1e-10 * size.max(axis=(1, 2))  # rounding: a rate at the floor is solved for
-    solve = ~(out < (np.asarray(floor, float) - margin)[:, None])
-    if solve.any():
-        out[solve] = np.linalg.eigvals(shifted[solve]).real.max(axis=-1)
+    below = np.asarray(floor, float) - margin
+    v, k = np.nonzero(~(out < below[:, None]))
+    if len(v) >= HURWITZ_BATCH and ns <= 4:  # Routh-Hurwitz: every eigenvalue left of the floor?
+        shift = (q[v, k, None] * D)[:, :, None] * eye
+        left = _hurwitz(jac[v] - shift - below[v, None, None] * eye)
+        out[v[left], k[left]] = below[v[left]]
+        v, k = v[~left], k[~left]
+    if len(v):
+        out[v, k] = np.linalg.eigvals(jac[v] - (q[v, k, None] * D)[:, :, None] * eye).real.max(axis=-1)
     return out
+
+
+def _hurwitz(a: np.ndarray) -> np.ndarray:
+    r"""Which of the (m, n, n) matrices, n = 3 or 4, have all eigenvalues in the open left
+    half-plane: the Routh–Hurwitz conditions on the characteristic polynomial
+    :math:`\lambda^n + c_1\lambda^{n-1} + \dots + c_n`, :math:`c_k = (-1)^k E_k` with
+    :math:`E_k` the sum of the principal k×k minors,
+
+    .. math:: n = 3:\ c_1, c_3 > 0,\ c_1c_2 > c_3; \qquad
+              n = 4:\ c_1, c_2, c_3, c_4 > 0,\ c_1c_2c_3 > c_3^2 + c_1^2c_4,
+
+    the last inequality with a relative margin of 1e-12 against rounding (a matrix at the
+    edge counts as not stable: its eigenvalues are computed instead)."""
+    n = a.shape[-1]
+    i, j = np.triu_indices(n, 1)
+    c1 = -np.einsum("mii->m", a)
+    c2 = (a[:, i, i] * a[:, j, j] - a[:, i, j] * a[:, j, i]).sum(axis=1)
+    tol = 1e-12
+    if n == 3:
+        c3 = -_det3(a)
+        lhs, rhs = c1 * c2, c3
+        stable = (c1 > 0) & (c3 > 0)
+    else:
+        triples = np.array([[0, 1, 2], [0, 1, 3], [0, 2, 3], [1, 2, 3]])
+        c3 = -_det3(a[:, triples[:, :, None], triples[:, None, :]]).sum(axis=1)
+        # det by the first row's cofactors: the minors of rows 1-3 without column k
+        rest = triples[::-1]  # the columns without column k, k = 0..3
+        minors = _det3(a[:, 1:][:, :, rest].transpose(0, 2, 1, 3))  # rows 1-3, without column k
+        c4 = (a[:, 0, :] * minors * np.array([1.0, -1.0, 1.0, -1.0])).sum(axis=1)
+        lhs, rhs = c1 * c2 * c3, c3**2 + c1**2 * c4
+        stable = (c1 > 0) & (c2 > 0) & (c3 > 0) & (c4 > 0)
+    return stable & (lhs - rhs > tol * (np.abs(lhs) + np.abs(rhs)))
+
+
+def _det3(b: np.ndarray) -> np.ndarray:
+    """Determinants of (..., 3, 3) matrices (the rule of Sarrus)."""
+    return (
+        b[..., 0, 0] * (b[..., 1, 1] * b[..., 2, 2] - b[..., 1, 2] * b[..., 2, 1])
+        - b[..., 0, 1] * (b[..., 1, 0] * b[..., 2, 2] - b[..., 1, 2] * b[..., 2, 0])
+        + b[..., 0, 2] * (b[..., 1, 0] * b[..., 2, 1] - b[..., 1, 1] * b[..., 2, 0])
+    )
 
 
 def fastest_modes(
@@ -158,20 +221,43 @@ def fastest_modes(
     With ``refine`` > 0 each vertex's maximum is then searched again on a grid of that many
     points between the neighbours of the best grid point.
     """
+    sigma, best = _grid_modes(jac, D, q, blocks)
+    if refine:
+        return _refined(jac, D, q, sigma, best, refine, blocks)
+    return sigma, q[best]
+
+
+def _grid_modes(
+    jac: np.ndarray, D: np.ndarray, q: np.ndarray, blocks: list[np.ndarray] | None
+) -> tuple[np.ndarray, np.ndarray]:
+    """Per vertex, the largest growth rate on the grid ``q`` and its index."""
     first = growth_rates(jac, D, q[:1], blocks)  # a vertex's fastest mode is at least this fast
     rates = np.concatenate([first, growth_rates(jac, D, q[1:], blocks, floor=first[:, 0])], axis=1)
     best = rates.argmax(axis=1)
-    sigma = rates[np.arange(len(best)), best]
-    q_best = q[best]
-    if refine and len(q) > 2:
-        lo = q[np.maximum(best - 1, 0)]
-        hi = q[np.minimum(best + 1, len(q) - 1)]
-        fine = lo[:, None] + (hi - lo)[:, None] * np.linspace(0.0, 1.0, refine)[None, :]
-        r = growth_rates(jac, D, fine, blocks, floor=sigma)
-        k = r.argmax(axis=1)
-        r_best, q_fine = r[np.arange(len(k)), k], fine[np.arange(len(k)), k]
-        better = r_best > sigma
-        sigma[better], q_best[better] = r_best[better], q_fine[better]
+    return rates[np.arange(len(best)), best], best
+
+
+def _refined(
+    jac: np.ndarray,
+    D: np.ndarray,
+    q: np.ndarray,
+    sigma: np.ndarray,
+    best: np.ndarray,
+    refine: int,
+    blocks: list[np.ndarray] | None,
+) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`fastest_modes`' refinement of the grid's best rates ``sigma`` at ``q[best]``."""
+    sigma, q_best = sigma.copy(), q[best]
+    if len(q) <= 2:
+        return sigma, q_best
+    lo = q[np.maximum(best - 1, 0)]
+    hi = q[np.minimum(best + 1, len(q) - 1)]
+    fine = lo[:, None] + (hi - lo)[:, None] * np.linspace(0.0, 1.0, refine)[None, :]
+    r = growth_rates(jac, D, fine, blocks, floor=sigma)
+    k = r.argmax(axis=1)
+    r_best, q_fine = r[np.arange(len(k)), k], fine[np.arange(len(k)), k]
+    better = r_best > sigma
+    sigma[better], q_best[better] = r_best[better], q_fine[better]
     return sigma, q_best
 
 
@@ -212,7 +298,7 @@ class ModeLimiter:
         ref = self._reference
         if ref is None or ref.shape != u.shape:
             return True
-        scale = np.abs(ref).max(axis=1) + 1e-300
+        scale = self._scale
         change = REFRESH_CHANGE if self.growing() else REFRESH_STABLE
         return bool((np.abs(u - ref).max(axis=1) > change * scale).any())
 
@@ -220,6 +306,7 @@ class ModeLimiter:
         """Local growth rates of the state ``u`` (vertex Jacobians, their fastest modes)."""
         kin = self.scheme.kinetics
         self._reference = u.copy()
+        self._scale = np.abs(u).max(axis=1) + 1e-300  # what the state's change is measured by
         self._forget()
         if kin.empty:
             self.sigma_max, self._top = -math.inf, None
@@ -236,13 +323,14 @@ class ModeLimiter:
             jac = kin.live_jacobian(t, u)
         jac[~np.isfinite(jac)] = 0.0
         blocks = kin.blocks
-        sigma, _ = fastest_modes(jac, self.D, self.q, blocks=blocks)
+        sigma, best = _grid_modes(jac, self.D, self.q, blocks)
         order = np.argsort(sigma)[::-1][:TOP_VERTICES]
-        top_sigma, top_q = fastest_modes(jac[order], self.D, self.q, refine=17, blocks=blocks)
+        top = jac[order]
+        top_sigma, top_q = _refined(top, self.D, self.q, sigma[order], best[order], 17, blocks)
         self.sigma_max = float(top_sigma.max())
         # the stiffest vertices too: a variant must not amplify their decaying modes
         stiff = np.argsort(np.abs(jac).sum(axis=(1, 2)))[::-1][:TOP_VERTICES]
-        self._top = (jac[order], top_sigma, top_q, jac[stiff])
+        self._top = (top, top_sigma, top_q, jac[stiff])
 
     def growing(self) -> bool:
         """Is there a mode that grows noticeably before ``t_end``?"""
@@ -357,6 +445,7 @@ class ModeLimiter:
         if "reference" not in state:
             return
         self._reference = np.array(state["reference"])
+        self._scale = np.abs(self._reference).max(axis=1) + 1e-300
         self.sigma_max = float(state["sigma_max"])
         keys = ("top_jac", "top_sigma", "top_q", "stiff_jac")
         self._top = tuple(np.array(state[k]) for k in keys) if "top_jac" in state else None

@@ -272,7 +272,8 @@ class Simulation:
         for i, live in enumerate(self._live_index):
             if live is not None:
                 row = u[i, live]
-                out[i] = float(row.mean()), float(np.ptp(row)), float(np.abs(row).max())
+                top, bottom = float(row.max()), float(row.min())
+                out[i] = float(row.mean()), top - bottom, max(top, -bottom)
         return out
 
     def _loop(self) -> None:

@@ -9,7 +9,7 @@ import pytest
 
 from ngorgano import Case, Simulation
 from ngorgano.linearization import laplacian_eigenvalues, stiffness_matrix
-from ngorgano.numerics.stability import RATE_ACCURACY, fastest_modes, growth_rates
+from ngorgano.numerics.stability import RATE_ACCURACY, _hurwitz, fastest_modes, growth_rates
 from ngorgano.numerics.steppers import _ladder_ceil
 
 LR = np.array([[0.8, 1.0], [-1.8, -1.0]])
@@ -26,7 +26,26 @@ def test_closed_forms_match_eigenvalues():
         np.testing.assert_allclose(got, want, rtol=1e-12, atol=1e-12)
 
 
-def test_a_floor_skips_only_the_rates_gershgorin_puts_below_it():
+def test_routh_hurwitz_tells_the_matrices_whose_eigenvalues_all_lie_left():
+    rng = np.random.default_rng(5)
+    for n in (3, 4):
+        a = rng.normal(size=(20000, n, n)) - rng.uniform(0.0, 3.0, (20000, 1, 1)) * np.eye(n)
+        a *= 10.0 ** rng.uniform(-3, 5, (20000, n, 1))  # rows of very different scale (binding)
+        abscissa = np.linalg.eigvals(a).real.max(axis=1)
+        left = _hurwitz(a)
+        assert 0.2 < left.mean() < 0.8
+        assert not left[abscissa >= 0].any()
+        assert left[abscissa < -1e-6 * np.abs(a).max(axis=(1, 2))].all()
+        # at the edge, a pair on the imaginary axis or a zero eigenvalue: not left
+        edge = np.zeros((2, n, n))
+        edge[:, 0, 1], edge[:, 1, 0] = 2.0, -2.0  # eigenvalues ±2i
+        edge[1, 0, 0] = edge[1, 1, 1] = -1.0  # -1 ± 2i, and zeros on the rest of the diagonal
+        for k in range(2, n):
+            edge[0, k, k] = -1.0
+        assert not _hurwitz(edge).any()
+
+
+def test_a_floor_skips_only_the_rates_below_it():
     rng = np.random.default_rng(3)
     jac = rng.normal(size=(200, 4, 4)) * np.array([1.0, 3.0, 0.3, 1.0])  # rows of different scale
     D = np.array([1.0, 0.5, 0.0, 2.0])  # one species that does not diffuse
@@ -35,8 +54,11 @@ def test_a_floor_skips_only_the_rates_gershgorin_puts_below_it():
     floor = exact[:, 0]
     rates = growth_rates(jac, D, q, floor=floor)
     solved = rates == exact
-    assert 0.3 < solved.mean() < 1.0  # the wavenumbers diffusion makes decay are skipped
-    assert (rates[~solved] >= exact[~solved]).all()  # an upper bound where skipped,
+    assert solved[exact >= floor[:, None]].all()  # every rate at or above the floor is solved for
+    assert 1 / len(q) < solved.mean() < 0.3  # most others are skipped (measured: 12% solved)
+    # Gershgorin's bound, or the floor less its margin where Routh-Hurwitz puts every
+    # eigenvalue left of it: an upper bound where skipped,
+    assert (rates[~solved] >= exact[~solved]).all()
     assert (rates[~solved] < floor[:, None].repeat(len(q), 1)[~solved]).all()  # below the floor
     # so the fastest modes are those of the full solves, bit for bit
     best = exact.argmax(axis=1)
