@@ -849,6 +849,8 @@ class VertexKinetics:
     def refresh(self) -> None:
         """Recompute the geometric weights (after the vertices moved)."""
         disc = self.disc
+        #: the last Jacobian at every vertex: its time, state and value (read-only)
+        self._last: tuple[float, np.ndarray, np.ndarray] | None = None
         self.weights: list[np.ndarray | None] = []
         for i, _, b in self.terms:
             if b is None:
@@ -878,9 +880,17 @@ class VertexKinetics:
         return out
 
     def live_jacobian(self, t: float, u: np.ndarray, vertices: np.ndarray | None = None) -> np.ndarray:
-        """:meth:`jacobian` with each species absent where it does not live (its rows and
-        columns zero at the vertices outside its domain)."""
-        jac = self.jacobian(t, u, vertices)
+        """:meth:`jacobian` of the state ``u`` (ns, nv), at ``vertices`` only if given, with
+        each species absent where it does not live (its rows and columns zero at the vertices
+        outside its domain). Taken from the last full Jacobian when that was of the same
+        ``t`` and ``u`` (the step's, see :meth:`~ngorgano.numerics.steppers.Scheme.prepare`)."""
+        last = self._last
+        if last is not None and last[0] == t and np.array_equal(last[1], u):
+            jac = last[2].copy() if vertices is None else last[2][vertices]
+        elif vertices is None:
+            jac = self.jacobian(t, u).copy()
+        else:
+            jac = self.jacobian(t, u[:, vertices], vertices)
         for i, inactive in enumerate(self.disc.inactive):
             where = inactive if vertices is None else _among(vertices, inactive, self.disc.nv)
             jac[where, i, :] = 0.0
@@ -892,7 +902,13 @@ class VertexKinetics:
         shape (nv, ns, ns); Dirichlet rows are zero.
 
         The array is a view of one stored species-major, (ns, ns, nv): each entry's values
-        over the vertices are contiguous, for the entry-wise reaction factor."""
+        over the vertices are contiguous, for the entry-wise reaction factor. At every vertex
+        it is read-only and kept: asked again for the same ``t`` and ``u`` (a rejected step's
+        retry, the step after the growing-mode analysis), it is not evaluated again."""
+        if vertices is None:
+            last = self._last
+            if last is not None and last[0] == t and np.array_equal(last[1], u):
+                return last[2]
         verts = slice(None) if vertices is None else vertices
         jac = np.zeros((self.ns, self.ns, u.shape[1]))
         if self.empty:
@@ -910,4 +926,8 @@ class VertexKinetics:
         for i, dofs in enumerate(self.masks):
             if len(dofs):
                 jac[i, :, dofs if vertices is None else _among(vertices, dofs, self.disc.nv)] = 0.0
-        return np.moveaxis(jac, 2, 0)
+        out = np.moveaxis(jac, 2, 0)
+        if vertices is None:
+            out.flags.writeable = False
+            self._last = (t, np.array(u, float), out)
+        return out

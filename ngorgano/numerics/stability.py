@@ -43,10 +43,14 @@ variants (ROS2: :math:`\gamma = 1 \pm 1/\sqrt2`); the limiter takes the one that
 larger step, a variant other than the default only if it amplifies no mode, at any
 wavenumber, at the fastest and at the stiffest vertices, more than that mode grows.
 
-Cost: one Jacobian evaluation and the rates on a grid of about 20 wavenumbers per vertex
-(closed forms for one and two species; for more, batched eigenvalues on at most
-:data:`SAMPLE` vertices), only when the state has changed by :data:`REFRESH_CHANGE` since
-the last analysis (:data:`REFRESH_STABLE` if nothing grew then). ``[time] resolve_instabilities = false`` switches the limiter off.
+Cost: the rates on a grid of about 20 wavenumbers per vertex (closed forms for one and two
+species; for more, batched eigenvalues on at most :data:`SAMPLE` vertices, most of them
+skipped by Gershgorin's discs and the Routh–Hurwitz conditions), only when the state has
+changed by :data:`REFRESH_CHANGE` since the last analysis (:data:`REFRESH_STABLE` if nothing
+grew then), and then only at the vertices whose state has moved by :data:`VERTEX_REFRESH`
+of that since their last evaluation. The Jacobian is the step's own, evaluated once before
+the step size is chosen (on a fixed mesh). ``[time] resolve_instabilities = false`` switches
+the limiter off.
 """
 
 from __future__ import annotations
@@ -67,6 +71,9 @@ REFRESH_STABLE = 0.25
 #: with three or more species (batched eigenvalue solves) at most this many vertices are
 #: analysed: an even sample and the extreme vertices of every species
 SAMPLE = 512
+#: between analyses a vertex keeps its rates until its state has moved by this fraction of
+#: the refresh threshold (REFRESH_CHANGE or REFRESH_STABLE) since they were computed
+VERTEX_REFRESH = 0.25
 #: vertices whose fastest mode is checked against the scheme (the fastest ones)
 TOP_VERTICES = 16
 #: at least this many matrices to test before their eigenvalues' place is decided by the
@@ -136,13 +143,14 @@ def growth_rates(
     q = q[None, :] if q.ndim == 1 else q
     if ns == 1:
         return jac[:, 0, 0][:, None] - q * D[0]
-    if ns == 2:
-        a = jac[:, 0, 0][:, None] - q * D[0]
-        d = jac[:, 1, 1][:, None] - q * D[1]
-        bc = (jac[:, 0, 1] * jac[:, 1, 0])[:, None]
-        half = 0.5 * (a + d)
-        disc = 0.25 * (a - d) ** 2 + bc
-        return half + np.sqrt(np.maximum(disc, 0.0))
+    if ns == 2:  # (a + d)/2 + sqrt(((a - d)/2)² + bc), a = J_11 - qD_1, d = J_22 - qD_2
+        half_gap = 0.5 * (jac[:, 0, 0] - jac[:, 1, 1])[:, None] - q * (0.5 * (D[0] - D[1]))
+        out = np.square(half_gap, out=half_gap)
+        out += (jac[:, 0, 1] * jac[:, 1, 0])[:, None]
+        np.sqrt(np.maximum(out, 0.0, out=out), out=out)
+        out += 0.5 * (jac[:, 0, 0] + jac[:, 1, 1])[:, None]
+        out -= q * (0.5 * (D[0] + D[1]))
+        return out
     eye = np.eye(ns)
     if floor is None:
         shifted = jac[:, None, :, :] - (q[:, :, None] * D)[:, :, :, None] * eye
@@ -183,7 +191,7 @@ def _hurwitz(a: np.ndarray) -> np.ndarray:
     the last inequality with a relative margin of 1e-12 against rounding (a matrix at the
     edge counts as not stable: its eigenvalues are computed instead)."""
     n = a.shape[-1]
-    i, j = np.triu_indices(n, 1)
+    i, j = _PAIRS[n]
     c1 = -np.einsum("mii->m", a)
     c2 = (a[:, i, i] * a[:, j, j] - a[:, i, j] * a[:, j, i]).sum(axis=1)
     tol = 1e-12
@@ -201,6 +209,35 @@ def _hurwitz(a: np.ndarray) -> np.ndarray:
         lhs, rhs = c1 * c2 * c3, c3**2 + c1**2 * c4
         stable = (c1 > 0) & (c2 > 0) & (c3 > 0) & (c4 > 0)
     return stable & (lhs - rhs > tol * (np.abs(lhs) + np.abs(rhs)))
+
+
+def eigenvalues(a: np.ndarray) -> np.ndarray:
+    r"""Eigenvalues of the real (..., n, n) matrices a, (..., n) complex: for n = 2 the
+    closed form
+
+    .. math:: \lambda_{1,2} = \tfrac{t}{2} \pm \sqrt{\tfrac{(a_{11} - a_{22})^2}{4} + a_{12}a_{21}},
+              \qquad t = a_{11} + a_{22},
+
+    the smaller real one as :math:`\det a/\lambda_1` (no cancellation), for larger n
+    LAPACK's (a batched call costs five to ten times the closed form on 2×2)."""
+    if a.shape[-1] != 2:
+        return np.linalg.eigvals(a)
+    p, b, c, d = a[..., 0, 0], a[..., 0, 1], a[..., 1, 0], a[..., 1, 1]
+    half = 0.5 * (p + d)
+    disc = 0.25 * (p - d) ** 2 + b * c
+    root = np.sqrt(np.abs(disc))
+    real = disc >= 0
+    big = half + np.copysign(root, half)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        small = np.where(big != 0, (p * d - b * c) / big, half - np.copysign(root, half))
+    out = np.empty(a.shape[:-1], complex)
+    out[..., 0] = np.where(real, big, half + 1j * root)
+    out[..., 1] = np.where(real, small, half - 1j * root)
+    return out
+
+
+#: the index pairs i < j of 3 × 3 and 4 × 4 matrices
+_PAIRS = {n: np.triu_indices(n, 1) for n in (3, 4)}
 
 
 def _det3(b: np.ndarray) -> np.ndarray:
@@ -231,8 +268,11 @@ def _grid_modes(
     jac: np.ndarray, D: np.ndarray, q: np.ndarray, blocks: list[np.ndarray] | None
 ) -> tuple[np.ndarray, np.ndarray]:
     """Per vertex, the largest growth rate on the grid ``q`` and its index."""
-    first = growth_rates(jac, D, q[:1], blocks)  # a vertex's fastest mode is at least this fast
-    rates = np.concatenate([first, growth_rates(jac, D, q[1:], blocks, floor=first[:, 0])], axis=1)
+    if jac.shape[1] <= 2:  # closed forms: no eigenvalue solves to skip
+        rates = growth_rates(jac, D, q, blocks)
+    else:
+        first = growth_rates(jac, D, q[:1], blocks)  # a vertex's fastest mode is at least this fast
+        rates = np.concatenate([first, growth_rates(jac, D, q[1:], blocks, floor=first[:, 0])], axis=1)
     best = rates.argmax(axis=1)
     return rates[np.arange(len(best)), best], best
 
@@ -261,6 +301,15 @@ def _refined(
     return sigma, q_best
 
 
+def _largest(values: np.ndarray, k: int) -> np.ndarray:
+    """The indices of the ``k`` largest ``values``, largest first."""
+    if len(values) > k:
+        part = np.argpartition(values, len(values) - k)[len(values) - k :]
+    else:
+        part = np.arange(len(values))
+    return part[np.argsort(values[part], kind="stable")[::-1]]
+
+
 class ModeLimiter:
     """The largest step that resolves the growing modes of the current state (see the module).
 
@@ -284,6 +333,13 @@ class ModeLimiter:
         self._reference: np.ndarray | None = None
         self.sigma_max = -math.inf  # fastest local growth rate of the last analysis
         self._top: tuple[np.ndarray, ...] | None = None
+        #: per analysed vertex: the state, Jacobian and grid rates of its last evaluation
+        self._known: dict[str, np.ndarray] | None = None
+        self._base: tuple[int, np.ndarray, np.ndarray] | None = (
+            None  # nv, the analysed vertices, a flag per vertex
+        )
+        # kinetics that depend on time are evaluated afresh at every vertex in every analysis
+        self._timed = any("t" in d.names for _, _, d, _ in scheme.kinetics.jac_terms)
         self._forget()
 
     def _forget(self) -> None:
@@ -303,8 +359,16 @@ class ModeLimiter:
         return bool((np.abs(u - ref).max(axis=1) > change * scale).any())
 
     def analyse(self, t: float, u: np.ndarray) -> None:
-        """Local growth rates of the state ``u`` (vertex Jacobians, their fastest modes)."""
+        r"""Local growth rates of the state ``u`` (vertex Jacobians, their fastest modes).
+
+        The analysed vertices are all of them, or with three or more species an even sample
+        of :data:`SAMPLE` and the extreme vertices of every species. A vertex of the sample
+        keeps the Jacobian and rates of its last evaluation while its state has moved by
+        less than :data:`VERTEX_REFRESH` of the refresh threshold since (a front that moves
+        across the bud changes a few percent of them between analyses); all are evaluated
+        afresh when the kinetics depend on time, the vertices moved or the mesh is new."""
         kin = self.scheme.kinetics
+        change = REFRESH_CHANGE if self.growing() else REFRESH_STABLE
         self._reference = u.copy()
         self._scale = np.abs(u).max(axis=1) + 1e-300  # what the state's change is measured by
         self._forget()
@@ -312,25 +376,80 @@ class ModeLimiter:
             self.sigma_max, self._top = -math.inf, None
             return
         ns, nv = len(self.D), u.shape[1]
-        if ns > 2 and nv > SAMPLE:
-            pick = np.unique(
-                np.concatenate(
-                    [np.linspace(0, nv - 1, SAMPLE).astype(np.int64), u.argmax(axis=1), u.argmin(axis=1)]
-                )
-            )
-            jac = kin.live_jacobian(t, u[:, pick], pick)
+        sampled = ns > 2 and nv > SAMPLE
+        if self._base is None or self._base[0] != nv:
+            base = np.linspace(0, nv - 1, SAMPLE).astype(np.int64) if sampled else np.arange(nv)
+            in_base = np.zeros(nv, bool)
+            in_base[base] = True
+            self._base = (nv, base, in_base)
+        _, base, in_base = self._base
+        points = self.scheme.disc.points[base] if sampled else self.scheme.disc.points
+        known = self._known
+        if (
+            known is None
+            or known["seen"].shape != (ns, len(base))
+            or self._timed
+            or not np.array_equal(known["points"], points)
+        ):
+            n = len(base)
+            known = self._known = {
+                "seen": u[:, base].copy(),
+                "points": points.copy(),
+                "jac": np.zeros((n, ns, ns)),
+                "sigma": np.zeros(n),
+                "best": np.zeros(n, np.int64),
+                "size": np.zeros(n),
+                "fine_sigma": np.full(n, np.nan),
+                "fine_q": np.full(n, np.nan),
+            }
+            renew = np.arange(n)
         else:
-            jac = kin.live_jacobian(t, u)
-        jac[~np.isfinite(jac)] = 0.0
-        blocks = kin.blocks
-        sigma, best = _grid_modes(jac, self.D, self.q, blocks)
-        order = np.argsort(sigma)[::-1][:TOP_VERTICES]
+            moved = np.abs(u[:, base] - known["seen"]) > VERTEX_REFRESH * change * self._scale[:, None]
+            renew = np.flatnonzero(moved.any(axis=0))
+            known["seen"][:, renew] = u[:, base[renew]]
+        # the extreme vertices of every species, evaluated afresh
+        ends = np.concatenate([u.argmax(axis=1), u.argmin(axis=1)]) if sampled else base[:0]
+        ends = np.unique(ends[~in_base[ends]])
+        n = len(renew)
+        jac, sigma, best = known["jac"], known["sigma"], known["best"]
+        size = known["size"]
+        if n + len(ends):
+            at = np.concatenate([base[renew], ends])
+            fresh = kin.live_jacobian(t, u, None if len(at) == nv else at)
+            fresh[~np.isfinite(fresh)] = 0.0
+            fresh_sigma, fresh_best = _grid_modes(fresh, self.D, self.q, kin.blocks)
+            fresh_size = np.abs(fresh).reshape(len(fresh), -1) @ np.ones(ns * ns)
+            jac[renew], sigma[renew], best[renew], size[renew] = (
+                fresh[:n],
+                fresh_sigma[:n],
+                fresh_best[:n],
+                fresh_size[:n],
+            )
+            known["fine_sigma"][renew] = np.nan
+            if len(ends):
+                jac, sigma, best = (
+                    np.concatenate([jac, fresh[n:]]),
+                    np.concatenate([sigma, fresh_sigma[n:]]),
+                    np.concatenate([best, fresh_best[n:]]),
+                )
+                size = np.concatenate([size, fresh_size[n:]])
+        order = _largest(sigma, TOP_VERTICES)
         top = jac[order]
-        top_sigma, top_q = _refined(top, self.D, self.q, sigma[order], best[order], 17, blocks)
-        self.sigma_max = float(top_sigma.max())
+        # the fastest vertices' rates refined between grid points (kept while a vertex keeps its rates)
+        fine_sigma = np.concatenate([known["fine_sigma"], np.full(len(ends), np.nan)])[order]
+        fine_q = np.concatenate([known["fine_q"], np.full(len(ends), np.nan)])[order]
+        todo = np.flatnonzero(np.isnan(fine_sigma))
+        if len(todo):
+            fine_sigma[todo], fine_q[todo] = _refined(
+                top[todo], self.D, self.q, sigma[order[todo]], best[order[todo]], 17, kin.blocks
+            )
+            kept = order[todo] < len(base)
+            known["fine_sigma"][order[todo][kept]] = fine_sigma[todo][kept]
+            known["fine_q"][order[todo][kept]] = fine_q[todo][kept]
+        self.sigma_max = float(fine_sigma.max())
         # the stiffest vertices too: a variant must not amplify their decaying modes
-        stiff = np.argsort(np.abs(jac).sum(axis=(1, 2)))[::-1][:TOP_VERTICES]
-        self._top = (top, top_sigma, top_q, jac[stiff])
+        stiff = _largest(size, TOP_VERTICES)
+        self._top = (top, fine_sigma, fine_q, jac[stiff])
 
     def growing(self) -> bool:
         """Is there a mode that grows noticeably before ``t_end``?"""
@@ -357,7 +476,7 @@ class ModeLimiter:
         h = np.repeat(np.array(steps), n)  # step by step, each with every checked mode
         sigma = np.tile(sigma, k)
         qd = np.tile(q[:, None] * self.D[None, :], (k, 1))
-        mu = np.linalg.eigvals(self.scheme.amplification(h, np.tile(jac, (k, 1, 1)), qd, variant))
+        mu = eigenvalues(self.scheme.amplification(h, np.tile(jac, (k, 1, 1)), qd, variant))
         # the eigenvalue that continues the growing mode: the one closest to exp(h*sigma)
         with np.errstate(over="ignore"):  # a blow-up: no eigenvalue continues it (all equally far)
             exact = np.exp(h * sigma)
@@ -381,7 +500,7 @@ class ModeLimiter:
         amp = self.scheme.amplification(
             h, np.repeat(both, nq, axis=0), np.tile(self.q[:, None] * D[None, :], (nb, 1)), variant
         )
-        rho = np.abs(np.linalg.eigvals(amp.reshape(-1, ns, ns))).max(axis=1)
+        rho = np.abs(eigenvalues(amp.reshape(-1, ns, ns))).max(axis=1)
         slack = RATE_ACCURACY * h * self.sigma_max
         bound = np.exp(h * np.maximum(self._rates.ravel(), 0.0) + slack)
         return bool((rho <= bound).all())
@@ -439,6 +558,8 @@ class ModeLimiter:
         out = {"reference": self._reference, "sigma_max": np.array(self.sigma_max)}
         if self._top is not None:
             out.update(zip(("top_jac", "top_sigma", "top_q", "stiff_jac"), self._top, strict=True))
+        if self._known is not None:
+            out.update({f"known_{k}": v for k, v in self._known.items()})
         return out
 
     def restore(self, state: dict[str, np.ndarray]) -> None:
@@ -449,4 +570,6 @@ class ModeLimiter:
         self.sigma_max = float(state["sigma_max"])
         keys = ("top_jac", "top_sigma", "top_q", "stiff_jac")
         self._top = tuple(np.array(state[k]) for k in keys) if "top_jac" in state else None
+        known = {k[len("known_") :]: np.array(v) for k, v in state.items() if k.startswith("known_")}
+        self._known = known or None
         self._forget()

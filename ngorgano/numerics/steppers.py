@@ -229,11 +229,29 @@ class Scheme(ABC):
         """
         return None
 
+    def prepare(self, t: float, u: np.ndarray) -> None:  # noqa: B027 - optional hook
+        """Evaluate what a step from ``u`` at ``t`` needs whatever its size, before the step
+        size is chosen, so that the growing-mode analysis can share it (the mesh must not
+        move before the step)."""
+
     def dirichlet_targets(self, t: float) -> list[np.ndarray | None]:
         return [
             self.disc.dirichlet_values(i, t) if len(self.disc.dirichlet[i][0]) else None
             for i in range(len(self.D))
         ]
+
+
+def _solve(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """``np.linalg.solve(a, b)`` for (m, n, n) ``a`` and ``b``; for n = 2 by the inverse's
+    closed form (a batched LAPACK call costs about three times as much on 2×2)."""
+    if a.shape[-1] != 2:
+        return np.linalg.solve(a, b)
+    p, q, r, s = a[:, 0, 0], a[:, 0, 1], a[:, 1, 0], a[:, 1, 1]
+    det = (p * s - q * r)[:, None]
+    b0, b1 = b[:, 0, :], b[:, 1, :]
+    return np.stack(
+        [(s[:, None] * b0 - q[:, None] * b1) / det, (p[:, None] * b1 - r[:, None] * b0) / det], axis=1
+    )
 
 
 #: a vertex whose unpivoted LU of I - γhJ has an entry larger than this times W's largest
@@ -588,7 +606,8 @@ class ROS2(Scheme):
         eye = np.eye(jac.shape[-1])
         gh = self.variants[variant] * h
         if np.ndim(h):  # a step per row
-            w_ladder = np.array([_ladder_ceil(g) for g in gh.tolist()])[:, None]
+            steps, which = np.unique(gh, return_inverse=True)  # a few steps, each for many rows
+            w_ladder = np.array([_ladder_ceil(g) for g in steps.tolist()])[which][:, None]
             gh, h = gh[:, None, None], h[:, None, None]
         else:
             w_ladder = _ladder_ceil(gh)
@@ -598,12 +617,17 @@ class ROS2(Scheme):
 
         def w_solve(rhs):
             if self.coupled is not None:
-                return np.linalg.solve(eye - gh * a, rhs)
-            return np.linalg.solve(w_reaction, rhs) / w_diffusion[:, :, None]
+                return _solve(eye - gh * a, rhs)
+            return _solve(w_reaction, rhs) / w_diffusion[:, :, None]
 
         k1 = w_solve(a)
         k2 = w_solve(a @ (eye + h * k1) - 2.0 * k1)
         return eye + h * (1.5 * k1 + 0.5 * k2)
+
+    def prepare(self, t: float, u: np.ndarray) -> None:
+        """The Jacobian at the step's start (kept by the kinetics until the state moves on)."""
+        if not self.kinetics.empty:
+            self.kinetics.jacobian(t, u)
 
     def step(self, t: float, h: float, u: np.ndarray, moved: Moved | None = None) -> StepResult:
         gh = self.gamma * h

@@ -291,6 +291,8 @@ class Simulation:
                 h_target = steps.target
                 h_try, self.scheme.variant = h_target, 0
                 if self.limiter is not None:  # resolve the growing modes of the state
+                    if self.growth is None:  # the step's Jacobian, for the analysis too
+                        self.scheme.prepare(self.t, self.u)
                     h_try, self.scheme.variant = self.limiter.limit(
                         self.t, self.u, h_target, LADDER, steps.reach
                     )

@@ -307,7 +307,39 @@ def test_the_jacobian_at_some_vertices_is_that_of_the_whole_mesh_there(two_tissu
     pick = np.unique(rng.integers(0, kin.disc.nv, 40))
     full = kin.live_jacobian(0.3, u)
     assert np.abs(full).max() > 0
-    np.testing.assert_array_equal(kin.live_jacobian(0.3, u[:, pick], pick), full[pick])
+    np.testing.assert_array_equal(kin.live_jacobian(0.3, u, pick), full[pick])  # from the kept one
+    kin.refresh()  # forgets it: evaluated at the vertices only
+    np.testing.assert_array_equal(kin.live_jacobian(0.3, u, pick), full[pick])
+
+
+def test_the_full_jacobian_is_kept_for_the_same_time_and_state(two_tissues):
+    mesh, _ = two_tissues
+    from ngorgano.numerics.discretization import VertexKinetics
+
+    case = Case.from_dict(
+        {
+            "geometry": {"kind": "sphere"},
+            "species": {"A": {}, "B": {}},
+            "reactions": {"A": "-A*B + t", "B": "A^2 - B"},
+            "time": {"t_end": 1.0},
+        }
+    )
+    model = build_model(case, tuple(mesh.GetBoundaries()), tuple(mesh.GetMaterials()))
+    kin = VertexKinetics(Discretization(mesh, model))
+    u = 1.0 + np.random.default_rng(4).random((2, kin.disc.nv))
+    jac = kin.jacobian(0.5, u)
+    assert kin.jacobian(0.5, u.copy()) is jac and not jac.flags.writeable
+    np.testing.assert_array_equal(jac[:, 0, 1], -u[0])  # d(-A*B)/dB
+    v = u.copy()
+    v[1, 7] += 1.0
+    moved = kin.jacobian(0.5, v)  # another state: evaluated again
+    assert moved is not jac and moved[7, 0, 0] == -v[1, 7]
+    assert kin.jacobian(0.5, v) is moved
+    kin.refresh()  # the vertices moved
+    assert kin.jacobian(0.5, v) is not moved
+    live = kin.live_jacobian(0.5, v)
+    live[:] = 0.0  # a copy the caller may change
+    assert np.abs(kin.jacobian(0.5, v)).max() > 0
 
 
 def test_stage_rates_are_solved_together_as_one_by_one(disc):

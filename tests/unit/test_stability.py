@@ -9,8 +9,16 @@ import pytest
 
 from ngorgano import Case, Simulation
 from ngorgano.linearization import laplacian_eigenvalues, stiffness_matrix
-from ngorgano.numerics.stability import RATE_ACCURACY, _hurwitz, fastest_modes, growth_rates
-from ngorgano.numerics.steppers import _ladder_ceil
+from ngorgano.numerics.stability import (
+    RATE_ACCURACY,
+    REFRESH_CHANGE,
+    VERTEX_REFRESH,
+    _hurwitz,
+    eigenvalues,
+    fastest_modes,
+    growth_rates,
+)
+from ngorgano.numerics.steppers import _ladder_ceil, _solve
 
 LR = np.array([[0.8, 1.0], [-1.8, -1.0]])
 
@@ -212,3 +220,62 @@ def test_limiter_resolves_the_fastest_mode_and_no_more():
         )
     )
     assert off.limiter is None
+
+
+def test_two_by_two_closed_forms_are_lapacks():
+    rng = np.random.default_rng(7)
+    a = rng.normal(size=(4000, 2, 2)) * 10.0 ** rng.uniform(-3, 3, (4000, 1, 1))
+    a[:10] = [[1.0, 0.0], [0.0, 1.0]]  # a double eigenvalue
+    a[10:20] = [[0.0, 1.0], [0.0, 0.0]]  # nilpotent: zero twice
+    a[20:30] = [[3.0, 0.0], [5.0, -3.0]]  # triangular
+    got, want = np.sort_complex(eigenvalues(a)), np.sort_complex(np.linalg.eigvals(a))
+    scale = np.abs(a).max(axis=(1, 2))[:, None]
+    assert (np.abs(got - want) <= 1e-12 * scale + 1e-300).all()
+    assert np.iscomplexobj(got) and (np.abs(got.imag) > 0).any()  # complex pairs among them
+    w = np.eye(2) - 0.3 * a / scale[:, :, None]
+    b = rng.normal(size=(4000, 2, 2))
+    np.testing.assert_allclose(_solve(w, b), np.linalg.solve(w, b), rtol=1e-10, atol=1e-12)
+
+
+def test_an_analysis_evaluates_again_only_the_vertices_whose_state_moved():
+    case = small_case(
+        {"R": "100*(0.1 - R + R^2*L)", "L": "100*(0.9 - R^2*L)"},
+        {"R": {"D": 0.15, "initial": "1 + 0.01*noise(0.1)"}, "L": {"D": 3.0, "initial": 0.9}},
+    )
+    sim = Simulation(case)
+    lim, kin = sim.limiter, sim.scheme.kinetics
+    lim.analyse(0.0, sim.u)
+    assert lim.growing()
+    u = sim.u.copy()
+    far = np.argsort(sim.disc.points[:, 0])[-5:]  # five vertices at one end
+    u[0, far] *= 1.5
+    evaluated = []
+    live = kin.live_jacobian
+
+    def spy(t, state, vertices=None):
+        evaluated.append(kin.disc.nv if vertices is None else len(vertices))
+        return live(t, state, vertices)
+
+    kin.live_jacobian = spy
+    lim.analyse(0.0, u)
+    assert evaluated == [5]
+    # the unmoved vertices' state is the same, so the answer is a fresh analysis's
+    fresh = Simulation(case).limiter
+    fresh.analyse(0.0, u)
+    assert lim.sigma_max == fresh.sigma_max
+    for mine, theirs in zip(lim._top, fresh._top, strict=True):
+        np.testing.assert_array_equal(mine, theirs)
+    # a vertex that moved by less than VERTEX_REFRESH of the threshold keeps its rates
+    v = u.copy()
+    v[0, far[:2]] *= 1 + 0.5 * VERTEX_REFRESH * REFRESH_CHANGE
+    evaluated.clear()
+    lim.analyse(0.0, v)
+    assert evaluated == []
+    # a Jacobian that depends on time: every vertex, every time
+    timed = Simulation(
+        small_case(
+            {"R": "100*(0.1 - R + R^2*L)*(1 + t)", "L": "100*(0.9 - R^2*L)"},
+            {"R": {"D": 0.15, "initial": 1.0}, "L": {"D": 3.0, "initial": 0.9}},
+        )
+    ).limiter
+    assert timed._timed and not lim._timed
