@@ -884,9 +884,9 @@ class VertexKinetics:
         each species absent where it does not live (its rows and columns zero at the vertices
         outside its domain). Taken from the last full Jacobian when that was of the same
         ``t`` and ``u`` (the step's, see :meth:`~ngorgano.numerics.steppers.Scheme.prepare`)."""
-        last = self._last
-        if last is not None and last[0] == t and np.array_equal(last[1], u):
-            jac = last[2].copy() if vertices is None else last[2][vertices]
+        kept = self._kept(t, u)
+        if kept is not None:
+            jac = kept.copy() if vertices is None else kept[vertices]
         elif vertices is None:
             jac = self.jacobian(t, u).copy()
         else:
@@ -897,6 +897,13 @@ class VertexKinetics:
             jac[where, :, i] = 0.0
         return jac
 
+    def _kept(self, t: float, u: np.ndarray) -> np.ndarray | None:
+        """The last full Jacobian if it was of time ``t`` and the state ``u``."""
+        last = self._last
+        if last is not None and last[0] == t and np.array_equal(last[1], u):
+            return last[2]
+        return None
+
     def jacobian(self, t: float, u: np.ndarray, vertices: np.ndarray | None = None) -> np.ndarray:
         """∂f/∂u at every vertex (or at ``vertices`` only, then ``u`` is the state there),
         shape (nv, ns, ns); Dirichlet rows are zero.
@@ -905,10 +912,8 @@ class VertexKinetics:
         over the vertices are contiguous, for the entry-wise reaction factor. At every vertex
         it is read-only and kept: asked again for the same ``t`` and ``u`` (a rejected step's
         retry, the step after the growing-mode analysis), it is not evaluated again."""
-        if vertices is None:
-            last = self._last
-            if last is not None and last[0] == t and np.array_equal(last[1], u):
-                return last[2]
+        if vertices is None and (kept := self._kept(t, u)) is not None:
+            return kept
         verts = slice(None) if vertices is None else vertices
         jac = np.zeros((self.ns, self.ns, u.shape[1]))
         if self.empty:

@@ -335,9 +335,8 @@ class ModeLimiter:
         self._top: tuple[np.ndarray, ...] | None = None
         #: per analysed vertex: the state, Jacobian and grid rates of its last evaluation
         self._known: dict[str, np.ndarray] | None = None
-        self._base: tuple[int, np.ndarray, np.ndarray] | None = (
-            None  # nv, the analysed vertices, a flag per vertex
-        )
+        # the number of vertices, the analysed ones, and a flag per vertex: is it analysed?
+        self._base: tuple[int, np.ndarray, np.ndarray] | None = None
         # kinetics that depend on time are evaluated afresh at every vertex in every analysis
         self._timed = any("t" in d.names for _, _, d, _ in scheme.kinetics.jac_terms)
         self._forget()
@@ -375,6 +374,30 @@ class ModeLimiter:
         if kin.empty:
             self.sigma_max, self._top = -math.inf, None
             return
+        jac, sigma, best, size, fine = self._evaluate(t, u, change)
+        order = _largest(sigma, TOP_VERTICES)
+        top = jac[order]
+        # the fastest vertices' rates refined between grid points (kept while a vertex keeps its rates)
+        fine_sigma, fine_q = fine[0][order], fine[1][order]
+        todo = np.flatnonzero(np.isnan(fine_sigma))
+        if len(todo):
+            at = order[todo]
+            fine_sigma[todo], fine_q[todo] = _refined(
+                top[todo], self.D, self.q, sigma[at], best[at], 17, kin.blocks
+            )
+            own = at < len(self._known["sigma"])  # the sample's vertices, not the extremes
+            self._known["fine_sigma"][at[own]] = fine_sigma[todo][own]
+            self._known["fine_q"][at[own]] = fine_q[todo][own]
+        self.sigma_max = float(fine_sigma.max())
+        # the stiffest vertices too: a variant must not amplify their decaying modes
+        stiff = _largest(size, TOP_VERTICES)
+        self._top = (top, fine_sigma, fine_q, jac[stiff])
+
+    def _evaluate(self, t: float, u: np.ndarray, change: float) -> tuple:
+        """The analysed vertices' Jacobians, grid rates and their indices, sizes (Σ|J_ij|) and
+        refined rates and wavenumbers (NaN where not refined yet): those kept in
+        ``self._known`` for the sample, renewed where the state moved, then the extremes'."""
+        kin = self.scheme.kinetics
         ns, nv = len(self.D), u.shape[1]
         sampled = ns > 2 and nv > SAMPLE
         if self._base is None or self._base[0] != nv:
@@ -407,49 +430,26 @@ class ModeLimiter:
             moved = np.abs(u[:, base] - known["seen"]) > VERTEX_REFRESH * change * self._scale[:, None]
             renew = np.flatnonzero(moved.any(axis=0))
             known["seen"][:, renew] = u[:, base[renew]]
-        # the extreme vertices of every species, evaluated afresh
         ends = np.concatenate([u.argmax(axis=1), u.argmin(axis=1)]) if sampled else base[:0]
-        ends = np.unique(ends[~in_base[ends]])
-        n = len(renew)
-        jac, sigma, best = known["jac"], known["sigma"], known["best"]
-        size = known["size"]
+        ends = np.unique(ends[~in_base[ends]])  # the extremes of every species, afresh
+        n, keys = len(renew), ("jac", "sigma", "best", "size")
+        out = [known[k] for k in keys] + [known["fine_sigma"], known["fine_q"]]
         if n + len(ends):
             at = np.concatenate([base[renew], ends])
-            fresh = kin.live_jacobian(t, u, None if len(at) == nv else at)
-            fresh[~np.isfinite(fresh)] = 0.0
-            fresh_sigma, fresh_best = _grid_modes(fresh, self.D, self.q, kin.blocks)
-            fresh_size = np.abs(fresh).reshape(len(fresh), -1) @ np.ones(ns * ns)
-            jac[renew], sigma[renew], best[renew], size[renew] = (
-                fresh[:n],
-                fresh_sigma[:n],
-                fresh_best[:n],
-                fresh_size[:n],
-            )
+            jac = kin.live_jacobian(t, u, None if len(at) == nv else at)
+            jac[~np.isfinite(jac)] = 0.0
+            sigma, best = _grid_modes(jac, self.D, self.q, kin.blocks)
+            fresh = (jac, sigma, best, np.abs(jac).reshape(len(jac), -1) @ np.ones(ns * ns))
+            for k, f in zip(keys, fresh, strict=True):
+                known[k][renew] = f[:n]
             known["fine_sigma"][renew] = np.nan
             if len(ends):
-                jac, sigma, best = (
-                    np.concatenate([jac, fresh[n:]]),
-                    np.concatenate([sigma, fresh_sigma[n:]]),
-                    np.concatenate([best, fresh_best[n:]]),
-                )
-                size = np.concatenate([size, fresh_size[n:]])
-        order = _largest(sigma, TOP_VERTICES)
-        top = jac[order]
-        # the fastest vertices' rates refined between grid points (kept while a vertex keeps its rates)
-        fine_sigma = np.concatenate([known["fine_sigma"], np.full(len(ends), np.nan)])[order]
-        fine_q = np.concatenate([known["fine_q"], np.full(len(ends), np.nan)])[order]
-        todo = np.flatnonzero(np.isnan(fine_sigma))
-        if len(todo):
-            fine_sigma[todo], fine_q[todo] = _refined(
-                top[todo], self.D, self.q, sigma[order[todo]], best[order[todo]], 17, kin.blocks
-            )
-            kept = order[todo] < len(base)
-            known["fine_sigma"][order[todo][kept]] = fine_sigma[todo][kept]
-            known["fine_q"][order[todo][kept]] = fine_q[todo][kept]
-        self.sigma_max = float(fine_sigma.max())
-        # the stiffest vertices too: a variant must not amplify their decaying modes
-        stiff = _largest(size, TOP_VERTICES)
-        self._top = (top, fine_sigma, fine_q, jac[stiff])
+                out = [np.concatenate([o, f[n:]]) for o, f in zip(out[:4], fresh, strict=True)]
+                out += [
+                    np.concatenate([known[k], np.full(len(ends), np.nan)]) for k in ("fine_sigma", "fine_q")
+                ]
+        jac, sigma, best, size, fine_sigma, fine_q = out
+        return jac, sigma, best, size, (fine_sigma, fine_q)
 
     def growing(self) -> bool:
         """Is there a mode that grows noticeably before ``t_end``?"""
