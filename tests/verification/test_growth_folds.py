@@ -9,6 +9,7 @@ import math
 import re
 from pathlib import Path
 
+import pytest
 from clitools import error_line, ngorgano
 
 FOLD = """\
@@ -31,6 +32,7 @@ every = 0.05
 """
 
 
+@pytest.mark.slow
 def test_a_folding_surface_is_reported_where_it_folds(tmp_path: Path) -> None:
     (tmp_path / "fold.toml").write_text(FOLD)
     line = error_line(ngorgano("run", "fold.toml", "--out", "run", "--quiet", cwd=tmp_path), 3)

@@ -360,6 +360,7 @@ def test_resume_with_iterative_elastic_motion_repeats_the_uninterrupted_run(tmp_
     assert np.array_equal(full.u, resumed.u)
 
 
+@pytest.mark.slow  # two runs of the shortened bone_growth, about 40 s
 def test_resume_of_a_tissue_flow_repeats_the_uninterrupted_run(tmp_path):
     """bone_growth, shortened: the flow's last accepted velocity (Adams-Bashforth 2) and the
     positions its preconditioner was factorized at are part of the checkpoint, so the

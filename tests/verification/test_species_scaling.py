@@ -66,6 +66,9 @@ def errors(result: ng.Result, reference: ng.Result, name: str) -> tuple[float, f
     )
 
 
+# the reference at rtol = 1e-7 takes about 40 s: with the long runs, on one worker
+@pytest.mark.slow
+@pytest.mark.xdist_group("species_scaling")
 def test_the_small_species_matches_the_reference_at_default_tolerances(case, reference) -> None:
     assert np.abs(reference.field("A")).max() / np.abs(reference.field("B")).max() > 1e5
     result = ng.run(case)  # default rtol and atol
@@ -75,6 +78,8 @@ def test_the_small_species_matches_the_reference_at_default_tolerances(case, ref
     assert mass < 1e-3 and field < 1e-3, (mass, field)
 
 
+@pytest.mark.slow
+@pytest.mark.xdist_group("species_scaling")
 def test_a_species_atol_is_its_absolute_tolerance(case, reference) -> None:
     """``[species.B] atol = 1e-6`` is the old fixed absolute tolerance: B is then left to a
     loose control (its size is 1.6e-6) and misses the reference by far more."""

@@ -226,6 +226,7 @@ def test_a_mirror_symmetric_channel_stays_mirror_symmetric():
 # ----------------------------------------------------------------------------- mass across remeshes
 
 
+@pytest.mark.slow
 def test_species_carried_by_the_flow_keep_their_mass_across_twenty_remeshes():
     """R = 0, no flux: every species' mass is kept to 1e-10 through >= 20 remeshes of a
     sheared channel (quality-triggered and stretch-triggered)."""

@@ -28,7 +28,18 @@ def shortened(name: str) -> list[str]:
     return [f"geometry.maxh={COARSE[shape]}", f"time.t_end={t_end}", f"output.every={t_end / 2}"]
 
 
-@pytest.fixture(scope="module", params=sorted(ng.builtin_cases()))
+#: the 15-species case's shortened run alone takes about 35 s: with the long runs, its
+#: pictures on the worker that made it
+LONG = {"limb_network"}
+
+
+@pytest.fixture(
+    scope="module",
+    params=[
+        pytest.param(n, marks=[pytest.mark.slow, pytest.mark.xdist_group(f"views_{n}")]) if n in LONG else n
+        for n in sorted(ng.builtin_cases())
+    ],
+)
 def run_dir(request, tmp_path_factory) -> Path:
     out = tmp_path_factory.mktemp(request.param) / "run"
     ng.run(request.param, out, overrides=shortened(request.param))
