@@ -835,6 +835,8 @@ class VertexKinetics:
                 d = expr.derivative(name)
                 if not d.is_zero():
                     self.jac_terms.append((i, j, d, k))
+        #: does the Jacobian depend on the time t (then it changes with every step)?
+        self.timed = any("t" in d.names for _, _, d, _ in self.jac_terms)
         self.empty = not self.terms
         #: where the Jacobian can be non-zero, and the blocks of species that depend on
         #: each other (see :func:`dependency_blocks`)

@@ -337,8 +337,6 @@ class ModeLimiter:
         self._known: dict[str, np.ndarray] | None = None
         # the number of vertices, the analysed ones, and a flag per vertex: is it analysed?
         self._base: tuple[int, np.ndarray, np.ndarray] | None = None
-        # kinetics that depend on time are evaluated afresh at every vertex in every analysis
-        self._timed = any("t" in d.names for _, _, d, _ in scheme.kinetics.jac_terms)
         self._forget()
 
     def _forget(self) -> None:
@@ -411,7 +409,7 @@ class ModeLimiter:
         if (
             known is None
             or known["seen"].shape != (ns, len(base))
-            or self._timed
+            or self.scheme.kinetics.timed  # evaluated afresh at every vertex in every analysis
             or not np.array_equal(known["points"], points)
         ):
             n = len(base)

@@ -278,4 +278,4 @@ def test_an_analysis_evaluates_again_only_the_vertices_whose_state_moved():
             {"R": {"D": 0.15, "initial": 1.0}, "L": {"D": 3.0, "initial": 0.9}},
         )
     ).limiter
-    assert timed._timed and not lim._timed
+    assert timed.scheme.kinetics.timed and not lim.scheme.kinetics.timed
