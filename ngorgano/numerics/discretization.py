@@ -28,7 +28,7 @@ from collections.abc import Callable, Sequence
 import numpy as np
 
 from ..errors import CaseError, NumericalError
-from ..shapes.geometry import barycentric_gradients, surface_triangles, tetrahedra, triangle_areas, vertices
+from ..shapes.geometry import surface_triangles, tet_geometry, tetrahedra, triangle_areas, vertices
 from .model import Model
 from .threads import parallel
 
@@ -139,8 +139,10 @@ class Discretization:
         Cached systems are dropped; the NGSolve mesh itself is not touched.
         """
         self.points = points
-        grads, det = barycentric_gradients(points, self.tets)  # (ne, 4, 3), (ne,)
-        self.signed_volumes = det / 6.0
+        #: edges, determinants and barycentric gradients of the elements at ``points``
+        self.geometry = tet_geometry(points, self.tets)
+        grads = self.geometry.grads  # (ne, 4, 3)
+        self.signed_volumes = self.geometry.det / 6.0
         vol = np.abs(self.signed_volumes)
         ke = (grads @ grads.transpose(0, 2, 1)) * vol[:, None, None]  # (ne, 4, 4)
         nnz = len(self.stiffness.AsVector())

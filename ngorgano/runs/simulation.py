@@ -23,7 +23,7 @@ from ..numerics.model import Model, build_model
 from ..numerics.stability import ModeLimiter
 from ..numerics.steppers import Scheme, StepResult, get_scheme
 from ..numerics.threads import blas_threads, parallel
-from ..shapes.geometry import build_mesh, build_mesh_timed, element_quality, mesh_size, summarize
+from ..shapes.geometry import build_mesh, build_mesh_timed, mesh_size, summarize
 from ..shapes.meshcache import MeshSource
 from ..spec.case import Case
 from .diagnosis import Diagnosis, changed_most, failure
@@ -173,7 +173,7 @@ class Simulation:
         self.volume = float(self.disc.mass.sum())
         self.area = float(sum(summarize_boundary_area(self.disc).values()))
         if quality is None:
-            quality = element_quality(self.disc.points, self.disc.tets)
+            quality = self.disc.geometry.quality()
         self.min_quality = float(quality.min())
 
     def initial_state(self) -> np.ndarray:
@@ -404,7 +404,7 @@ class Simulation:
         """Book-keeping of an accepted step on a growing domain; flag a remesh when an
         element degrades below the threshold (or stop if remeshing is off)."""
         x = self.disc.points
-        quality = element_quality(x, self.disc.tets, self.disc.signed_volumes)
+        quality = self.disc.geometry.quality()  # of the positions x
         try:
             self.remeshing.judge(quality, x, self.t + h)
         except MeshQualityError:

@@ -315,9 +315,8 @@ def tet_determinants(points: np.ndarray, tets: np.ndarray) -> np.ndarray:
     return _triple(*_edges(np.asarray(points, float), tets))
 
 
-def barycentric_gradients(points: np.ndarray, tets: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    r"""The gradients of the four barycentric coordinates of each tetrahedron, (ne, 4, 3),
-    and its determinant (:func:`tet_determinants`).
+def tet_geometry(points: np.ndarray, tets: np.ndarray) -> TetGeometry:
+    r"""The edges, determinants and barycentric gradients of every tetrahedron.
 
     With edges :math:`e_k = x_k - x_0` and :math:`\det = e_1\cdot(e_2\times e_3)`,
 
@@ -327,13 +326,41 @@ def barycentric_gradients(points: np.ndarray, tets: np.ndarray) -> tuple[np.ndar
               \nabla\lambda_0 = -\sum_{k=1}^{3}\nabla\lambda_k .
 
     The gradient of a P1 field on the element is :math:`\sum_i u_i\nabla\lambda_i`; the
-    stiffness and the recovered gradients of a remesh both use these.
+    stiffness and the recovered gradients of a remesh both use these. The edges are kept so
+    that the element qualities at the same positions (:meth:`TetGeometry.quality`) cost no
+    second gather of the corners.
     """
     e1, e2, e3 = _edges(points, tets)
     c23, c31, c12 = _cross(e2, e3), _cross(e3, e1), _cross(e1, e2)
-    det = np.einsum("ij,ij->i", e1, c23)
-    g = np.stack([c23, c31, c12], axis=1) / det[:, None, None]  # (ne, 3 vertices, 3 coords)
-    return np.concatenate([-g.sum(axis=1, keepdims=True), g], axis=1), det
+    det = _dot(e1, c23)
+    g = np.stack([c23, c31, c12]) / det  # (3 vertices, 3 coordinates, ne)
+    grads = np.empty((len(det), 4, 3))
+    grads[:, 1:] = g.transpose(2, 0, 1)
+    grads[:, 0] = -(g[0] + g[1] + g[2]).T
+    return TetGeometry((e1, e2, e3), det, grads)
+
+
+@dataclass(frozen=True)
+class TetGeometry:
+    """What :func:`tet_geometry` computes for one set of vertex positions."""
+
+    #: the edges x_k - x_0 (k = 1, 2, 3), three (3, ne) arrays of components
+    edges: tuple[np.ndarray, np.ndarray, np.ndarray]
+    #: six times the signed volumes (:func:`tet_determinants`), (ne,)
+    det: np.ndarray
+    #: the barycentric gradients, (ne, 4, 3)
+    grads: np.ndarray
+
+    def quality(self) -> np.ndarray:
+        """:func:`element_quality` at these positions."""
+        return _shape(*self.edges, np.abs(self.det) / 6.0)
+
+
+def barycentric_gradients(points: np.ndarray, tets: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The gradients of the four barycentric coordinates of each tetrahedron, (ne, 4, 3),
+    and its determinant (:func:`tet_determinants`): see :func:`tet_geometry`."""
+    geo = tet_geometry(points, tets)
+    return geo.grads, geo.det
 
 
 def barycentric_gradients_by_inverse(points: np.ndarray, tets: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -380,37 +407,40 @@ def triangle_areas(points: np.ndarray, tris: np.ndarray) -> np.ndarray:
     return 0.5 * np.linalg.norm(np.cross(q[:, 1] - q[:, 0], q[:, 2] - q[:, 0]), axis=1)
 
 
+# Tetrahedron geometry works on (3, n) arrays of components: each operation then runs over
+# contiguous rows, about twice as fast as on (n, 3) rows of points.
+
+
 def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Row-wise a × b of (n, 3) arrays: ``np.cross``'s numbers, without its overhead on the
-    small arrays of a vertex's star."""
-    return np.stack(
-        [
-            a[:, 1] * b[:, 2] - a[:, 2] * b[:, 1],
-            a[:, 2] * b[:, 0] - a[:, 0] * b[:, 2],
-            a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0],
-        ],
-        axis=1,
-    )
+    """a × b of (3, n) component arrays."""
+    return np.stack([a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]])
+
+
+def _dot(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """a · b of (3, n) component arrays, summed as (x + z) + y: the order of the
+    ``einsum`` over (n, 3) rows it replaced, so that every number stayed bit for bit."""
+    return (a[0] * b[0] + a[2] * b[2]) + a[1] * b[1]
 
 
 def _edges(points: np.ndarray, tets: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """The edges x_k - x_0 (k = 1, 2, 3) of each tetrahedron, three (ne, 3) arrays."""
-    return _corner_edges(points[tets])
-
-
-def _corner_edges(p: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """The edges of tetrahedra given by their corners, (ne, 4, 3)."""
+    """The edges x_k - x_0 (k = 1, 2, 3) of each tetrahedron, three (3, ne) arrays."""
+    p = np.ascontiguousarray(points.T)[:, tets.T]  # (3 coordinates, 4 corners, ne)
     return p[:, 1] - p[:, 0], p[:, 2] - p[:, 0], p[:, 3] - p[:, 0]
 
 
+def _corner_edges(p: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The edges of tetrahedra given by their corners, (ne, 4, 3), as (3, ne) arrays."""
+    return (p[:, 1] - p[:, 0]).T, (p[:, 2] - p[:, 0]).T, (p[:, 3] - p[:, 0]).T
+
+
 def _triple(a: np.ndarray, b: np.ndarray, c: np.ndarray) -> np.ndarray:
-    """Row-wise a · (b × c): six times the signed volume from the edges."""
-    return np.einsum("ij,ij->i", a, _cross(b, c))
+    """a · (b × c): six times the signed volume from the edges."""
+    return _dot(a, _cross(b, c))
 
 
 def _shape(a: np.ndarray, b: np.ndarray, c: np.ndarray, vol: np.ndarray) -> np.ndarray:
     edges = (a, b, c, b - a, c - a, c - b)
-    s = sum(np.einsum("ij,ij->i", e, e) for e in edges)
+    s = sum(_dot(e, e) for e in edges)
     return 72.0 * math.sqrt(3.0) * vol / s**1.5
 
 

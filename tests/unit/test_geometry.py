@@ -126,3 +126,22 @@ def test_the_sliver_search_lifts_a_flattened_star_and_moves_only_free_vertices()
     star = (tets == v).any(axis=1)
     assert bad[star].min() < 0.1 and after[star].min() >= 0.4  # the target
     assert after.min() == np.abs(before).min()  # the worst element is now the mesh's own worst
+
+
+def test_tet_geometry_gives_exact_gradients_of_linear_fields_and_the_qualities():
+    """The barycentric gradients reproduce the gradient of any linear field exactly (to
+    rounding), the determinants are six times the volumes of the inverse-based form, and
+    the qualities from the kept edges are those of :func:`element_quality`."""
+    from ngorgano.shapes.geometry import barycentric_gradients_by_inverse, tet_geometry, tetrahedra, vertices
+
+    mesh = build_mesh(Geometry(kind="ellipsoid", maxh=0.3))
+    x, tets = vertices(mesh), tetrahedra(mesh)[0]
+    geo = tet_geometry(x, tets)
+    a = np.array([0.3, -1.7, 2.2])
+    field = x @ a + 0.5
+    grad = np.einsum("eic,ei->ec", geo.grads, field[tets])
+    np.testing.assert_allclose(grad, np.broadcast_to(a, grad.shape), rtol=0, atol=1e-12)
+    grads, volumes = barycentric_gradients_by_inverse(x, tets)
+    np.testing.assert_allclose(geo.grads, grads, rtol=1e-11, atol=1e-11 * np.abs(grads).max())
+    np.testing.assert_allclose(np.abs(geo.det) / 6, volumes, rtol=1e-13)
+    np.testing.assert_array_equal(geo.quality(), element_quality(x, tets))
