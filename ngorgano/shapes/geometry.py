@@ -333,11 +333,11 @@ def tet_geometry(points: np.ndarray, tets: np.ndarray) -> TetGeometry:
     e1, e2, e3 = _edges(points, tets)
     c23, c31, c12 = _cross(e2, e3), _cross(e3, e1), _cross(e1, e2)
     det = _dot(e1, c23)
-    g = np.stack([c23, c31, c12]) / det  # (3 vertices, 3 coordinates, ne)
-    grads = np.empty((len(det), 4, 3))
-    grads[:, 1:] = g.transpose(2, 0, 1)
-    grads[:, 0] = -(g[0] + g[1] + g[2]).T
-    return TetGeometry((e1, e2, e3), det, grads)
+    g = np.empty((4, 3, len(det)))  # (vertices, coordinates, ne)
+    g[1], g[2], g[3] = c23, c31, c12
+    g[1:] /= det
+    g[0] = -(g[1] + g[2] + g[3])
+    return TetGeometry((e1, e2, e3), det, g.transpose(2, 0, 1).copy())
 
 
 @dataclass(frozen=True)
@@ -424,7 +424,7 @@ def _dot(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 
 def _edges(points: np.ndarray, tets: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The edges x_k - x_0 (k = 1, 2, 3) of each tetrahedron, three (3, ne) arrays."""
-    p = np.ascontiguousarray(points.T)[:, tets.T]  # (3 coordinates, 4 corners, ne)
+    p = np.take(np.ascontiguousarray(points.T), tets.T, axis=1)  # (3 coordinates, 4 corners, ne)
     return p[:, 1] - p[:, 0], p[:, 2] - p[:, 0], p[:, 3] - p[:, 0]
 
 
