@@ -315,6 +315,22 @@ def tet_determinants(points: np.ndarray, tets: np.ndarray) -> np.ndarray:
     return _triple(*_edges(np.asarray(points, float), tets))
 
 
+@dataclass(frozen=True)
+class TetGeometry:
+    """What :func:`tet_geometry` computes for one set of vertex positions."""
+
+    #: the edges x_k - x_0 (k = 1, 2, 3), three (3, ne) arrays of components
+    edges: tuple[np.ndarray, np.ndarray, np.ndarray]
+    #: six times the signed volumes (:func:`tet_determinants`), (ne,)
+    det: np.ndarray
+    #: the barycentric gradients, (ne, 4, 3)
+    grads: np.ndarray
+
+    def quality(self) -> np.ndarray:
+        """:func:`element_quality` at these positions."""
+        return _shape(*self.edges, np.abs(self.det) / 6.0)
+
+
 def tet_geometry(points: np.ndarray, tets: np.ndarray) -> TetGeometry:
     r"""The edges, determinants and barycentric gradients of every tetrahedron.
 
@@ -338,22 +354,6 @@ def tet_geometry(points: np.ndarray, tets: np.ndarray) -> TetGeometry:
     g[1:] /= det
     g[0] = -(g[1] + g[2] + g[3])
     return TetGeometry((e1, e2, e3), det, g.transpose(2, 0, 1).copy())
-
-
-@dataclass(frozen=True)
-class TetGeometry:
-    """What :func:`tet_geometry` computes for one set of vertex positions."""
-
-    #: the edges x_k - x_0 (k = 1, 2, 3), three (3, ne) arrays of components
-    edges: tuple[np.ndarray, np.ndarray, np.ndarray]
-    #: six times the signed volumes (:func:`tet_determinants`), (ne,)
-    det: np.ndarray
-    #: the barycentric gradients, (ne, 4, 3)
-    grads: np.ndarray
-
-    def quality(self) -> np.ndarray:
-        """:func:`element_quality` at these positions."""
-        return _shape(*self.edges, np.abs(self.det) / 6.0)
 
 
 def barycentric_gradients(points: np.ndarray, tets: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
