@@ -311,7 +311,7 @@ def vertices(mesh) -> np.ndarray:
 def tet_determinants(points: np.ndarray, tets: np.ndarray) -> np.ndarray:
     r"""Six times the signed volume of each tetrahedron,
     :math:`(x_1 - x_0)\cdot\big((x_2 - x_0)\times(x_3 - x_0)\big)` (the one formula the package
-    uses; :func:`barycentric_gradients` returns the same numbers with its gradients)."""
+    uses; :func:`tet_geometry` returns the same numbers with its gradients)."""
     return _triple(*_edges(np.asarray(points, float), tets))
 
 
@@ -356,15 +356,8 @@ def tet_geometry(points: np.ndarray, tets: np.ndarray) -> TetGeometry:
     return TetGeometry((e1, e2, e3), det, g.transpose(2, 0, 1).copy())
 
 
-def barycentric_gradients(points: np.ndarray, tets: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """The gradients of the four barycentric coordinates of each tetrahedron, (ne, 4, 3),
-    and its determinant (:func:`tet_determinants`): see :func:`tet_geometry`."""
-    geo = tet_geometry(points, tets)
-    return geo.grads, geo.det
-
-
 def barycentric_gradients_by_inverse(points: np.ndarray, tets: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    r"""The barycentric gradients of :func:`barycentric_gradients`, (ne, 4, 3), from the
+    r"""The barycentric gradients of :func:`tet_geometry`, (ne, 4, 3), from the
     inverse of the edge matrix :math:`E = [e_1\ e_2\ e_3]` (rows of :math:`E^{-1}` are
     :math:`\nabla\lambda_1, \nabla\lambda_2, \nabla\lambda_3`), and the volumes
     :math:`|\det E|/6`.
