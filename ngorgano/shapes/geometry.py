@@ -437,17 +437,16 @@ def _shape(a: np.ndarray, b: np.ndarray, c: np.ndarray, vol: np.ndarray) -> np.n
     return 72.0 * math.sqrt(3.0) * vol / s**1.5
 
 
-def element_quality(points: np.ndarray, tets: np.ndarray, volumes: np.ndarray | None = None) -> np.ndarray:
+def element_quality(points: np.ndarray, tets: np.ndarray) -> np.ndarray:
     r"""Shape quality of each tetrahedron.
 
     .. math:: q = \frac{72\sqrt{3}\,|V|}{\left(\sum_{e=1}^{6} \ell_e^2\right)^{3/2}}
 
-    1 for a regular tetrahedron, tending to 0 for a flat one. ``volumes``: the elements'
-    (signed) volumes at ``points`` where they are known already.
+    1 for a regular tetrahedron, tending to 0 for a flat one (at positions whose
+    :func:`tet_geometry` is known already, :meth:`TetGeometry.quality` gives the same).
     """
     a, b, c = _edges(points, tets)
-    vol = np.abs(_triple(a, b, c)) / 6.0 if volumes is None else np.abs(volumes)
-    return _shape(a, b, c, vol)
+    return _shape(a, b, c, np.abs(_triple(a, b, c)) / 6.0)
 
 
 def signed_quality(points: np.ndarray, tets: np.ndarray) -> np.ndarray:

@@ -140,8 +140,10 @@ def test_tet_geometry_gives_exact_gradients_of_linear_fields_and_the_qualities()
     a = np.array([0.3, -1.7, 2.2])
     field = x @ a + 0.5
     grad = np.einsum("eic,ei->ec", geo.grads, field[tets])
-    np.testing.assert_allclose(grad, np.broadcast_to(a, grad.shape), rtol=0, atol=1e-12)
-    grads, volumes = barycentric_gradients_by_inverse(x, tets)
-    np.testing.assert_allclose(geo.grads, grads, rtol=1e-11, atol=1e-11 * np.abs(grads).max())
-    np.testing.assert_allclose(np.abs(geo.det) / 6, volumes, rtol=1e-13)
+    # rounding: a few ulps of the four products |grad λ| |field| (3e-15 here)
+    ulp = np.finfo(float).eps * np.abs(geo.grads).max() * np.abs(field).max()
+    np.testing.assert_allclose(grad, np.broadcast_to(a, grad.shape), rtol=0, atol=16 * ulp)
+    grads, volumes = barycentric_gradients_by_inverse(x, tets)  # differ by 3e-16 relative here
+    np.testing.assert_allclose(geo.grads, grads, rtol=0, atol=1e-14 * np.abs(grads).max())
+    np.testing.assert_allclose(np.abs(geo.det) / 6, volumes, rtol=1e-14)  # 9e-16 here
     np.testing.assert_array_equal(geo.quality(), element_quality(x, tets))
