@@ -84,6 +84,7 @@ import io
 import math
 import os
 import re
+import stat
 import tempfile
 from dataclasses import dataclass
 from pathlib import Path
@@ -212,14 +213,7 @@ def load_surface(
     path, scale, tol, repair = _options(
         {"file": file, "scale": scale, "merge_tolerance": merge_tolerance, "repair": repair}
     )
-    try:
-        st = path.stat()
-    except FileNotFoundError:
-        raise CaseError(f"geometry.file: {path}: no such file") from None
-    except OSError as exc:
-        raise CaseError(f"geometry.file: {path}: cannot read the file: {exc.strerror}") from None
-    if path.is_dir():
-        raise CaseError(f"geometry.file: {path}: is a directory, expected a surface file")
+    st = _regular_stat(path)
     return _load_cached(str(path), str(path.resolve()), st.st_mtime_ns, st.st_size, scale, tol, repair)
 
 
@@ -269,6 +263,66 @@ def _one_line(exc: BaseException) -> str:
     return text or type(exc).__name__
 
 
+#: messages quote at most this many characters of a line of the file
+EXCERPT = 40
+#: and at most this many of what a reader said about it (which may quote the file)
+READER_EXCERPT = 100
+
+
+def _excerpt(text: str, n: int = EXCERPT) -> str:
+    """``text`` on one line, cut to ``n`` characters (with "..." where it was cut)."""
+    text = " ".join(text.split())
+    return text if len(text) <= n else text[: n - 3] + "..."
+
+
+_NOT_REGULAR = (
+    (stat.S_ISDIR, "a directory"),
+    (stat.S_ISFIFO, "a named pipe (FIFO)"),
+    (stat.S_ISSOCK, "a socket"),
+    (stat.S_ISCHR, "a character device"),
+    (stat.S_ISBLK, "a block device"),
+)
+
+
+def _refuse_irregular(path: Path, mode: int) -> None:
+    if not stat.S_ISREG(mode):
+        what = next((name for test, name in _NOT_REGULAR if test(mode)), "not a regular file")
+        raise CaseError(f"geometry.file: {path}: is {what}, expected a surface file (a regular file)")
+
+
+def _regular_stat(path: Path) -> os.stat_result:
+    """The status of ``path``, which must be a regular file (symbolic links are followed);
+    a directory, pipe, socket or device is refused before anything opens it."""
+    try:
+        st = path.stat()
+    except FileNotFoundError:
+        raise CaseError(f"geometry.file: {path}: no such file") from None
+    except OSError as exc:
+        raise CaseError(f"geometry.file: {path}: cannot read the file: {exc.strerror}") from None
+    _refuse_irregular(path, st.st_mode)
+    return st
+
+
+def _read_regular(path: Path) -> bytes:
+    """The bytes of the regular file ``path``: opened without blocking (a pipe put in its
+    place after the check does not hang) and checked again on the open descriptor."""
+    where = f"geometry.file: {path}"
+    try:
+        fd = os.open(path, os.O_RDONLY | getattr(os, "O_NONBLOCK", 0))
+    except OSError as exc:
+        raise CaseError(f"{where}: cannot read the file: {exc.strerror}") from None
+    try:
+        _refuse_irregular(path, os.fstat(fd).st_mode)
+        if hasattr(os, "set_blocking"):
+            os.set_blocking(fd, True)
+        with os.fdopen(fd, "rb", closefd=False) as f:
+            return f.read()
+    except OSError as exc:
+        raise CaseError(f"{where}: cannot read the file: {exc.strerror}") from None
+    finally:
+        os.close(fd)
+
+
 _FLOAT = r"[-+]?(?:\d+\.?\d*|\.\d+)(?:[eE][-+]?\d+)?|[-+]?(?:nan|inf(?:inity)?)"
 _VERTEX = re.compile(rf"\bvertex\s+({_FLOAT})\s+({_FLOAT})\s+({_FLOAT})", re.IGNORECASE)
 _VERTEX_WORD = re.compile(rb"\bvertex\b", re.IGNORECASE)
@@ -279,10 +333,7 @@ def read_triangles(path: Path) -> np.ndarray:
     """The triangles of a surface file as an (n, 3, 3) float64 array (a triangle soup)."""
     where = f"geometry.file: {path}"
     if path.suffix.lower() in (".stl", ".obj"):
-        try:
-            data = path.read_bytes()
-        except OSError as exc:
-            raise CaseError(f"{where}: cannot read the file: {exc.strerror}") from None
+        data = _read_regular(path)
         soup = _parse_stl(data, where) if path.suffix.lower() == ".stl" else _parse_obj(data, where)
     else:
         soup = _read_meshio(path, where)
@@ -337,7 +388,7 @@ def _ascii_stl(data: bytes, where: str) -> np.ndarray:
     try:
         xyz = np.array(values, dtype=np.float64) if values else np.zeros((0, 3))
     except ValueError as exc:
-        raise CaseError(f"{where}: invalid ascii STL: {_one_line(exc)}") from None
+        raise CaseError(f"{where}: invalid ascii STL: {_excerpt(str(exc), READER_EXCERPT)}") from None
     return xyz.reshape(-1, 3, 3)
 
 
@@ -357,22 +408,24 @@ def _parse_obj(data: bytes, where: str) -> np.ndarray:
                 points.append([float(c) for c in parts[1:4]])
             except ValueError:
                 raise CaseError(
-                    f"{where}: line {number}: a vertex needs three numbers, got {line.strip()!r}"
+                    f"{where}: line {number}: a vertex needs three numbers, got {_excerpt(line)!r}"
                 ) from None
             if len(points[-1]) != 3:
-                raise CaseError(f"{where}: line {number}: a vertex needs three numbers, got {line.strip()!r}")
+                raise CaseError(
+                    f"{where}: line {number}: a vertex needs three numbers, got {_excerpt(line)!r}"
+                )
         elif parts[0] == "f":
             try:
                 ids = [int(p.split("/", 1)[0]) for p in parts[1:]]
             except ValueError:
                 raise CaseError(
-                    f"{where}: line {number}: a face needs vertex numbers, got {line.strip()!r}"
+                    f"{where}: line {number}: a face needs vertex numbers, got {_excerpt(line)!r}"
                 ) from None
             n = len(points)
             ids = [i - 1 if i > 0 else n + i for i in ids]  # 1-based, or relative to this line
             if len(ids) < 3 or any(not 0 <= i < n for i in ids):
                 raise CaseError(
-                    f"{where}: line {number}: a face needs three or more existing vertices, got {line.strip()!r}"
+                    f"{where}: line {number}: a face needs three or more existing vertices, got {_excerpt(line)!r}"
                 )
             faces.append(tuple(ids))
     if not faces:
@@ -389,12 +442,14 @@ _VOLUME_CELLS = {"tetra", "hexahedron", "wedge", "pyramid", "tetra10", "hexahedr
 def _read_meshio(path: Path, where: str) -> np.ndarray:
     import meshio
 
+    _regular_stat(path)  # meshio opens the path itself
+
     captured = io.StringIO()
     try:
         with contextlib.redirect_stderr(captured), contextlib.redirect_stdout(captured):
             m = meshio.read(path)
     except (Exception, SystemExit) as exc:  # meshio raises anything on bad files; its PLY reader exits
-        said = _one_line(exc) if not isinstance(exc, SystemExit) else " ".join(captured.getvalue().split())
+        said = _excerpt(str(exc) if not isinstance(exc, SystemExit) else captured.getvalue(), READER_EXCERPT)
         said = said or f"not a valid {path.suffix or 'surface'} file"
         raise CaseError(f"{where}: cannot read as a surface: {said}") from None
     points = np.asarray(m.points, dtype=np.float64)
