@@ -53,6 +53,7 @@ def run(
     resume: bool = False,
     raise_errors: bool = True,
     diagnose: bool = False,
+    overwrite: bool = False,
 ) -> Result:
     """Run a case to its ``t_end``.
 
@@ -85,6 +86,10 @@ def run(
     diagnose
         Frames also hold ``error_X`` and ``stiffness_X`` per species (``run.json`` names what
         limits the step in any case; see :mod:`ngorgano.runs.diagnosis`).
+    overwrite
+        Replace an earlier run in ``out`` (its frames, history, record and checkpoint). Without
+        it (and without ``resume``) a directory that holds a run is refused with a
+        :class:`CaseError`, so no result is lost by accident.
 
     Returns
     -------
@@ -107,7 +112,9 @@ def run(
     obs: list[Observer] = [history]
     directory = None
     if out is not None:
-        directory = RunDirectory(out, history, resumed=ck.run if ck is not None else None, diagnose=diagnose)
+        directory = RunDirectory(
+            out, history, resumed=ck.run if ck is not None else None, diagnose=diagnose, overwrite=overwrite
+        )
         obs.append(directory)
     if progress is not None:
         obs.append(Progress(progress))
@@ -118,7 +125,7 @@ def run(
             sim = Simulation(case, mesh=mesh, observers=obs) if ck is None else ck.simulation(case, obs)
     except BaseException:  # the run never started: free its directory
         if directory is not None:
-            directory.close()
+            directory.close(discard=True)
         raise
     status, message = "completed", None
     try:

@@ -49,6 +49,11 @@ def _parser() -> argparse.ArgumentParser:
         action="store_true",
         help="continue the run in --out from its checkpoint (its last frame); a later time.t_end extends it",
     )
+    r.add_argument(
+        "--overwrite",
+        action="store_true",
+        help="replace an earlier run in --out (without it, or --resume, such a directory is refused)",
+    )
     r.add_argument("--quiet", action="store_true", help="no progress line")
     r.add_argument(
         "--diagnose",
@@ -197,7 +202,13 @@ def _cmd_run(args) -> int:
     previous = signal.signal(signal.SIGTERM, _terminated)
     try:
         result = run(
-            case, out, progress=show, threads=args.threads, resume=args.resume, diagnose=args.diagnose
+            case,
+            out,
+            progress=show,
+            threads=args.threads,
+            resume=args.resume,
+            diagnose=args.diagnose,
+            overwrite=args.overwrite,
         )
     except KeyboardInterrupt as exc:
         if show is not None:

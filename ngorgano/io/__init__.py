@@ -2,9 +2,14 @@
 
 from .vtk import (
     atomic_write_text,
+    discard_temporary,
     field_strings,
+    fresh_temporary,
+    path_inside,
     positive_tets,
+    pvd_frames,
     read_frame,
+    read_grid,
     read_pvd,
     region_cells,
     tet_grid,
@@ -14,9 +19,14 @@ from .vtk import (
 
 __all__ = [
     "atomic_write_text",
+    "discard_temporary",
     "field_strings",
+    "fresh_temporary",
+    "path_inside",
     "positive_tets",
+    "pvd_frames",
     "read_frame",
+    "read_grid",
     "read_pvd",
     "region_cells",
     "tet_grid",

@@ -17,9 +17,35 @@ import numpy as np
 
 def atomic_write_text(path: Path, text: str) -> None:
     """Write ``text`` to ``path`` via a temporary file and an atomic rename."""
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(text, encoding="utf-8")
-    os.replace(tmp, path)
+    tmp = fresh_temporary(path.with_name(f".{path.name}.tmp"))
+    try:
+        fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL | os.O_NOFOLLOW | os.O_CLOEXEC, 0o644)
+        with os.fdopen(fd, "w", encoding="utf-8") as f:
+            f.write(text)
+        os.replace(tmp, path)
+    except OSError as exc:
+        discard_temporary(tmp)
+        raise OSError(exc.errno, exc.strerror, str(path)) from None
+    except BaseException:
+        discard_temporary(tmp)
+        raise
+
+
+def fresh_temporary(tmp: Path) -> Path:
+    """``tmp`` with nothing at it: a file or symbolic link a killed run left there is removed
+    (the link itself, never what it points to), so no write goes through a link."""
+    if os.path.lexists(tmp):
+        tmp.unlink()
+    return tmp
+
+
+def discard_temporary(tmp: Path) -> None:
+    """Remove a temporary file a failed write left behind, if any."""
+    try:
+        if os.path.lexists(tmp):
+            tmp.unlink()
+    except OSError:
+        pass
 
 
 def positive_tets(points: np.ndarray, tets: np.ndarray) -> np.ndarray:
@@ -82,9 +108,13 @@ def write_vtu(
         grid.cell_data[name] = np.asarray(values)
     for name, values in (field_data or {}).items():
         grid.field_data[name] = np.frombuffer("\n".join(values).encode(), np.uint8)
-    tmp = path.with_name(f".{path.stem}.tmp{path.suffix}")
-    grid.save(tmp, binary=True)
-    os.replace(tmp, path)
+    tmp = fresh_temporary(path.with_name(f".{path.stem}.tmp{path.suffix}"))
+    try:
+        grid.save(tmp, binary=True)
+        os.replace(tmp, path)
+    except BaseException:
+        discard_temporary(tmp)
+        raise
 
 
 def write_pvd(path: Path, entries: Sequence[tuple[float, str]]) -> None:

@@ -22,6 +22,7 @@ import dataclasses
 import io
 import json
 import os
+import zipfile
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -29,6 +30,7 @@ from typing import Any
 import numpy as np
 
 from ..errors import CaseError
+from ..io import discard_temporary, fresh_temporary
 from ..moving.remesh import RemeshEvent
 from ..spec.case import Case
 from .simulation import Observer, Simulation, Stats
@@ -59,16 +61,29 @@ def save(directory: Path, sim: Simulation, run: dict[str, Any], mesh_saved: obje
     directory.mkdir(parents=True, exist_ok=True)
     mesh_name = f"mesh_{sim.stats.remeshes:04d}.vol"
     if sim.mesh is not mesh_saved or not (directory / mesh_name).exists():
-        tmp = directory / f".{mesh_name}.part.vol"
-        sim.mesh.ngmesh.Save(str(tmp))
-        os.replace(tmp, directory / mesh_name)
+        tmp = fresh_temporary(directory / f".{mesh_name}.part.vol")
+        try:
+            sim.mesh.ngmesh.Save(str(tmp))
+            os.replace(tmp, directory / mesh_name)
+        except BaseException:
+            discard_temporary(tmp)
+            raise
     meta, arrays = state(sim)
     meta.update(format=FORMAT, mesh=mesh_name, names=list(sim.names), case=sim.case.to_dict(), run=run)
     buf = io.BytesIO()
     np.savez(buf, meta=np.array(json.dumps(meta)), **arrays)
-    tmp = directory / f".{STATE}.part"
-    tmp.write_bytes(buf.getbuffer())
-    os.replace(tmp, directory / STATE)
+    tmp = fresh_temporary(directory / f".{STATE}.part")
+    try:
+        fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL | os.O_NOFOLLOW | os.O_CLOEXEC, 0o644)
+        with os.fdopen(fd, "wb") as f:
+            f.write(buf.getbuffer())
+        os.replace(tmp, directory / STATE)
+    except OSError as exc:
+        discard_temporary(tmp)
+        raise OSError(exc.errno, exc.strerror, str(directory / STATE)) from None
+    except BaseException:
+        discard_temporary(tmp)
+        raise
     for old in directory.glob("mesh_*.vol"):
         if old.name != mesh_name:
             old.unlink()
@@ -181,8 +196,19 @@ class Checkpoint:
         import ngsolve as ngs
         from netgen.meshing import Mesh as NgMesh
 
+        path = self.directory / str(self.meta["mesh"])
+        if Path(self.meta["mesh"]).name != self.meta["mesh"] or path.is_symlink() or not path.is_file():
+            raise CaseError(
+                f"{path}: --resume: expected the checkpoint's mesh file (a regular file in "
+                f"{self.directory}), found {'a symbolic link' if path.is_symlink() else 'none'}"
+            )
         ngmesh = NgMesh()
-        ngmesh.Load(str(self.directory / self.meta["mesh"]))
+        try:
+            ngmesh.Load(str(path))
+        except Exception as exc:  # Netgen's own exception type: a file it cannot read
+            raise CaseError(
+                f"{path}: --resume: expected a Netgen mesh, found an unreadable file ({exc})"
+            ) from None
         reference = self.arrays["reference"]
         coords = ngmesh.Coordinates()
         if coords.shape != reference.shape:
@@ -225,7 +251,14 @@ class Checkpoint:
         """The run continued: a :class:`Simulation` of ``case`` (see :meth:`adopt`) in
         this checkpoint's state."""
         sim = Simulation(case, mesh=self.mesh(), observers=observers)
-        restore(sim, self.meta, self.arrays)
+        try:
+            restore(sim, self.meta, self.arrays)
+        except (KeyError, ValueError, IndexError, TypeError) as exc:
+            what = f"'{exc.args[0]}'" if isinstance(exc, KeyError) and exc.args else f"({exc})"
+            raise CaseError(
+                f"{self.directory / STATE}: --resume: the checkpoint is incomplete or damaged: "
+                f"missing or malformed {what}; start a new run (--overwrite) instead"
+            ) from None
         return sim
 
 
@@ -233,17 +266,33 @@ def load(directory: Path | str) -> Checkpoint:
     """Read the checkpoint in ``directory`` (a run directory's ``checkpoint/``)."""
     directory = Path(directory)
     path = directory / STATE
+    if path.is_symlink() or (path.exists() and not path.is_file()):
+        raise CaseError(
+            f"{path}: --resume: expected the checkpoint file, found a symbolic link or another kind of file"
+        )
     if not path.exists():
         raise CaseError(f"{directory}: no checkpoint to resume from (expected {STATE}); run without --resume")
     try:
         with np.load(path, allow_pickle=False) as data:
             arrays = {k: data[k] for k in data.files}
         meta = json.loads(str(arrays.pop("meta")))
-    except (OSError, ValueError, KeyError) as exc:
+    except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile) as exc:
         raise CaseError(f"{path}: expected a checkpoint, found an unreadable file ({exc})") from None
-    if meta.get("format") != FORMAT:
-        raise CaseError(f"{path}: expected checkpoint format {FORMAT}, found {meta.get('format')!r}")
+    if not isinstance(meta, dict) or meta.get("format") != FORMAT:
+        found = meta.get("format") if isinstance(meta, dict) else type(meta).__name__
+        raise CaseError(f"{path}: expected checkpoint format {FORMAT}, found {found!r}")
+    missing = [k for k in REQUIRED_META if k not in meta] + [k for k in REQUIRED_ARRAYS if k not in arrays]
+    if missing:
+        raise CaseError(
+            f"{path}: --resume: the checkpoint is incomplete: missing {', '.join(repr(k) for k in missing)}; "
+            "start a new run (--overwrite) instead"
+        )
     return Checkpoint(directory, meta, arrays)
+
+
+#: what every checkpoint holds (the rest depends on the case: growth, scheme, limiter)
+REQUIRED_META = ("t", "dt", "stats", "remesh_events", "factorizations", "mesh", "names", "case", "run")
+REQUIRED_ARRAYS = ("u", "points", "reference", "material", "velocity")
 
 
 def _flatten(d: dict[str, Any], prefix: str = "") -> dict[str, Any]:

@@ -26,7 +26,7 @@ import numpy as np
 from ..errors import CaseError, OutputError
 from ..io import atomic_write_text, write_pvd, write_vtu
 from ..shapes.geometry import cell_arrays
-from . import checkpoint
+from . import checkpoint, ownership
 from .diagnosis import COLLAPSED
 from .simulation import Observer, Simulation
 
@@ -99,30 +99,6 @@ class Snapshots(Observer):
         self.u.append(sim.u.copy())
 
 
-def _lock(directory: Path):
-    """An exclusive lock on ``directory`` for one run (released when the run ends or the
-    process dies); a :class:`CaseError` if another run holds it."""
-    import fcntl
-
-    path = directory / ".ngorgano.lock"
-    f = path.open("a+")
-    try:
-        fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
-    except BlockingIOError:
-        f.seek(0)
-        holder = f.read().strip() or "unknown"
-        f.close()
-        raise CaseError(
-            f"out: the run directory '{directory}' is in use by another run (process {holder}); "
-            "wait for it, or give another --out"
-        ) from None
-    f.seek(0)
-    f.truncate()
-    f.write(str(os.getpid()))
-    f.flush()
-    return f
-
-
 class RunDirectory(Observer):
     r"""Writes the run directory: frames, ``result.pvd``, ``history.csv``, ``run.json`` and,
     at every frame, ``checkpoint/`` (see :mod:`ngorgano.runs.checkpoint`).
@@ -135,7 +111,12 @@ class RunDirectory(Observer):
     """
 
     def __init__(
-        self, directory: Path | str, history: History, resumed: dict | None = None, diagnose: bool = False
+        self,
+        directory: Path | str,
+        history: History,
+        resumed: dict | None = None,
+        diagnose: bool = False,
+        overwrite: bool = False,
     ):
         self.directory = Path(directory)
         self.history = history
@@ -148,20 +129,34 @@ class RunDirectory(Observer):
         self._mesh_saved: object | None = None
         self._checkpointed = _clock.monotonic()
         # before any meshing: a directory that cannot be written (the lock file is the first
-        # write) or that another run holds is reported now
+        # write), that another run holds, or that holds an earlier run is reported now
+        self._made = not os.path.lexists(self.directory)
+        self._lock = None
         try:
-            self.directory.mkdir(parents=True, exist_ok=True)
-            self._lock = _lock(self.directory)
+            self._lock = ownership.lock(self.directory)
+            ownership.claim(self.directory, resume=resumed is not None, overwrite=overwrite)
         except OSError as exc:
-            raise CaseError(
-                f"out: cannot write the run directory '{self.directory}': {exc.strerror or exc}"
+            self.close(discard=True)
+            raise OutputError(
+                f"--out: cannot write the run directory '{self.directory}': {exc.strerror or exc}"
             ) from None
+        except CaseError:
+            self.close(discard=True)
+            raise
 
-    def close(self) -> None:
-        """Let other runs use the directory (at the end of a run, or when it could not start)."""
+    def close(self, discard: bool = False) -> None:
+        """Let other runs use the directory (at the end of a run, or when it could not start).
+
+        With ``discard`` (a run that never started) a directory this run made is removed again
+        while it holds nothing but the lock file.
+        """
         if self._lock is not None:
             self._lock.close()
             self._lock = None
+            if discard and self._made:
+                with contextlib.suppress(OSError):
+                    (self.directory / ownership.LOCK).unlink()
+                    self.directory.rmdir()
 
     def _written(self, sim: Simulation, write: Callable[[], None]) -> None:
         """Run ``write``; an operating-system error (disk full, ...) stops the run with an
@@ -171,7 +166,7 @@ class RunDirectory(Observer):
         except OSError as exc:
             where = Path(exc.filename).name if exc.filename else "its files"
             raise OutputError(
-                f"out: cannot write {where} in '{self.directory}' at t = {sim.t:.6g}: {exc.strerror or exc}; "
+                f"--out: cannot write {where} in '{self.directory}' at t = {sim.t:.6g}: {exc.strerror or exc}; "
                 "the frames written before are complete and listed in result.pvd"
             ) from None
 
@@ -266,10 +261,21 @@ class RunDirectory(Observer):
             if status == "completed":
                 self._written(sim, lambda: self._write_record(sim))
             else:
-                with contextlib.suppress(OSError):  # the failure is already being reported
+                try:
                     self._write_record(sim)
+                except OSError:  # a full disk: the record's final status in its own place
+                    with contextlib.suppress(OSError):  # the failure is already being reported
+                        self._rewrite_record()
         finally:
             self.close()
+
+    def _rewrite_record(self) -> None:
+        """Write ``run.json`` in place, not through a temporary file: truncating it first frees
+        the room its new text needs on a full disk, so the record still ends in its status."""
+        path = self.directory / "run.json"
+        fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC | os.O_NOFOLLOW | os.O_CLOEXEC, 0o644)
+        with os.fdopen(fd, "w", encoding="utf-8") as f:
+            f.write(json.dumps(self.record, indent=2) + "\n")
 
     def _write_record(self, sim: Simulation) -> None:
         wall = _clock.time() - sim.stats.wall_start

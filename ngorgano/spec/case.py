@@ -736,6 +736,25 @@ def _validate_flow(case: Case, allowed: tuple[str, ...]) -> None:
     object.__setattr__(case, "growth_flow", tuple(exprs))
 
 
+#: the longest case name: it names the default run directory, ``runs/<name>``
+NAME_LENGTH = 100
+
+
+def _run_name(name: Any) -> str:
+    """A case's ``name``: a plain name that can be a directory's, never a path."""
+    if not isinstance(name, str) or not name:
+        raise CaseError(f"name: expected a non-empty string, got {name!r}")
+    bad = [c for c in name if c in "/\\" or ord(c) < 32]
+    if bad or name in (".", "..") or len(name) > NAME_LENGTH:
+        found = f"{name[:40]!r}{'...' if len(name) > 40 else ''}"
+        raise CaseError(
+            f"name: expected a plain name of at most {NAME_LENGTH} characters without '/', '\\', "
+            f"control characters or '..' (it names the run directory runs/<name>; --out gives "
+            f"another place), got {found}"
+        )
+    return name
+
+
 def _from_dict(data: Mapping[str, Any], source: Path | None) -> Case:
     # Long on purpose: one short block per TOML section, in the file's order, each checking its keys
     # before building its dataclass.
@@ -743,9 +762,7 @@ def _from_dict(data: Mapping[str, Any], source: Path | None) -> Case:
     check_keys(data, SECTION_KEYS[""], "")
     if "kinetics" in data:
         data = _with_sbml(data, source)
-    name = data.get("name", source.stem if source else "case")
-    if not isinstance(name, str) or not name:
-        raise CaseError(f"name: expected a non-empty string, got {name!r}")
+    name = _run_name(data.get("name", source.stem if source else "case"))
 
     params = dict(_table(data.get("parameters", {}), "parameters"))
 
@@ -876,8 +893,27 @@ def builtin_cases() -> dict[str, str]:
     return out
 
 
+def _kind_of(path: Path) -> str:
+    """What ``path`` is, for a message: 'a directory', 'a named pipe', ..."""
+    import stat
+
+    mode = path.stat().st_mode
+    for test, what in (
+        (stat.S_ISDIR, "a directory"),
+        (stat.S_ISFIFO, "a named pipe"),
+        (stat.S_ISSOCK, "a socket"),
+        (stat.S_ISCHR, "a character device"),
+        (stat.S_ISBLK, "a block device"),
+    ):
+        if test(mode):
+            return what
+    return "not a regular file"
+
+
 def _read(case: str | Path) -> tuple[str, Path]:
     path = Path(case)
+    if path.exists() and not path.is_file():
+        raise CaseError(f"{path}: expected a case file (.toml), got {_kind_of(path)}")
     if path.is_file():
         try:
             return path.read_text(encoding="utf-8"), path
@@ -933,6 +969,8 @@ def read_case_dict(case: str | Path) -> tuple[dict[str, Any], Path]:
         return tomllib.loads(text), path
     except tomllib.TOMLDecodeError as exc:
         raise CaseError(f"{path}: invalid TOML: {exc}") from None
+    except RecursionError:
+        raise CaseError(f"{path}: invalid TOML: arrays or tables nested too deeply") from None
 
 
 def load_case(case: str | Path, overrides: Iterable[str] = ()) -> Case:

@@ -113,12 +113,13 @@ def run_member(task: Task) -> dict[str, Any]:
                 directory,
                 overrides=task.overrides,
                 resume=resume,
+                overwrite=True,  # the member directory is the sweep's own
                 raise_errors=False,
                 threads=1,
             )
             break
         except CaseError as exc:
-            if "in use by another run" in str(exc) and time.monotonic() < deadline:
+            if "in use by another" in str(exc) and time.monotonic() < deadline:
                 time.sleep(2.0)  # an orphaned worker of an earlier driver still writes it
                 continue
             if resume:  # an unreadable checkpoint: start afresh once

@@ -10,10 +10,12 @@ from ngorgano.errors import CaseError
 from ngorgano.runs import checkpoint
 
 
-def write_state(directory, **meta):
+def write_state(directory, arrays=checkpoint.REQUIRED_ARRAYS, **meta):
+    """A state file with ``meta`` and, for the rest of what a checkpoint holds, placeholders."""
     directory.mkdir(parents=True, exist_ok=True)
+    meta = {k: None for k in checkpoint.REQUIRED_META} | meta
     with (directory / checkpoint.STATE).open("wb") as f:
-        np.savez(f, meta=np.array(json.dumps(meta)), u=np.zeros((2, 3)))
+        np.savez(f, meta=np.array(json.dumps(meta)), **{k: np.zeros((2, 3)) for k in arrays})
 
 
 def test_load_reads_meta_and_arrays(tmp_path):
@@ -23,6 +25,16 @@ def test_load_reads_meta_and_arrays(tmp_path):
     assert ck.run == {"entries": []}
     assert ck.arrays["u"].shape == (2, 3)
     assert "meta" not in ck.arrays
+
+
+def test_load_names_what_an_incomplete_checkpoint_lacks(tmp_path):
+    write_state(tmp_path, arrays=("points", "reference", "material", "velocity"), format=checkpoint.FORMAT)
+    with pytest.raises(CaseError) as err:
+        checkpoint.load(tmp_path)
+    assert str(err.value) == (
+        f"{tmp_path / 'state.npz'}: --resume: the checkpoint is incomplete: missing 'u'; "
+        "start a new run (--overwrite) instead"
+    )
 
 
 def test_load_without_a_checkpoint(tmp_path):

@@ -417,8 +417,8 @@ def test_version(tmp_path: Path) -> None:
 def test_unwritable_out_is_reported_before_meshing(tmp_path: Path) -> None:
     write(tmp_path, TINY)
     (tmp_path / "afile").write_text("")
-    line = error_line(ngorgano("run", "case.toml", "--out", "afile/run", cwd=tmp_path), 2)
-    assert line == "error: out: cannot write the run directory 'afile/run': Not a directory"
+    line = error_line(ngorgano("run", "case.toml", "--out", "afile/run", cwd=tmp_path), 4)
+    assert line == "failed: --out: cannot write the run directory 'afile/run': Not a directory"
 
 
 def test_list(tmp_path: Path) -> None:

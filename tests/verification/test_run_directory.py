@@ -36,7 +36,7 @@ def test_a_full_disk_stops_the_run_and_keeps_what_was_written(tmp_path: Path, mo
     with pytest.raises(OutputError) as info:
         ngorgano.run("turing_sphere", tmp_path / "run", overrides=CASE)
     assert str(info.value) == (
-        f"out: cannot write frame_00002.vtu in '{tmp_path / 'run'}' at t = 0.02: No space left on device; "
+        f"--out: cannot write frame_00002.vtu in '{tmp_path / 'run'}' at t = 0.02: No space left on device; "
         "the frames written before are complete and listed in result.pvd"
     )
     run = tmp_path / "run"
@@ -44,9 +44,14 @@ def test_a_full_disk_stops_the_run_and_keeps_what_was_written(tmp_path: Path, mo
     assert (run / "result.pvd").read_text().count("<DataSet") == 2
     record = json.loads((run / "run.json").read_text())
     assert record["status"] == "failed" and record["message"] == str(info.value)
-    # the directory is free again: the same run goes through once the disk has room
+    # the directory is free again: the same run goes through once the disk has room, replacing
+    # the failed one only when asked to
     monkeypatch.undo()
-    assert ngorgano.run("turing_sphere", run, overrides=CASE).status == "completed"
+    with pytest.raises(
+        CaseError, match="holds an earlier run; continue it with --resume, replace it with --overwrite"
+    ):
+        ngorgano.run("turing_sphere", run, overrides=CASE)
+    assert ngorgano.run("turing_sphere", run, overrides=CASE, overwrite=True).status == "completed"
 
 
 def test_a_full_disk_is_exit_4_with_one_line(tmp_path: Path, monkeypatch, capsys) -> None:
@@ -56,7 +61,7 @@ def test_a_full_disk_is_exit_4_with_one_line(tmp_path: Path, monkeypatch, capsys
     assert cli.main(args) == cli.EXIT_OUTPUT == 4
     err = capsys.readouterr().err.splitlines()
     assert err == [
-        f"failed: out: cannot write frame_00001.vtu in '{tmp_path / 'run'}' at t = 0.01: No space left on "
+        f"failed: --out: cannot write frame_00001.vtu in '{tmp_path / 'run'}' at t = 0.01: No space left on "
         "device; the frames written before are complete and listed in result.pvd"
     ]
 
@@ -66,7 +71,7 @@ def test_a_second_run_into_a_busy_directory_refuses(tmp_path: Path) -> None:
     with pytest.raises(CaseError) as info:
         ngorgano.run("turing_sphere", tmp_path / "run", overrides=CASE)
     assert str(info.value) == (
-        f"out: the run directory '{tmp_path / 'run'}' is in use by another run (process {os.getpid()}); "
+        f"--out: the run directory '{tmp_path / 'run'}' is in use by another run (process {os.getpid()}); "
         "wait for it, or give another --out"
     )
     busy.close()
