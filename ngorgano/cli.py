@@ -340,18 +340,33 @@ def _cmd_turing(args) -> int:
         eig = ", ".join(
             f"{e.real:.6g}{e.imag:+.6g}i" if abs(e.imag) > 0 else f"{e.real:.6g}" for e in s.eigenvalues
         )
-        print(
-            f"  without diffusion: {'stable' if s.stable_without_diffusion else 'UNSTABLE'} (eigenvalues {eig})"
-        )
+        verdict = {"stable": "stable", "unstable": "UNSTABLE"}.get(s.stability, "marginal")
+        if s.stability == "marginal":
+            verdict += (
+                ", a degenerate steady state (the Jacobian is zero)"
+                if s.degenerate
+                else ", an eigenvalue at 0"
+            ) + ": the linearization cannot decide, higher-order terms do"
+        print(f"  without diffusion: {verdict} (eigenvalues {eig})")
         if d.critical_ratio is not None:
             names = report.species if d.activator is None else (d.activator, d.inhibitor)
             i_a, i_i = list(s.values).index(names[0]), list(s.values).index(names[1])
-            ratio = s.D[i_i] / s.D[i_a] if s.D[i_a] > 0 else float("inf")
+            if not d.diffusion:
+                ratio = "no diffusion"
+            else:
+                ratio = f"{s.D[i_i] / s.D[i_a]:.6g}" if s.D[i_a] > 0 else f"D_{names[0]} = 0"
             print(
                 f"  Turing: activator {names[0]}, inhibitor {names[1]}; critical ratio D_{names[1]}/D_{names[0]} "
-                f"= {d.critical_ratio:.6g} (this case: {ratio:.6g})"
+                f"= {d.critical_ratio:.6g} (this case: {ratio})"
             )
-        if d.bands:
+        if not d.diffusion:
+            print(
+                f"  no diffusion: the growth rate is {d.fastest_sigma:.6g} at every wavenumber, no dispersion "
+                "band; without diffusion there is no Turing instability"
+            )
+        elif s.stability == "marginal" and not d.bands:
+            print("  no unstable band: perturbations with k^2 > 0 decay; k = 0 is marginal")
+        elif d.bands:
             for lo, hi in d.bands:
                 wl = (2 * math.pi / math.sqrt(hi), 2 * math.pi / math.sqrt(lo) if lo > 0 else float("inf"))
                 print(f"  unstable band k^2 in [{lo:.6g}, {hi:.6g}] (wavelengths {wl[0]:.4g} to {wl[1]:.4g})")

@@ -48,10 +48,30 @@ class SteadyState:
     eigenvalues: np.ndarray
     D: np.ndarray
     dispersion: Dispersion
+    #: the magnitude of the Jacobian's terms (what its eigenvalues are measured against)
+    scale: float = 0.0
+
+    @property
+    def stability(self) -> str:
+        """Without diffusion: ``"stable"`` (every eigenvalue's real part below 0),
+        ``"unstable"`` (one above 0) or ``"marginal"``: the largest real part is 0 to
+        :data:`MARGINAL` of the Jacobian's scale, and the linearization cannot decide (u³
+        at u = 0: J = 0, stability is up to the higher-order terms)."""
+        top = float(self.eigenvalues.real.max()) if len(self.eigenvalues) else 0.0
+        tol = MARGINAL * max(self.scale, float(np.abs(self.jacobian).max()) if self.jacobian.size else 0.0)
+        if top > tol:
+            return "unstable"
+        return "stable" if top < -tol else "marginal"
+
+    @property
+    def degenerate(self) -> bool:
+        """Is the Jacobian zero (a degenerate steady state, as u = 0 of u' = u³)?"""
+        return not np.any(self.jacobian)
 
     @property
     def stable_without_diffusion(self) -> bool:
-        return bool((self.eigenvalues.real < 0).all())
+        """Asymptotically stable by the linearization (not for a marginal state)."""
+        return self.stability == "stable"
 
 
 @dataclass
@@ -66,6 +86,8 @@ class Dispersion:
     critical_ratio: float | None = None
     activator: str | None = None
     inhibitor: str | None = None
+    #: does any species diffuse? Without diffusion σ(k²) = σ(0): no band, no Turing instability
+    diffusion: bool = True
 
     @property
     def band(self) -> tuple[float, float] | None:
@@ -103,6 +125,11 @@ class TuringReport:
     mesh: object = None
 
     @property
+    def diffusion(self) -> bool:
+        """Does any species diffuse? (Without diffusion there is no Turing instability.)"""
+        return any(d > 0 for d in self.case.diffusivity.values())
+
+    @property
     def primary(self) -> SteadyState | None:
         """The steady state that decides (the first tissue's, or the only one)."""
         return self.states[0] if self.states else None
@@ -123,6 +150,9 @@ class TuringReport:
                     "tissue": s.tissue,
                     "values": s.values,
                     "stable_without_diffusion": s.stable_without_diffusion,
+                    "stability": s.stability,
+                    "degenerate": s.degenerate,
+                    "diffusion": s.dispersion.diffusion,
                     "eigenvalues": [[float(e.real), float(e.imag)] for e in s.eigenvalues],
                     "band": None if s.dispersion.band is None else list(s.dispersion.band),
                     "bands": [list(b) for b in s.dispersion.bands],
@@ -130,6 +160,8 @@ class TuringReport:
                 for s in self.states
             ],
             "stable_without_diffusion": None if p is None else p.stable_without_diffusion,
+            "stability": None if p is None else p.stability,
+            "diffusion": self.diffusion,
             "critical_ratio": None if disp is None else disp.critical_ratio,
             "activator": None if disp is None else disp.activator,
             "inhibitor": None if disp is None else disp.inhibitor,
@@ -164,11 +196,22 @@ def dispersion(jac: np.ndarray, D: np.ndarray, names: tuple[str, ...] = ()) -> D
     dpos = D[D > 0]
     # beyond k2_hi every diffusing species is damped faster than any reaction can grow
     k2_hi = 10.0 * max(scale, 1e-300) / float(dpos.min()) if len(dpos) else 1.0
+    k2_hi = min(k2_hi, 1e307)  # rates near the floating-point range: no band beyond is resolved
     k2 = np.concatenate([[0.0], np.geomspace(k2_hi * 1e-9, k2_hi, 4000)])
+    # σ(q; J, D) = c·σ(q/c; J/c, D): with c a power of two near |J| (exact) nothing
+    # overflows where J itself is finite (γ = 1e300 squares to beyond the range)
+    c = _power_of_two(float(np.abs(jac).max()) if n else 1.0)
+    unit = jac / c
 
     def sig(q: np.ndarray) -> np.ndarray:
-        return growth_rates(jac[None], D, np.atleast_1d(q))[0]
+        return c * growth_rates(unit[None], D, np.atleast_1d(q) / c)[0]
 
+    if not len(dpos):  # σ(k²) = σ(0) at every k²: no band, no fastest wavenumber
+        s = np.full(len(k2), float(sig(k2[:1])[0]))
+        out = Dispersion(k2, s, [], None, float(s[0]), diffusion=False)
+        if n == 2:
+            out.critical_ratio, out.activator, out.inhibitor = _critical_ratio(unit, names)
+        return out
     s = sig(k2)
     bands: list[tuple[float, float]] = []
     pos = s[1:] > 0
@@ -195,7 +238,7 @@ def dispersion(jac: np.ndarray, D: np.ndarray, names: tuple[str, ...] = ()) -> D
         fastest_k2, fastest_sigma = 0.0, float(s[0])
     out = Dispersion(k2, s, bands, fastest_k2, fastest_sigma)
     if n == 2:
-        out.critical_ratio, out.activator, out.inhibitor = _critical_ratio(jac, names)
+        out.critical_ratio, out.activator, out.inhibitor = _critical_ratio(unit, names)
     return out
 
 
@@ -203,7 +246,7 @@ def _bisect(f, a: float, b: float, iterations: int = 80) -> float:
     """The sign change of ``f`` in [a, b] (geometric bisection)."""
     fa = f(a)[0]
     for _ in range(iterations):
-        m = math.sqrt(a * b) if a > 0 else 0.5 * (a + b)
+        m = math.sqrt(a) * math.sqrt(b) if a > 0 else 0.5 * (a + b)
         fm = f(m)[0]
         if (fm > 0) == (fa > 0):
             a, fa = m, fm
@@ -257,11 +300,11 @@ def _damped_newton(f, solve, x0: np.ndarray, tol, final: float, lam_min: float, 
         step = solve(x, r)
         if step is None:
             return None
-        lam, norm = 1.0, float(np.linalg.norm(r))
+        lam, norm = 1.0, _norm(r)
         while lam > lam_min:
             trial = x + lam * step
             rt = f(trial)
-            if np.all(np.isfinite(rt)) and np.linalg.norm(rt) < norm * (1 - 1e-4 * lam):
+            if np.all(np.isfinite(rt)) and _norm(rt) < norm * (1 - 1e-4 * lam):
                 break
             lam /= 2
         else:
@@ -270,18 +313,128 @@ def _damped_newton(f, solve, x0: np.ndarray, tol, final: float, lam_min: float, 
     return x if float(np.abs(r).max()) <= final else None
 
 
-def _newton(f, jac, u0: np.ndarray, iterations: int = 60) -> np.ndarray | None:
-    """A root of ``f`` from ``u0`` (damped Newton; least squares where J is singular)."""
-    scale = 1.0 + float(np.abs(u0).max())
-    return _damped_newton(
-        f,
-        lambda u, r: np.linalg.lstsq(jac(u), -r, rcond=None)[0],
-        u0,
-        lambda u: 1e-12 * scale * (1.0 + float(np.abs(jac(u)).max())),
-        1e-8 * scale,
-        1e-6,
-        iterations,
-    )
+def _norm(r: np.ndarray) -> float:
+    """The 2-norm of ``r`` without overflow in the sum of squares (finite ``r``)."""
+    big = float(np.abs(r).max()) if r.size else 0.0
+    return big * float(np.linalg.norm(r / big)) if 0.0 < big < math.inf else big
+
+
+def _power_of_two(x: float) -> float:
+    """The largest power of two not above ``x`` > 0 (dividing by it is exact), or 1."""
+    return math.ldexp(1.0, math.frexp(x)[1] - 1) if 0.0 < x < math.inf else 1.0
+
+
+def _newton(f, jac, u0: np.ndarray, converged, iterations: int = 100) -> np.ndarray | None:
+    """The last iterate of damped Newton from ``u0`` (least squares where J is singular), or
+    ``None`` where the rates or their Jacobian are not finite. It stops early where
+    ``converged(u, r)``; the caller verifies what it returns.
+
+    The steps are solved with J scaled by a power of two and the line search measures the
+    residual without squaring it, so rates near the floating-point range (γ = 1e300) do not
+    overflow. A degenerate root (u³ at 0) is approached linearly (u → 2u/3): the iterations
+    run on towards it."""
+    x = u0.copy()
+    r = f(x)
+    for _ in range(iterations):
+        if not np.all(np.isfinite(r)):
+            return None
+        if converged(x, r):
+            return x
+        j = jac(x)
+        if not np.all(np.isfinite(j)):
+            return None
+        c = _power_of_two(float(np.abs(j).max()))
+        step = np.linalg.lstsq(j / c, -r / c, rcond=None)[0]
+        lam, norm = 1.0, _norm(r)
+        while lam > 1e-6:
+            trial = x + lam * step
+            rt = f(trial)
+            if np.all(np.isfinite(rt)) and _norm(rt) < norm * (1 - 1e-4 * lam):
+                break
+            lam /= 2
+        else:
+            return x
+        x, r = trial, rt
+    return x if np.all(np.isfinite(r)) else None
+
+
+#: a homogeneous steady state is accepted where every rate is at most this fraction of the
+#: magnitude of its terms (:func:`_magnitude`; rounding leaves about 1e-15)
+ROOT_TOLERANCE = 1e-9
+#: Newton's method stops where every rate is below this fraction of its terms' magnitude
+_NEWTON_TOLERANCE = 1e-13
+#: an eigenvalue whose real part is within this fraction of the Jacobian's scale (the
+#: magnitude of its entries' terms) of 0 leaves the stability to higher-order terms
+MARGINAL = 1e-8
+
+
+def _magnitude(expr, env: dict, regions: dict) -> float:
+    r"""The magnitude of the terms of a kinetic rate at a state: the expression evaluated
+    with every sum and difference replaced by the sum of the magnitudes,
+
+    .. math:: m(a \pm b) = m(a) + m(b),\quad m(ab) = m(a)\,m(b),\quad m(a/b) = m(a)/|b|,
+              \quad m(a^p) = m(a)^p\ (p > 0),
+
+    and :math:`|v|` for a number, a name or any other function (as for the rounding error
+    of a polynomial, this bounds what cancels: a rate is zero to rounding where it is
+    small next to it). ``u³`` at u = 1e-4 is 1e-12 and its magnitude too: not a root."""
+    from .spec.expressions import _TABLE
+
+    def walk(n) -> tuple[np.ndarray, np.ndarray]:
+        kind = n.kind
+        if kind == "num":
+            v = np.float64(n.data)
+            return v, np.abs(v)
+        if kind in ("name", "region"):
+            v = np.asarray((env if kind == "name" else regions)[n.data], float)
+            return v, np.abs(v)
+        parts = [walk(a) for a in n.args]
+        values = [p[0] for p in parts]
+        v = _TABLE[kind].numpy(*values)
+        if kind in ("add", "sub"):
+            m = parts[0][1] + parts[1][1]
+        elif kind == "neg":
+            m = parts[0][1]
+        elif kind == "mul":
+            m = parts[0][1] * parts[1][1]
+        elif kind == "div":
+            m = parts[0][1] / np.abs(values[1])
+        elif kind == "pow" and np.all(values[1] > 0):
+            m = parts[0][1] ** values[1]
+        else:
+            m = np.abs(v)
+        return v, m
+
+    node = expr._node  # noqa: SLF001 - the terms of the tree, not only its value
+    with np.errstate(all="ignore"):
+        try:
+            m = walk(node)[1]
+        except (RecursionError, KeyError):  # too deep to walk, or a kind without a kernel
+            m = np.abs(expr.numpy(env, regions))
+    return float(np.max(m))
+
+
+def _verified_root(last: np.ndarray | None, verified, scale: float) -> np.ndarray | None:
+    """Newton's last iterate if it is a steady state, else that iterate with its components
+    below 1e-8 of ``scale`` set to 0 if that is one (Newton approaches a degenerate root such
+    as u³'s at 0 only linearly), else ``None``."""
+    if last is None:
+        return None
+    if verified(last):
+        return last
+    snapped = np.where(np.abs(last) <= 1e-8 * scale, 0.0, last)
+    if (snapped != last).any() and verified(snapped):
+        return snapped
+    return None
+
+
+def _same_root(a: np.ndarray, b: np.ndarray, verified) -> bool:
+    """Are the steady states ``a`` and ``b`` one: equal to 1e-6, or points of one degenerate
+    root (every point between them a steady state too, as the iterates that stopped at
+    different places near the triple root of (u - 1)³ are)?"""
+    if np.allclose(a, b, rtol=1e-6, atol=1e-9 * (1.0 + float(np.abs(a).max()))):
+        return True
+    return all(verified(a + t * (b - a)) for t in (0.25, 0.5, 0.75))
 
 
 def homogeneous_states(sim, notes: list[str]) -> list[SteadyState]:
@@ -314,11 +467,16 @@ def homogeneous_states(sim, notes: list[str]) -> list[SteadyState]:
                 e[names[i]] = np.array([v[k]])
             return e
 
-        def f(v, exprs=exprs, env=env, regions=regions):
+        bad: list[np.ndarray] = []  # a state where a rate or its terms are not finite (overflow, log 0)
+
+        def f(v, exprs=exprs, env=env, regions=regions, bad=bad):
             ev = env(v)
-            return np.array(
+            r = np.array(
                 [0.0 if e is None else float(np.asarray(e.numpy(ev, regions)).ravel()[0]) for e in exprs]
             )
+            if not bad and not np.all(np.isfinite(r)):
+                bad.append(v.copy())
+            return r
 
         def jac(v, derivs=derivs, env=env, regions=regions):
             ev = env(v)
@@ -328,6 +486,22 @@ def homogeneous_states(sim, notes: list[str]) -> list[SteadyState]:
                     for row in derivs
                 ]
             )
+
+        def terms(v, exprs=exprs, env=env, regions=regions):
+            ev = env(v)
+            return np.array([0.0 if e is None else _magnitude(e, ev, regions) for e in exprs])
+
+        def verified(v, r=None, tol=ROOT_TOLERANCE, f=f, terms=terms, bad=bad):
+            """Is ``v`` a steady state: every rate zero to ``tol`` of its terms' magnitude?"""
+            r = f(v) if r is None else r
+            if not np.all(np.isfinite(v)) or not np.all(np.isfinite(r)):
+                return False
+            size = terms(v)
+            if not np.all(np.isfinite(size)):  # the terms overflow: nothing to measure the rates by
+                if not bad:
+                    bad.append(v.copy())
+                return False
+            return bool(np.all(np.abs(r) <= tol * size))
 
         m = disc.domain_mass[tissue]
         u0 = np.array([float(m @ sim.u[i] / m.sum()) for i in live])
@@ -339,16 +513,28 @@ def homogeneous_states(sim, notes: list[str]) -> list[SteadyState]:
         ]
         with np.errstate(all="ignore"):
             for start in starts:
-                root = _newton(f, jac, start)
+                last = _newton(f, jac, start, lambda v, r: verified(v, r, _NEWTON_TOLERANCE))
+                root = _verified_root(
+                    last, verified, max(float(np.abs(start).max()), float(np.abs(u0).max()))
+                )
                 if root is None or (
                     sim.case.solver.positive and (root < -1e-9 * (1 + np.abs(root).max())).any()
                 ):
                     continue
-                if not any(np.allclose(root, r, rtol=1e-6, atol=1e-9) for r in found):
+                if not any(_same_root(root, r, verified) for r in found):
                     found.append(root)
         label = ", ".join(names[i] for i in live)
         if not found:
-            notes.append(f"tissue {tissue} ({label}): the kinetics have no homogeneous steady state there")
+            why = ""
+            if bad:
+                at = ", ".join(f"{names[i]} = {v:.4g}" for i, v in zip(live, bad[0], strict=True))
+                why = (
+                    f" (the rates or their terms are not finite at states Newton's method tried, e.g. {at}: "
+                    "they overflow the floating-point range or are undefined there)"
+                )
+            notes.append(
+                f"tissue {tissue} ({label}): no homogeneous steady state of the kinetics was found{why}"
+            )
             continue
         found.sort(key=lambda r: float(np.abs(np.log(np.abs(r) + 1e-12) - np.log(np.abs(u0) + 1e-12)).sum()))
         if len(found) > 1:
@@ -360,16 +546,29 @@ def homogeneous_states(sim, notes: list[str]) -> list[SteadyState]:
             )
         root = found[0]
         root[np.abs(root) < 1e-12 * (1.0 + np.abs(root).max())] = 0.0
-        J = jac(root)
+        with np.errstate(all="ignore"):
+            J = jac(root)
+            ev, evr = env(root), regions
+            size = np.array([[0.0 if d is None else _magnitude(d, ev, evr) for d in row] for row in derivs])
+        at = ", ".join(f"{names[i]} = {v:.6g}" for i, v in zip(live, root, strict=True))
+        if not (np.all(np.isfinite(J)) and np.all(np.isfinite(size))):
+            notes.append(
+                f"tissue {tissue} ({label}): the Jacobian of the kinetics at the steady state {at} is not "
+                "finite (its terms overflow the floating-point range): no linear analysis there"
+            )
+            continue
+        J[np.abs(J) <= 1e-12 * size] = 0.0  # an entry that cancels to rounding is zero
         D = np.array([model.species[i].D for i in live])
+        c = _power_of_two(float(np.abs(J).max()))
         out.append(
             SteadyState(
                 tissue=tissue,
                 values={names[i]: float(v) for i, v in zip(live, root, strict=True)},
                 jacobian=J,
-                eigenvalues=np.linalg.eigvals(J),
+                eigenvalues=c * np.linalg.eigvals(J / c),
                 D=D,
                 dispersion=dispersion(J, D, tuple(names[i] for i in live)),
+                scale=float(size.max()) if size.size else 0.0,
             )
         )
     return out
@@ -462,6 +661,8 @@ def _newton_mesh(lin: _Linearization, u: np.ndarray, scale: float, iterations: i
 
     # round-off of F is about eps·|A|·|u|: ask for a thousand times that
     size = float(abs(lin.matrix(u, scale)).max())
+    if not math.isfinite(size):  # the Jacobian overflows: no tolerance to measure by
+        return None
     tol = 1e-12 * (1.0 + float(np.abs(lin.pack(u)).max())) * max(1.0, size)
 
     def solve(x, r):
@@ -517,9 +718,12 @@ def leading_modes(lin: _Linearization, u: np.ndarray, k: int, shift: float, osci
     from scipy.sparse.linalg import eigs
 
     a = lin.matrix(u)
+    rounding = 1e-12 * float(abs(a).max()) if a.nnz else 0.0  # a real part below this is 0
     k = max(1, min(k, lin.n - 2))
     found: list[tuple[complex, np.ndarray]] = []
-    waves = sorted({(round(re, 12), round(abs(w), 12)) for re, w in oscillations if abs(w) > 1e-9})
+    waves = sorted(
+        {(round(float(re), 12), round(abs(float(w)), 12)) for re, w in oscillations if abs(w) > 1e-9}
+    )
     for sigma in [shift, *(shift + 1j * w for _, w in waves)]:
         if sigma != shift:
             re = next(r for r, w in waves if shift + 1j * w == sigma)
@@ -530,6 +734,8 @@ def leading_modes(lin: _Linearization, u: np.ndarray, k: int, shift: float, osci
         for val, vec in zip(vals, vecs.T, strict=True):
             if val.imag < 0:  # one of each conjugate pair
                 val, vec = val.conjugate(), vec.conjugate()
+            if abs(val.real) <= rounding:
+                val = complex(0.0, val.imag)
             scale = max(1.0, abs(val))
             if not any(abs(val - f[0]) <= 1e-8 * scale for f in found):
                 found.append((complex(val), vec))
@@ -582,6 +788,11 @@ def turing(
     if sim.growth is not None:
         notes.append("the domain grows in this case: the analysis is of the initial shape")
     states = homogeneous_states(sim, notes)
+    if not any(sp.D > 0 for sp in sim.model.species):
+        notes.append(
+            "no species diffuses (every D = 0): the growth rate is the kinetics' own at every wavenumber, "
+            "so there is no dispersion band, and without diffusion there is no Turing instability"
+        )
     shared = [sp.name for sp in sim.model.species if sp.region is None] if len(sim.disc.domains) > 1 else []
     if shared and len(states) > 1 or (shared and any(sp.region for sp in sim.model.species)):
         notes.append(
@@ -598,9 +809,15 @@ def turing(
         lin.uniform_start = _uniform(lin, u0, states)
         u_star = mesh_steady_state(lin, u0)
         if u_star is None:
+            overflow = (
+                ""
+                if np.all(np.isfinite(lin.matrix(u0).data))
+                else ("; the derivatives of the kinetics overflow the floating-point range there")
+            )
             notes.append(
                 "no unpatterned steady state of the discrete system was found (Newton's method from the "
-                "initial means, then continuation in the diffusivities): the modes on the mesh are not computed"
+                f"initial means, then continuation in the diffusivities{overflow}): "
+                "the modes on the mesh are not computed"
             )
             if out is not None:
                 write_report(report, Path(out))
@@ -609,13 +826,23 @@ def turing(
         from .numerics.stability import ModeLimiter
 
         local = ModeLimiter(sim.scheme, case.time)
-        local.analyse(0.0, u_star)
-        top = max(local.sigma_max, max((s.dispersion.fastest_sigma for s in states), default=-math.inf))
-        if not math.isfinite(top):
-            top = 0.0
-        shift = top + 0.05 * abs(top) + 1e-8 * (1.0 + float(np.abs(lin.matrix(u_star)).max()))
-        waves = [(e.real, e.imag) for st in states for e in st.eigenvalues]
-        report.modes = leading_modes(lin, u_star, n_modes, shift, waves)
+        with np.errstate(all="ignore"):  # vertex rates beyond the floating-point range are left out
+            local.analyse(0.0, u_star)
+        rates = [local.sigma_max, *(s.dispersion.fastest_sigma for s in states)]
+        top = max((r for r in rates if math.isfinite(r)), default=0.0)
+        entries = lin.matrix(u_star).data
+        if not np.all(np.isfinite(entries)):
+            notes.append(
+                "the linearized system on the mesh is not finite at its steady state (the kinetics' "
+                "derivatives overflow the floating-point range): the modes on the mesh are not computed"
+            )
+        else:
+            shift = top + 0.05 * abs(top) + 1e-8 * (1.0 + float(np.abs(entries).max(initial=0.0)))
+            waves = [(e.real, e.imag) for st in states for e in st.eigenvalues]
+            try:
+                report.modes = leading_modes(lin, u_star, n_modes, shift, waves)
+            except RuntimeError as exc:  # a singular shifted factor, or ARPACK without convergence
+                notes.append(f"the leading modes on the mesh could not be computed: {exc}")
     if out is not None:
         write_report(report, Path(out))
     return report
@@ -697,39 +924,52 @@ def laplacian_eigenvalues(mesh, k: int = 10, region: str | None = None) -> np.nd
 
 
 def write_report(report: TuringReport, out: Path) -> None:
-    """``turing.json``, ``dispersion.csv`` and ``.png``, ``modes.vtu`` and ``modes.png``."""
+    """``turing.json``, ``dispersion.csv`` and ``.png``, ``modes.vtu`` and ``modes.png``.
+
+    Each file is written under a temporary name and renamed; a file that cannot be written
+    is an :class:`~ngorgano.errors.OutputError` naming it, and leaves no temporary file.
+    """
     import json
 
+    from .errors import NgorganoError
     from .io import atomic_write_text, write_vtu
+    from .io.output import cannot_write, discard_temporaries
     from .shapes.geometry import cell_arrays
 
-    out.mkdir(parents=True, exist_ok=True)
     files: dict[str, Path] = {}
-    if report.states:
-        rows = ["tissue,k2,sigma"]
-        for s in report.states:
-            d = s.dispersion
-            rows += [f"{s.tissue},{q:.10g},{v:.10g}" for q, v in zip(d.k2, d.sigma, strict=True)]
-        files["dispersion_csv"] = out / "dispersion.csv"
-        atomic_write_text(files["dispersion_csv"], "\n".join(rows) + "\n")
-        files["dispersion_png"] = out / "dispersion.png"
-        _plot_dispersion(report, files["dispersion_png"])
-    if report.modes:
-        tets, cells, names = cell_arrays(report.mesh, report.points)
-        fields = {}
-        for k, m in enumerate(report.modes, 1):
-            for i, name in enumerate(report.species):
-                fields[f"mode{k}_{name}"] = m.vector[i]
-        if report.mesh_state is not None:
-            for i, name in enumerate(report.species):
-                fields[f"steady_{name}"] = report.mesh_state[i]
-        files["modes_vtu"] = out / "modes.vtu"
-        write_vtu(files["modes_vtu"], report.points, tets, fields, cells, names)
-        files["modes_png"] = out / "modes.png"
-        _render_mode(report, files["modes_png"])
-    report.files = files
-    files["json"] = out / "turing.json"
-    atomic_write_text(files["json"], json.dumps(report.as_dict(), indent=2) + "\n")
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        if report.states:
+            rows = ["tissue,k2,sigma"]
+            for s in report.states:
+                d = s.dispersion
+                rows += [f"{s.tissue},{q:.10g},{v:.10g}" for q, v in zip(d.k2, d.sigma, strict=True)]
+            files["dispersion_csv"] = out / "dispersion.csv"
+            atomic_write_text(files["dispersion_csv"], "\n".join(rows) + "\n")
+            files["dispersion_png"] = out / "dispersion.png"
+            _plot_dispersion(report, files["dispersion_png"])
+        if report.modes:
+            tets, cells, names = cell_arrays(report.mesh, report.points)
+            fields = {}
+            for k, m in enumerate(report.modes, 1):
+                for i, name in enumerate(report.species):
+                    fields[f"mode{k}_{name}"] = m.vector[i]
+            if report.mesh_state is not None:
+                for i, name in enumerate(report.species):
+                    fields[f"steady_{name}"] = report.mesh_state[i]
+            files["modes_vtu"] = out / "modes.vtu"
+            write_vtu(files["modes_vtu"], report.points, tets, fields, cells, names)
+            files["modes_png"] = out / "modes.png"
+            _render_mode(report, files["modes_png"])
+        report.files = files
+        files["json"] = out / "turing.json"
+        atomic_write_text(files["json"], json.dumps(report.as_dict(), indent=2) + "\n")
+    except NgorganoError:
+        raise
+    except OSError as exc:
+        where = list(files.values())[-1] if files else out  # the file being written
+        discard_temporaries(where)
+        raise cannot_write(where, exc, option=None) from None
 
 
 def _plot_dispersion(report: TuringReport, path: Path) -> None:
