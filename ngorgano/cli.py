@@ -295,20 +295,20 @@ def _cmd_check(args) -> int:
 
 
 def _cmd_mesh(args) -> int:
-
     from .io import write_vtu
+    from .io.output import output_file
     from .runs.simulation import mesh_summary
     from .shapes.geometry import cell_arrays, vertices
     from .spec.case import load_case
 
-    case = load_case(args.case, args.overrides)
-    mesh, s, _ = mesh_summary(case)
     if args.out.suffix != ".vtu":
         raise CaseError(f"--out {args.out}: expected a .vtu file name")
-    x = vertices(mesh)
-    tets, cells, names = cell_arrays(mesh, x)
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    write_vtu(args.out, x, tets, {}, cells, names)
+    case = load_case(args.case, args.overrides)
+    with output_file(args.out) as tmp:  # a path that cannot be written fails before meshing
+        mesh, s, _ = mesh_summary(case)
+        x = vertices(mesh)
+        tets, cells, names = cell_arrays(mesh, x)
+        write_vtu(tmp, x, tets, {}, cells, names)
     print(
         f"wrote {args.out}: {s.n_vertices} vertices, {s.n_elements} tetrahedra, regions {', '.join(s.domains)}"
     )
@@ -422,9 +422,15 @@ def _cmd_plot(args) -> int:
     from .views import parse_size, plot_history
 
     if (args.run / "sweep.json").is_file():
+        from .io.output import cannot_write
         from .sweeps.plot import plot_sweep
 
-        print(f"wrote {plot_sweep(args.run, args.out, metric=args.metric, x=args.x, y=args.y)}")
+        try:
+            print(f"wrote {plot_sweep(args.run, args.out, metric=args.metric, x=args.x, y=args.y)}")
+        except OutputError:
+            raise
+        except OSError as exc:
+            raise cannot_write(args.out or args.run / "plot.png", exc) from None
         return EXIT_OK
     print(f"wrote {plot_history(args.run, args.out, parse_size(args.size))}")
     return EXIT_OK
@@ -478,7 +484,11 @@ def _cmd_import_sbml(args) -> int:
         if not sep or not cid.strip() or not tissue.strip():
             raise CaseError(f"--compartment {item}: expected ID=TISSUE")
         mapping[cid.strip()] = tissue.strip()
-    text = import_sbml(args.model, args.out, mapping)
+    from .io.output import output_file
+
+    text = import_sbml(args.model, None, mapping)
+    with output_file(args.out, make_folder=False) as tmp:  # renamed when complete
+        tmp.write_text(text, encoding="utf-8")
     case = load_case(args.out)
     print(
         f"wrote {args.out}: {len(case.species)} species, {len(case.reactions)} rates, "

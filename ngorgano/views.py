@@ -20,9 +20,12 @@ from pathlib import Path
 import numpy as np
 
 from .errors import CaseError
+from .io.output import output_file
 
 FORMATS = (".png", ".gif", ".mp4")
 WINDOW = (1024, 768)
+#: the largest picture, in pixels along each side (larger ones exhaust the renderer's memory)
+MAX_SIZE = 8192
 
 
 @dataclass(frozen=True)
@@ -36,10 +39,14 @@ class Rendered:
 
 
 def parse_size(text: str, option: str = "--size") -> tuple[int, int]:
-    """``"800x600"`` as (width, height) in pixels."""
+    """``"800x600"`` as (width, height) in pixels, each from 16 to :data:`MAX_SIZE`."""
     w, sep, h = text.lower().partition("x")
     if not sep or not w.strip().isdigit() or not h.strip().isdigit() or int(w) < 16 or int(h) < 16:
         raise CaseError(f"{option} {text}: expected WIDTHxHEIGHT in pixels, e.g. 1024x768")
+    if int(w) > MAX_SIZE or int(h) > MAX_SIZE:
+        raise CaseError(
+            f"{option} {text}: at most {MAX_SIZE} pixels wide and high, e.g. {MAX_SIZE}x{MAX_SIZE}"
+        )
     return int(w), int(h)
 
 
@@ -68,16 +75,28 @@ class Cut:
 
 
 def _frames(run: Path) -> list[tuple[float, Path]]:
-    """(time, file) of every frame that ``result.pvd`` lists."""
-    from .io import read_pvd
+    """(time, file) of every frame that ``result.pvd`` lists, each a file inside ``run``."""
+    from .io import pvd_frames
 
     pvd = run / "result.pvd"
     if not pvd.is_file():
         raise CaseError(f"{run}: not a run directory (no result.pvd)")
-    entries = [(t, run / f) for t, f in read_pvd(pvd)]
+    entries = pvd_frames(pvd)
     if not entries:
         raise CaseError(f"{pvd}: lists no frames")
     return entries
+
+
+def _read_frame(path: Path):
+    """A frame file as a pyvista grid; a file that is not one is an error naming it."""
+    import pyvista as pv
+
+    from .io import read_grid
+
+    grid = read_grid(path)
+    if not isinstance(grid, pv.UnstructuredGrid) or grid.n_points == 0:
+        raise CaseError(f"{path}: not a frame of a run (no tetrahedral grid with points)")
+    return grid
 
 
 def _record(run: Path) -> dict:
@@ -140,6 +159,8 @@ def render(
     import pyvista as pv
 
     run = Path(run)
+    if time is not None and not math.isfinite(time):
+        raise CaseError(f"--time {time}: expected a finite model time")
     if out is None:
         out = run / (".gif" if every_frame else ".png")  # named after the field below
         named = False
@@ -167,7 +188,7 @@ def render(
         else:
             k = int(np.argmin([abs(t - time) for t, _ in entries]))
             entries = entries[k : k + 1]
-    grids = [(t, pv.read(f)) for t, f in entries]
+    grids = [(t, _read_frame(f)) for t, f in entries]
     names = list(grids[0][1].point_data)
     species = [n for n in names if n != "velocity"]
     if field is None:
@@ -188,7 +209,9 @@ def render(
     clim = (float(finite.min()), float(finite.max()))
     if clim[1] <= clim[0]:
         clim = (clim[0] - 0.5, clim[0] + 0.5)
-    out.parent.mkdir(parents=True, exist_ok=True)
+    for t, grid in grids:  # a plane that misses a frame draws nothing: say so before drawing
+        _check_cut(grid, t, slice or cut, "--slice" if slice is not None else "the default section")
+        _check_cut(grid, t, clip, "--clip", above=True)
 
     def draw(plotter, t: float, grid) -> None:
         plotter.clear()
@@ -206,6 +229,14 @@ def render(
                 shown = tissue.extract_surface(algorithm="dataset_surface")
                 whole = grid.extract_surface(algorithm="dataset_surface")
                 plotter.add_mesh(whole, color="lightgrey", opacity=0.15)
+        plane = slice or cut or clip
+        if shown.n_points == 0 and plane is not None:  # through the bounding box, missing the tissue
+            option = (
+                "--clip" if clip is not None else "--slice" if slice is not None else "the default section"
+            )
+            raise CaseError(
+                f"{option} {plane.axis}={plane.value:g}: the plane misses the tissue at t = {t:g}"
+            )
         plotter.add_mesh(
             shown,
             scalars=field,
@@ -218,27 +249,45 @@ def render(
 
     if suffix == ".mp4" and (size[0] % 16 or size[1] % 16):
         raise CaseError(f"--size {size[0]}x{size[1]}: MP4 frames need multiples of 16 pixels")
-    plotter = pv.Plotter(off_screen=True, window_size=list(size))
-    plotter.set_background("white")
-    try:
-        if not animated:
-            t, grid = grids[0]
-            draw(plotter, t, grid)
-            _camera(plotter, camera, (slice or cut))
-            plotter.screenshot(str(out))
-            return Rendered(out, (t,), field, clim)
-        import imageio.v2 as imageio
-
-        kwargs = {"fps": 4} if suffix == ".mp4" else {"duration": 250, "loop": 0}
-        with imageio.get_writer(str(out), **kwargs) as writer:
-            for k, (t, grid) in enumerate(grids):
+    if size[0] > MAX_SIZE or size[1] > MAX_SIZE:
+        raise CaseError(f"--size {size[0]}x{size[1]}: at most {MAX_SIZE} pixels wide and high")
+    with output_file(out) as tmp:  # written under a temporary name, renamed when complete
+        plotter = pv.Plotter(off_screen=True, window_size=list(size))
+        plotter.set_background("white")
+        try:
+            if not animated:
+                t, grid = grids[0]
                 draw(plotter, t, grid)
-                if k == 0:  # one camera for the whole animation
-                    _camera(plotter, camera, (slice or cut))
-                writer.append_data(plotter.screenshot(return_img=True))
-    finally:
-        plotter.close()
+                _camera(plotter, camera, (slice or cut))
+                plotter.screenshot(str(tmp))
+                return Rendered(out, (t,), field, clim)
+            import imageio.v2 as imageio
+
+            kwargs = {"fps": 4} if suffix == ".mp4" else {"duration": 250, "loop": 0}
+            with imageio.get_writer(str(tmp), **kwargs) as writer:
+                for k, (t, grid) in enumerate(grids):
+                    draw(plotter, t, grid)
+                    if k == 0:  # one camera for the whole animation
+                        _camera(plotter, camera, (slice or cut))
+                    writer.append_data(plotter.screenshot(return_img=True))
+        finally:
+            plotter.close()
     return Rendered(out, tuple(t for t, _ in grids), field, clim)
+
+
+def _check_cut(grid, t: float, plane: Cut | None, what: str, above: bool = False) -> None:
+    """A plane that misses the frame at time ``t`` (or, ``above``, keeps none of it) is an
+    error naming the option and the frame's extent along the plane's axis."""
+    if plane is None:
+        return
+    k = "xyz".index(plane.axis)
+    lo, hi = float(grid.bounds[2 * k]), float(grid.bounds[2 * k + 1])
+    if lo <= plane.value <= hi or (above and plane.value <= lo):
+        return
+    option = f"{what} {plane.axis}={plane.value:g}"
+    raise CaseError(
+        f"{option}: the plane misses the tissue at t = {t:g} ({plane.axis} from {lo:.4g} to {hi:.4g})"
+    )
 
 
 def _camera(plotter, camera: str, plane: Cut | None) -> None:
@@ -251,16 +300,59 @@ def _camera(plotter, camera: str, plane: Cut | None) -> None:
     plotter.reset_camera()
 
 
+#: the columns of ``history.csv`` that :func:`plot_history` draws (besides ``mass_*``)
+HISTORY_COLUMNS = ("t", "dt", "volume", "area", "min_quality")
+
+
+def _excerpt(text: str, n: int = 24) -> str:
+    """A short quote of what a file holds, for a message."""
+    return repr(text if len(text) <= n else text[:n] + "...")
+
+
 def read_history(run: str | Path) -> dict[str, np.ndarray]:
-    """The columns of a run's ``history.csv`` as arrays."""
+    """The columns of a run's ``history.csv`` as arrays.
+
+    Raises
+    ------
+    CaseError
+        When the file is missing, not UTF-8 text, has no header or no rows, lacks a column of
+        :data:`HISTORY_COLUMNS`, or holds a row of the wrong length or a value that is not a
+        number (the line and column are named, the value quoted in short).
+    """
     path = Path(run) / "history.csv"
     if not path.is_file():
         raise CaseError(f"{run}: not a run directory (no history.csv)")
-    with path.open(newline="", encoding="utf-8") as f:
-        rows = list(csv.DictReader(f))
+    try:
+        with path.open(newline="", encoding="utf-8") as f:
+            reader = csv.reader(f)
+            header = next(reader, None)
+            rows = [(reader.line_num, row) for row in reader if row]  # blank lines skipped
+    except UnicodeDecodeError as exc:
+        raise CaseError(f"{path}: not a history table (not UTF-8 text at byte {exc.start})") from None
+    except csv.Error as exc:
+        raise CaseError(f"{path}: not a history table ({exc})") from None
+    if not header or not any(c.strip() for c in header):
+        raise CaseError(f"{path}: is empty (expected a header line {','.join(HISTORY_COLUMNS)},...)")
+    header = [c.strip() for c in header]
+    missing = [c for c in HISTORY_COLUMNS if c not in header]
+    if missing:
+        raise CaseError(f"{path}: no column {', '.join(missing)} (found: {_excerpt(','.join(header), 60)})")
     if not rows:
         raise CaseError(f"{path}: has no rows")
-    return {k: np.array([float(r[k]) for r in rows]) for k in rows[0]}
+    values = np.empty((len(rows), len(header)))
+    for i, (line, row) in enumerate(rows):
+        if len(row) != len(header):
+            raise CaseError(
+                f"{path}: line {line} has {len(row)} values, expected {len(header)} (one per column)"
+            )
+        for j, text in enumerate(row):
+            try:
+                values[i, j] = float(text)
+            except ValueError:
+                raise CaseError(
+                    f"{path}: line {line}, column {header[j]}: expected a number, found {_excerpt(text)}"
+                ) from None
+    return {name: values[:, j] for j, name in enumerate(header)}
 
 
 def plot_history(run: str | Path, out: str | Path | None = None, size: tuple[int, int] = (1100, 750)) -> Path:
@@ -309,9 +401,11 @@ def plot_history(run: str | Path, out: str | Path | None = None, size: tuple[int
     ax.set_ylabel("step size dt")
     ax.set_xlabel("t")
     fig.suptitle(f"{name}: history ({len(t)} output times, {len(remeshes)} remeshes)")
-    out.parent.mkdir(parents=True, exist_ok=True)
     for ax in (axes[0, 0], axes[0, 1], axes[1, 0], twin):  # values, not offsets from a value
         ax.ticklabel_format(axis="y", useOffset=False)
-    fig.savefig(out, dpi=dpi)
-    plt.close(fig)
+    try:
+        with output_file(out) as tmp:  # written under a temporary name, renamed when complete
+            fig.savefig(tmp, dpi=dpi, format="png")
+    finally:
+        plt.close(fig)
     return out

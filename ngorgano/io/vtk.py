@@ -130,11 +130,129 @@ def write_pvd(path: Path, entries: Sequence[tuple[float, str]]) -> None:
     atomic_write_text(path, "\n".join(lines))
 
 
+def _quote(text: str, n: int = 60) -> str:
+    """A short quote of a value read from a file, for a message."""
+    return repr(text if len(text) <= n else text[:n] + "...")
+
+
 def read_pvd(path: Path) -> list[tuple[float, str]]:
-    """The ``(time, relative file)`` entries of a collection written by :func:`write_pvd`."""
+    """The ``(time, relative file)`` entries of a collection written by :func:`write_pvd`.
+
+    Raises
+    ------
+    CaseError
+        When ``path`` is not such a collection (not XML, another root element, an entry
+        without a finite ``timestep`` or without a ``file``), or an entry names a file
+        outside the collection's directory: an absolute path, ``..`` above it, or a
+        symbolic link that leads out of it. The message names the file and the entry.
+    """
     import xml.etree.ElementTree as ET
 
-    return [(float(d.get("timestep")), d.get("file")) for d in ET.parse(path).iter("DataSet")]
+    from ..errors import CaseError
+
+    try:
+        root = ET.parse(path).getroot()
+    except ET.ParseError as exc:
+        raise CaseError(f"{path}: not a ParaView collection (malformed XML: {exc})") from None
+    except OSError as exc:
+        raise CaseError(f"{path}: cannot be read: {exc.strerror or exc}") from None
+    if root.tag != "VTKFile" or root.find("Collection") is None:
+        raise CaseError(f"{path}: not a ParaView collection (a <VTKFile> with a <Collection> expected)")
+    entries = []
+    for k, d in enumerate(root.iter("DataSet"), 1):
+        stamp, file = d.get("timestep"), d.get("file")
+        try:
+            t = float(stamp)
+        except (TypeError, ValueError):
+            t = float("nan")
+        if not np.isfinite(t):
+            found = "none" if stamp is None else _quote(stamp, 24)
+            raise CaseError(f"{path}: entry {k}: expected a finite timestep, found {found}")
+        if not file:
+            raise CaseError(f"{path}: entry {k} (t = {t:g}) names no file")
+        path_inside(path.parent, file, f"{path}: entry {k} (t = {t:g})")
+        entries.append((t, file))
+    return entries
+
+
+def path_inside(directory: Path, entry: str, where: str) -> Path:
+    """``directory / entry`` when that is a path inside ``directory``, symbolic links
+    followed; anything else (an absolute path, ``..`` above it, a link out of it) is a
+    :class:`~ngorgano.errors.CaseError` that says ``where`` and quotes the entry."""
+    from ..errors import CaseError
+
+    if Path(entry).is_absolute():
+        raise CaseError(f"{where}: {_quote(entry)} is an absolute path; a run reads only its own files")
+    root = directory.resolve()
+    try:
+        target = (directory / entry).resolve()
+    except (OSError, RuntimeError):  # a loop of links
+        target = None
+    if target is None or not target.is_relative_to(root):
+        raise CaseError(f"{where}: {_quote(entry)} leads outside the run directory '{directory}'")
+    return directory / entry
+
+
+def pvd_frames(path: Path) -> list[tuple[float, Path]]:
+    """The entries of a collection (see :func:`read_pvd`) as ``(time, file)``, each file
+    inside the collection's directory and an existing regular file.
+
+    Raises
+    ------
+    CaseError
+        As :func:`read_pvd`, and for a listed file that is missing or not a regular file.
+    """
+    from ..errors import CaseError
+
+    frames = []
+    for k, (t, entry) in enumerate(read_pvd(path), 1):
+        file = path.parent / entry
+        if not file.exists():
+            raise CaseError(f"{path}: entry {k} (t = {t:g}) lists {_quote(entry)}, which is missing")
+        if not file.is_file():
+            raise CaseError(
+                f"{path}: entry {k} (t = {t:g}) lists {_quote(entry)}, which is not a regular file"
+            )
+        frames.append((t, file))
+    return frames
+
+
+def read_grid(path: Path):
+    """A VTK file (``.vtu``, ...) as a pyvista dataset; a file that VTK cannot read is a
+    :class:`~ngorgano.errors.CaseError` naming it (VTK's own messages are silenced)."""
+    import logging
+    import warnings
+
+    import pyvista as pv
+    from vtkmodules.vtkCommonCore import vtkObject
+
+    from ..errors import CaseError
+
+    shown = vtkObject.GetGlobalWarningDisplay()
+    previous = logging.root.manager.disable
+    vtkObject.GlobalWarningDisplayOff()  # VTK's own report of a broken file spans many lines
+    logging.disable(logging.CRITICAL)  # and pyvista hands it to the root logger too
+    try:
+        with pv.vtk_verbosity("off"), warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            try:
+                reader = pv.get_reader(str(path))
+            except ValueError:
+                raise CaseError(
+                    f"{path}: not a VTK file this package reads ({path.suffix or 'no'} suffix)"
+                ) from None
+            vtk_reader = getattr(reader, "reader", None)
+            if hasattr(vtk_reader, "CanReadFile") and not vtk_reader.CanReadFile(str(path)):
+                raise CaseError(f"{path}: not a readable VTK file")
+            grid = reader.read()
+    except RuntimeError:  # pyvista's VTKExecutionError
+        raise CaseError(f"{path}: not a readable VTK file (VTK could not parse it)") from None
+    finally:
+        logging.disable(previous)
+        vtkObject.SetGlobalWarningDisplay(shown)
+    if any("error" in str(w.message).lower() for w in caught):
+        raise CaseError(f"{path}: not a readable VTK file (VTK could not parse it)")
+    return grid
 
 
 def field_strings(field_data: Mapping, name: str = "region_names") -> list[str]:
@@ -150,16 +268,21 @@ def field_strings(field_data: Mapping, name: str = "region_names") -> list[str]:
 
 
 def read_frame(run: str | Path, index: int = -1):
-    """One frame of a run directory as a pyvista grid (default: the last).
+    """One frame of a run directory as a pyvista grid (default: the last), read only from a
+    file inside the run directory (see :func:`pvd_frames`).
 
     The grid has the species as point arrays and ``region`` / ``quality`` as cell arrays;
     ``field_strings(grid.field_data)`` names the region indices.
     """
     import pyvista as pv
 
-    reader = pv.get_reader(str(Path(run) / "result.pvd"))
-    reader.set_active_time_point(range(len(reader.time_values))[index])
-    data = reader.read()
+    from ..errors import CaseError
+
+    pvd = Path(run) / "result.pvd"
+    if not pvd.is_file():
+        raise CaseError(f"{run}: not a run directory (no result.pvd)")
+    frames = sorted(pvd_frames(pvd), key=lambda e: e[0])  # in time order, as ParaView reads them
+    data = read_grid(frames[range(len(frames))[index]][1])
     return data[0] if isinstance(data, pv.MultiBlock) else data
 
 
