@@ -21,9 +21,11 @@ merge_tolerance = 1e-9
 repair = false
     Fix what scans and exports routinely get wrong before checking (see
     :func:`repair_surface`): merge close vertices, drop or collapse degenerate triangles,
-    remove duplicate triangles, close holes up to :data:`HOLE_SIZE` of the diagonal, make
-    the orientation consistent. What was changed is reported (``check``, ``run``,
-    ``run.json``'s ``mesh.surface_repairs``).
+    remove duplicate triangles (one copy kept; both copies of a double wall), close holes
+    up to :data:`HOLE_SIZE` of the diagonal (also holes touching at a corner), make the
+    orientation consistent. What was changed is reported (``check``, ``run``,
+    ``run.json``'s ``mesh.surface_repairs``); what repair leaves is an error that says
+    what is left, where, and why repair did not fix it.
 
 The default ``maxh`` is the bounding-box diagonal / 15 (of the scaled surface). Netgen
 remeshes the surface to ``maxh``: the new vertices lie on the given triangles, so the
@@ -39,7 +41,8 @@ e.g. ``geometry.file: heart.stl: 3 problems: 29 duplicate triangles (...; e.g. a
 looked for once the topology is sound.
 
 * :class:`~ngorgano.errors.CaseError` (the file is not a usable input): the file is
-  missing or unreadable, is not a surface (unknown format, garbage, volume cells, 2D
+  missing or unreadable, is not a regular file (a directory, named pipe, socket or device
+  is refused before it is opened), is not a surface (unknown format, garbage, volume cells, 2D
   points), has no triangles or non-finite coordinates; bad ``scale`` or
   ``merge_tolerance``.
 * :class:`~ngorgano.errors.GeometryError` (a readable surface that bounds no valid
@@ -226,7 +229,7 @@ def _load_cached(
     changes: tuple[str, ...] = ()
     if repair:
         soup, changes = repair_surface(soup, tol)
-    surface = check_surface(soup, path, merge_tolerance=tol, scale=scale)
+    surface = check_surface(soup, path, merge_tolerance=tol, scale=scale, repairs=changes if repair else None)
     return dataclasses.replace(surface, repairs=changes) if repair else surface
 
 
@@ -573,52 +576,90 @@ def _merge_vertices(pts: np.ndarray, tol: float) -> tuple[np.ndarray, np.ndarray
     return upts, exact
 
 
+def _hole_loops(start: np.ndarray, end: np.ndarray) -> tuple[list[list[int]], int]:
+    """The rims of the holes bounded by the open half-edges ``start -> end``: simple loops of
+    vertices, each walked against its triangles' direction (so a triangle ``(v[i], v[i+1],
+    c)`` faces the way they do), and how many open edges lie on no loop (an inconsistently
+    oriented rim). A rim that passes a vertex twice (two holes touching at a corner, a
+    pinch) is split there into simple loops."""
+    out: dict[int, list[int]] = {}
+    for a, b in zip(start.tolist(), end.tolist(), strict=True):
+        out.setdefault(b, []).append(a)  # the rim walks b -> a
+    loops: list[list[int]] = []
+    for v0 in sorted(out):
+        while out.get(v0):
+            path, at = [v0], {v0: 0}
+            v = v0
+            while out.get(v):
+                w = out[v].pop()
+                if w in at:  # back on the path: the vertices since w form a simple loop
+                    k = at[w]
+                    loops.append(path[k:])
+                    for u in path[k + 1 :]:
+                        del at[u]
+                    del path[k + 1 :]
+                    v = w
+                    continue
+                at[w] = len(path)
+                path.append(w)
+                v = w
+    loops = [loop for loop in loops if len(loop) >= 3]
+    on_loops = sum(len(loop) for loop in loops)
+    return loops, len(start) - on_loops
+
+
 def _fill_small_holes(
     points: np.ndarray, tris: np.ndarray, max_radius: float
-) -> tuple[np.ndarray, np.ndarray, int, int, int]:
-    """Close each simple loop of open edges whose vertices lie within ``max_radius`` of their
-    centroid by a fan of triangles around a new vertex at the centroid (facing the way the
-    loop's triangles do). Returns the points, triangles, holes closed, triangles added and
-    loops left open."""
+) -> tuple[np.ndarray, np.ndarray, int, int, int, int]:
+    """Close each hole whose rim lies within ``max_radius`` of its centroid by a fan of
+    triangles around a new vertex at the centroid (facing the way the rim's triangles do);
+    a rim that passes a vertex twice is split there into simple loops, each closed on its
+    own. Returns the points, triangles, holes closed, triangles added, holes left open
+    because they are larger, and open edges left on no hole (a rim of inconsistently
+    oriented or non-manifold triangles)."""
     start, end = tris.reshape(-1), tris[:, [1, 2, 0]].reshape(-1)
     key = np.minimum(start, end) * len(points) + np.maximum(start, end)
     _, first, counts = np.unique(key, return_index=True, return_counts=True)
     open_ = first[counts == 1]
     if not len(open_):
-        return points, tris, 0, 0, 0
-    # walk each hole against its triangles' direction: the new triangle has edge b -> a
-    nxt: dict[int, int] = {}
-    simple = True
-    for a, b in zip(start[open_], end[open_], strict=True):
-        if int(b) in nxt:
-            simple = False
-        nxt[int(b)] = int(a)
-    new_points, new_tris, closed, left, seen = [], [], 0, 0, set()
-    for v0 in list(nxt):
-        if v0 in seen:
-            continue
-        loop, v = [], v0
-        while v in nxt and v not in seen:
-            seen.add(v)
-            loop.append(v)
-            v = nxt[v]
-        if v != v0 or len(loop) < 3 or not simple:
-            left += 1
-            continue
+        return points, tris, 0, 0, 0, 0
+    loops, stray = _hole_loops(start[open_], end[open_])
+    new_points, new_tris, closed, large = [], [], 0, 0
+    for loop in loops:
         ring = points[loop]
         centre = ring.mean(axis=0)
         if np.linalg.norm(ring - centre, axis=1).max() > max_radius:
-            left += 1
+            large += 1
             continue
         c = len(points) + len(new_points)
         new_points.append(centre)
         new_tris += [(loop[i], loop[(i + 1) % len(loop)], c) for i in range(len(loop))]
         closed += 1
-    if not closed:
-        return points, tris, 0, 0, left
-    points = np.vstack([points, np.array(new_points)])
-    tris = np.vstack([tris, np.array(new_tris, np.int64)])
-    return points, tris, closed, len(new_tris), left
+    if closed:
+        points = np.vstack([points, np.array(new_points)])
+        tris = np.vstack([tris, np.array(new_tris, np.int64)])
+    return points, tris, closed, len(new_tris), large, stray
+
+
+def _left_after_repair(points: np.ndarray, start: np.ndarray, end: np.ndarray, diag: float, fmt) -> str:
+    """Why repair left the open edges ``start -> end``: the holes larger than it closes (with
+    the largest's radius and centre, ``fmt`` giving a location as the file has it), or rims
+    it could not follow."""
+    loops, stray = _hole_loops(start, end)
+    radii = [float(np.linalg.norm(points[lp] - points[lp].mean(axis=0), axis=1).max()) for lp in loops]
+    large = [k for k, r in enumerate(radii) if r > HOLE_SIZE * diag]
+    said = []
+    if large:
+        k = max(large, key=lambda i: radii[i])
+        n = len(large)
+        said.append(
+            f"{n} hole{'s are' if n > 1 else ' is'} too large to close (the largest: its rim has a radius of "
+            f"{radii[k] / diag:.2g} of the bounding-box diagonal, around {fmt(points[loops[k]].mean(axis=0))}; "
+            f"repair closes up to {HOLE_SIZE:g})"
+        )
+    if stray or len(large) < len(loops):
+        said.append("a hole's rim runs through inconsistently oriented or non-manifold triangles")
+    return ": " + " and ".join(said) if said else ""
 
 
 def _boundary_loops(start: np.ndarray, end: np.ndarray) -> int:
@@ -640,15 +681,54 @@ def _parity(tris: np.ndarray) -> np.ndarray:
     return np.where(((a < b) & (b < c)) | ((b < c) & (c < a)) | ((c < a) & (a < b)), 1, -1)
 
 
+def _duplicates_kept(tris: np.ndarray, inverse: np.ndarray, counts: np.ndarray, nv: int) -> np.ndarray:
+    """Which triangles to keep of sets of copies (``inverse``: each triangle's set,
+    ``counts``: the sets' sizes): one of each set, the first facing the way most of its
+    copies do; none of a set whose copies face opposite ways in equal numbers when it is a
+    double wall, i.e. when without it every edge of the set is still shared by an even
+    number of triangles (the wall between two closed pieces glued face to face). A set
+    whose removal would open an edge (a surface triangle written twice, once reversed)
+    keeps one copy. Decided outwards from the wall's rim: a cancelling set next to a kept
+    one keeps one too if that leaves its edge odd."""
+    parity = _parity(tris)
+    net = np.bincount(inverse, weights=parity, minlength=len(counts))
+    first = np.full(len(counts), len(tris))
+    np.minimum.at(first, inverse, np.arange(len(tris)))
+    leader = np.full(len(counts), len(tris))  # the first copy facing the majority's way
+    leads = (net[inverse] == 0) | (parity == np.sign(net[inverse]))
+    np.minimum.at(leader, inverse[leads], np.flatnonzero(leads))
+    kept = np.ones(len(counts), np.int64)  # copies kept per set
+    cancel = np.flatnonzero((counts > 1) & (net == 0))
+    if len(cancel):
+        rep = tris[first]  # one triangle per set
+        edge = np.sort(np.stack([rep[:, [0, 1]], rep[:, [1, 2]], rep[:, [2, 0]]], axis=1), axis=2)
+        ekey = edge[..., 0] * nv + edge[..., 1]  # (sets, 3)
+        uniq, eid = np.unique(ekey, return_inverse=True)
+        eid = eid.reshape(-1, 3)
+        kept[cancel] = 0
+        for _ in range(len(cancel) + 1):
+            uses = np.bincount(eid.ravel(), weights=np.repeat(kept, 3), minlength=len(uniq))
+            odd = (uses[eid[cancel]] % 2 == 1).any(axis=1)
+            grow = cancel[odd & (kept[cancel] == 0)]
+            if not len(grow):
+                break
+            kept[grow] = 1
+    keep = np.zeros(len(tris), bool)
+    keep[leader[kept == 1]] = True
+    return keep
+
+
 def repair_surface(soup: np.ndarray, merge_tolerance: float) -> tuple[np.ndarray, tuple[str, ...]]:
     """Fix what scans and exports routinely get wrong; return the new soup and what changed.
 
     In order: vertices closer than ``merge_tolerance`` of the diagonal are merged (numpy);
     triangles with a repeated vertex are dropped; zero-area triangles are collapsed along
-    their shortest edge; duplicate triangles are removed (one kept, none where the copies
-    face opposite ways, i.e. an internal double wall); holes whose rim lies within
-    :data:`HOLE_SIZE` of the diagonal of its centroid are closed by a fan around the
-    centroid; the orientation is made consistent across every edge (VTK's
+    their shortest edge; duplicate triangles are removed (one kept, none of an internal
+    double wall: copies facing opposite ways without which every edge stays closed, see
+    :func:`_duplicates_kept`); holes whose rim lies within :data:`HOLE_SIZE` of the
+    diagonal of its centroid are closed by a fan around the centroid, a rim passing a
+    vertex twice (holes touching at a corner) split there into loops closed one by one;
+    the orientation is made consistent across every edge (VTK's
     ``vtkPolyDataNormals`` through pyvista); :func:`check_surface` then turns each component
     outwards. VTK is already a dependency and propagates orientation robustly (pymeshlab
     would add a large binary dependency, trimesh a second mesh library for one call). Its
@@ -698,17 +778,11 @@ def repair_surface(soup: np.ndarray, merge_tolerance: float) -> tuple[np.ndarray
     _, inverse, counts = np.unique(key, axis=0, return_inverse=True, return_counts=True)
     inverse = inverse.reshape(-1)
     if (counts > 1).any():
-        parity = _parity(tris)
-        net = np.bincount(inverse, weights=parity, minlength=len(counts))
-        # per set of copies, the first facing the way most of them do; none if they cancel
-        candidate = np.flatnonzero((net[inverse] != 0) & (parity == np.sign(net[inverse])))
-        _, first = np.unique(inverse[candidate], return_index=True)
-        keep = np.zeros(len(tris), bool)
-        keep[candidate[first]] = True
+        keep = _duplicates_kept(tris, inverse, counts, len(points))
         removed = len(tris) - int(keep.sum())
         tris = tris[keep]
-        changes.append(f"removed {removed} duplicate triangles")
-    points, tris, closed, added, left = _fill_small_holes(points, tris, HOLE_SIZE * diag)
+        changes.append(f"removed {removed} duplicate triangle{'s' if removed != 1 else ''}")
+    points, tris, closed, added, left, _ = _fill_small_holes(points, tris, HOLE_SIZE * diag)
     if closed:
         more = f" ({left} larger than {HOLE_SIZE:g} of the diagonal left open)" if left else ""
         changes.append(f"closed {closed} hole{'s' if closed != 1 else ''} with {added} triangles{more}")
@@ -737,14 +811,22 @@ def repair_surface(soup: np.ndarray, merge_tolerance: float) -> tuple[np.ndarray
     return points[tris], tuple(changes)
 
 
-def check_surface(soup: np.ndarray, path: Path, merge_tolerance: float = 1e-9, scale: float = 1.0) -> Surface:
+def check_surface(
+    soup: np.ndarray,
+    path: Path,
+    merge_tolerance: float = 1e-9,
+    scale: float = 1.0,
+    repairs: tuple[str, ...] | None = None,
+) -> Surface:
     """Merge the vertices of a triangle soup and check it bounds a volume; orient it outwards.
 
     ``soup`` is in the case's units (the file's times ``scale``); the messages give
     coordinates in the file's own units. Every problem of the surface's topology
     (degenerate and duplicate triangles, open and non-manifold edges, inconsistent
     orientation, non-manifold vertices) is reported in one :class:`GeometryError`, each with
-    its count and an example location.
+    its count and an example location. ``repairs``: what :func:`repair_surface` changed
+    when ``geometry.repair`` is on (``None`` when it is off); the message then says what
+    repair left and why, instead of advising to turn it on.
     """
     # Long on purpose: the checks share the merged vertices, the edge tables and the messages'
     # locations; they are in the order a problem makes the next one meaningless.
@@ -811,7 +893,8 @@ def check_surface(soup: np.ndarray, path: Path, merge_tolerance: float = 1e-9, s
     if (ecount == 1).any():
         k = int((ecount == 1).sum())
         e = order[estart[np.flatnonzero(ecount == 1)[0]]]
-        loops = _boundary_loops(start[order[estart[ecount == 1]]], end[order[estart[ecount == 1]]])
+        open_start, open_end = start[order[estart[ecount == 1]]], end[order[estart[ecount == 1]]]
+        loops = _boundary_loops(open_start, open_end)
         problems.append(
             f"open surface: {k} edge{'s belong' if k > 1 else ' belongs'} to only one triangle, "
             f"around {loops} hole{'s' if loops > 1 else ''} (e.g. the edge from {fmt(points[start[e]])} "
@@ -857,9 +940,13 @@ def check_surface(soup: np.ndarray, path: Path, merge_tolerance: float = 1e-9, s
     if problems:
         units = "" if scale == 1.0 else " (coordinates as in the file, before geometry.scale)"
         head = f"{len(problems)} problems: " if len(problems) > 1 else ""
-        raise GeometryError(
-            f"{where}: {head}" + "; ".join(problems) + units + "; geometry.repair = true fixes the usual ones"
-        )
+        if repairs is None:
+            advice = "geometry.repair = true fixes the usual ones"
+        else:
+            advice = _left_after_repair(points, open_start, open_end, diag, fmt) if ecount.min() == 1 else ""
+            done = "; ".join(repairs) if repairs else "nothing changed"
+            advice = f"left after geometry.repair ({done}){advice}; fix the file in a mesh editor"
+        raise GeometryError(f"{where}: {head}" + "; ".join(problems) + units + "; " + advice)
 
     # self-intersection
     ti, tj = intersecting_pairs(points - center, tris, diag)

@@ -10,12 +10,17 @@ and an inward fold of a growing surface, which is caught with its place instead 
 from __future__ import annotations
 
 import os
+import re
 from pathlib import Path
 
+import meshio
+import numpy as np
 import pytest
+import pyvista as pv
 from clitools import error_line, ngorgano
 
 from ngorgano.cli import main
+from ngorgano.shapes.surfaces import load_surface
 
 CASE = """\
 name = "probe"
@@ -99,3 +104,113 @@ def test_a_failed_parse_quotes_only_a_short_excerpt(tmp_path: Path, capsys, name
     assert f"geometry.file: {tmp_path / name}: " in line and said in line
     assert line.count("SECRET") <= 10  # at most 60 characters of the file
     assert len(line) < len(str(tmp_path / name)) + 250
+
+
+# --------------------------------------------------------------------------- repair
+
+
+def ball(res: int = 24) -> tuple[np.ndarray, np.ndarray]:
+    """Points and outward triangles of a UV sphere of radius 1."""
+    s = pv.Sphere(radius=1.0, theta_resolution=res, phi_resolution=res).triangulate().clean()
+    return np.asarray(s.points, np.float64), s.faces.reshape(-1, 4)[:, 1:].astype(np.int64)
+
+
+def write_stl(path: Path, points: np.ndarray, tris: np.ndarray) -> Path:
+    meshio.write_points_cells(path, points, [("triangle", tris)])  # as given, not repaired
+    return path
+
+
+def fan(tris: np.ndarray, v: int) -> list[int]:
+    """The triangles around vertex ``v`` in their cyclic order."""
+    around = [int(t) for t in np.flatnonzero((tris == v).any(axis=1))]
+    order = [around.pop(0)]
+    while around:
+        t = list(tris[order[-1]])
+        before = t[(t.index(v) + 2) % 3]  # the edge (before -> v) is shared with the next one
+        order.append(next(u for u in around if before in tris[u]))
+        around.remove(order[-1])
+    return order
+
+
+def pinched(tmp_path: Path) -> tuple[Path, np.ndarray, np.ndarray]:
+    """A ball with two holes that touch at one vertex (two triangles of its fan removed)."""
+    points, tris = ball()
+    v = int(np.argmin(np.linalg.norm(points - [1, 0, 0], axis=1)))
+    around = fan(tris, v)
+    assert len(around) == 6
+    return write_stl(tmp_path / "pinched.stl", points, np.delete(tris, around[0::3], axis=0)), points, tris
+
+
+def test_repair_closes_two_holes_touching_at_a_vertex(tmp_path: Path, capsys) -> None:
+    path, points, tris = pinched(tmp_path)
+    case = write_case(tmp_path, path.name, "repair = true\nmaxh = 0.4")
+    assert main(["check", str(case)]) == 0  # exit 2 before: the rim passes the vertex twice
+    out = capsys.readouterr().out
+    assert "  repaired: closed 2 holes with 6 triangles\n" in out
+    s = load_surface(path, repair=True)
+    assert s.repairs == ("closed 2 holes with 6 triangles",)
+    assert len(s.triangles) == len(tris) - 2 + 6 and len(s.points) == len(points) + 2
+    # each hole is filled on its own: one new vertex at the centre of each removed triangle
+    new = np.array([p for p in s.points if np.linalg.norm(points - p, axis=1).min() > 1e-6])
+    removed = tris[fan(tris, int(np.argmin(np.linalg.norm(points - [1, 0, 0], axis=1))))[0::3]]
+    centres = points[removed].mean(axis=1)
+    assert len(new) == 2
+    assert np.linalg.norm(new[:, None] - centres[None], axis=2).min(axis=1).max() < 1e-6
+
+
+def test_with_repair_on_a_hole_left_open_is_named_without_advising_repair(tmp_path: Path, capsys) -> None:
+    points, tris = ball()
+    cap = np.flatnonzero(points[tris].mean(axis=1)[:, 0] > 0.6)  # a hole of radius 0.8: 0.23 of the diagonal
+    write_stl(tmp_path / "open.stl", points, np.delete(tris, cap, axis=0))
+    case = write_case(tmp_path, "open.stl", "repair = true")
+    line = check_error(capsys, case)
+    assert "geometry.repair = true fixes" not in line
+    m = re.search(
+        r"open surface: (\d+) edges belong to only one triangle, around 1 hole \(e\.g\. the edge from .*\); "
+        r"left after geometry\.repair \(nothing changed\): 1 hole is too large to close \(the largest: its rim "
+        r"has a radius of ([0-9.]+) of the bounding-box diagonal, around \(([-0-9.e]+), ([-0-9.e]+), ([-0-9.e]+)\); "
+        r"repair closes up to 0\.1\); fix the file in a mesh editor$",
+        line,
+    )
+    assert m, line
+    assert 0.15 < float(m.group(2)) < 0.3
+    centre = np.array([float(g) for g in m.groups()[2:]])
+    assert centre[0] > 0.5 and np.hypot(centre[1], centre[2]) < 0.05
+
+
+def test_a_pinched_hole_without_repair_still_advises_repair(tmp_path: Path, capsys) -> None:
+    path, _, _ = pinched(tmp_path)
+    line = check_error(capsys, write_case(tmp_path, path.name))
+    assert line.endswith("; geometry.repair = true fixes the usual ones")
+
+
+@pytest.mark.parametrize("facing", ["same", "reversed"])
+def test_repair_keeps_one_copy_of_a_duplicate_facing_either_way(tmp_path: Path, facing: str) -> None:
+    points, tris = ball()
+    copy = tris[[40]] if facing == "same" else tris[[40]][:, [0, 2, 1]]
+    s = load_surface(write_stl(tmp_path / "dup.stl", points, np.vstack([tris, copy])), repair=True)
+    # before, a reversed copy counted as a double wall: both went, and the hole was refilled
+    assert s.repairs == ("removed 1 duplicate triangle",)
+    assert len(s.triangles) == len(tris) and len(s.points) == len(points)
+    assert s.volume == pytest.approx(load_surface(write_stl(tmp_path / "ball.stl", points, tris)).volume)
+
+
+def cube(lo: float) -> tuple[np.ndarray, np.ndarray]:
+    """The unit cube [lo, lo + 1] x [0, 1]^2 as 12 outward triangles."""
+    box = pv.Box(bounds=(lo, lo + 1, 0, 1, 0, 1), level=1).triangulate().clean()
+    return np.asarray(box.points, np.float64), box.faces.reshape(-1, 4)[:, 1:].astype(np.int64)
+
+
+def test_repair_removes_both_copies_of_a_double_wall(tmp_path: Path) -> None:
+    points, tris = cube(0.0)
+    mirrored = points * [-1, 1, 1] + [2, 0, 0]  # the cube [1, 2] x [0, 1]^2, sharing the face x = 1
+    both = np.vstack([points, mirrored])
+    glued = np.vstack([tris, tris[:, [0, 2, 1]] + len(points)])
+    path = write_stl(tmp_path / "glued.stl", both, glued)
+    s = load_surface(path, repair=True)
+    wall = int((np.abs(points[tris].mean(axis=1)[:, 0] - 1) < 1e-9).sum())
+    assert wall == 8  # level=1: the face x = 1 is 2 x 2 squares
+    assert s.repairs == (f"removed {2 * wall} duplicate triangles",)
+    assert s.n_components == 1 and s.volume == pytest.approx(2.0)
+    assert len(s.triangles) == 2 * (len(tris) - wall)
+    assert not (np.abs(s.points[s.triangles].mean(axis=1)[:, 0] - 1) < 1e-9).any()  # no wall left
