@@ -4,28 +4,36 @@
 run started again: all mesh the same geometry. The first builds it and stores it; the others
 load it in a fraction of a second. The key is a SHA-256 of everything the mesh depends on:
 the geometry kind, every key with its default filled in, ``maxh``, the content of a surface
-file, the versions of ngorgano, NGSolve and Netgen. The mesh is stored as NGSolve's own
-pickle, which restores it exactly (a Netgen ``.vol`` file rounds the coordinates), so a run
-from the cache gives bit for bit the result of a run that meshes.
+file, the versions of ngorgano, NGSolve and Netgen.
+
+The cache holds data only, never code: each mesh is a Netgen ``.vol`` file (its elements,
+labels and region names) and a ``.npz`` array file (``allow_pickle=False``) with the exact
+vertex coordinates (a ``.vol`` file rounds them), the key and the SHA-256 of the ``.vol``
+file. A mesh is read back only when the array file names its own key and the ``.vol`` file
+has the digest it records and as many vertices as it has coordinates; anything else (a
+truncated, foreign or planted file) is ignored and the mesh built anew. So a run from the
+cache gives bit for bit the result of a run that meshes.
 
 The cache lives in ``$NGORGANO_MESH_CACHE`` if set (``off`` turns it off), else in
 ``$XDG_CACHE_HOME/ngorgano/meshes`` or ``~/.cache/ngorgano/meshes``. Delete the directory to
-empty it. Only meshes this package wrote are read back: the files are pickles.
+empty it.
 """
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
 import os
-import pickle
 import time
 from dataclasses import dataclass
 from pathlib import Path
 
+import numpy as np
+
 ENV = "NGORGANO_MESH_CACHE"
 #: part of every key: raise it when the meshes this package builds change
-GENERATION = 2
+GENERATION = 3
 
 
 @dataclass(frozen=True)
@@ -72,17 +80,43 @@ def key(kind: str, maxh: float, options: dict) -> str:
     return hashlib.sha256(text.encode()).hexdigest()
 
 
+def _paths(where: Path, k: str) -> tuple[Path, Path]:
+    return where / f"{k}.vol", where / f"{k}.npz"
+
+
 def load(k: str):
-    """The cached mesh of key ``k``, or ``None``."""
+    """The cached mesh of key ``k``, or ``None`` (also for a damaged or foreign entry)."""
     where = cache_dir()
-    path = None if where is None else where / f"{k}.pickle"
-    if path is None or not path.is_file():
+    if where is None:
+        return None
+    vol, arrays = _paths(where, k)
+    if not (vol.is_file() and arrays.is_file()) or vol.is_symlink() or arrays.is_symlink():
         return None
     try:
-        with path.open("rb") as f:
-            return pickle.load(f)  # noqa: S301 - files of our own cache
-    except Exception:  # a truncated or foreign file: mesh again and replace it
+        with np.load(arrays, allow_pickle=False) as data:
+            if str(data["key"]) != k:
+                return None
+            digest, points = str(data["vol_sha256"]), np.array(data["points"], dtype=float)
+        if hashlib.sha256(vol.read_bytes()).hexdigest() != digest:
+            return None
+        return _mesh(vol, points)
+    except Exception:  # noqa: BLE001 - a truncated or foreign entry: mesh again and replace it
         return None
+
+
+def _mesh(vol: Path, points: np.ndarray):
+    """The NGSolve mesh of a ``.vol`` file with its vertices at ``points``."""
+    import ngsolve as ngs
+    from netgen.meshing import Mesh as NgMesh
+
+    ngmesh = NgMesh()
+    ngmesh.Load(str(vol))
+    coords = ngmesh.Coordinates()
+    if coords.shape != points.shape or ngmesh.ne == 0:
+        return None
+    coords[:] = points
+    ngmesh.Update()
+    return ngs.Mesh(ngmesh)
 
 
 def store(k: str, mesh) -> None:
@@ -90,14 +124,28 @@ def store(k: str, mesh) -> None:
     where = cache_dir()
     if where is None:
         return
+    vol, arrays = _paths(where, k)
+    tmp_vol = where / f".{k}.{os.getpid()}.tmp.vol"
+    tmp_arrays = where / f".{k}.{os.getpid()}.tmp.npz"
     try:
         where.mkdir(parents=True, exist_ok=True)
-        tmp = where / f".{k}.{os.getpid()}.tmp"
-        with tmp.open("wb") as f:
-            pickle.dump(mesh, f, protocol=pickle.HIGHEST_PROTOCOL)
-        os.replace(tmp, where / f"{k}.pickle")
+        for tmp in (tmp_vol, tmp_arrays):
+            if os.path.lexists(tmp):
+                tmp.unlink()
+        mesh.ngmesh.Save(str(tmp_vol))
+        digest = hashlib.sha256(tmp_vol.read_bytes()).hexdigest()
+        points = np.array(mesh.ngmesh.Coordinates(), dtype=float)
+        with open(tmp_arrays, "xb") as f:
+            np.savez(f, key=np.array(k), vol_sha256=np.array(digest), points=points)
+        os.replace(tmp_vol, vol)  # the arrays last: an entry is read only once both are there
+        os.replace(tmp_arrays, arrays)
     except OSError:
         pass
+    finally:
+        for tmp in (tmp_vol, tmp_arrays):
+            with contextlib.suppress(OSError):
+                if os.path.lexists(tmp):
+                    tmp.unlink()
 
 
 def timed(build, k: str | None):

@@ -29,7 +29,8 @@ def cache(tmp_path, monkeypatch) -> Path:
 def test_a_run_from_the_cache_is_the_run_that_meshes(cache: Path, tmp_path: Path, monkeypatch) -> None:
     first = ng.run("turing_sphere", tmp_path / "a", overrides=CASE)
     assert first.simulation.mesh_source.source == "built"
-    assert len(list(cache.glob("*.pickle"))) == 1
+    assert len(list(cache.glob("*.vol"))) == len(list(cache.glob("*.npz"))) == 1
+    assert not list(cache.glob(".*"))  # no temporary left behind
     second = ng.run("turing_sphere", tmp_path / "b", overrides=CASE)
     assert second.simulation.mesh_source.source == "cache"
     monkeypatch.setenv(meshcache.ENV, "off")
@@ -69,14 +70,50 @@ def test_the_key_follows_every_input_of_the_mesh(cache: Path, tmp_path: Path) ->
     assert changed.source == "built" and changed.key != sources[-1].key
 
 
-def test_a_damaged_cache_file_is_rebuilt(cache: Path) -> None:
+@pytest.mark.parametrize("damage", ["vol", "arrays", "key", "digest", "points"])
+def test_a_damaged_cache_entry_is_rebuilt(cache: Path, damage: str) -> None:
     g = Geometry(kind="box", maxh=0.5)
     mesh, src = build_mesh_timed(g)
-    (cache / f"{src.key}.pickle").write_bytes(b"not a mesh")
+    vol, arrays = cache / f"{src.key}.vol", cache / f"{src.key}.npz"
+    with np.load(arrays) as data:
+        saved = {k: data[k] for k in data.files}
+    if damage == "vol":
+        vol.write_bytes(b"not a mesh")
+    elif damage == "arrays":
+        arrays.write_bytes(b"not an archive")
+    else:  # an archive that is well formed but does not belong to this entry
+        changed = {
+            "key": {"key": np.array("0" * 64)},
+            "digest": {"vol_sha256": np.array("0" * 64)},
+            "points": {"points": saved["points"][:-1]},
+        }[damage]
+        np.savez(arrays, **(saved | changed))
     again, src2 = build_mesh_timed(g)
     assert src2.source == "built"
     assert np.array_equal(vertices(again), vertices(mesh))
     assert build_mesh_timed(g)[1].source == "cache"
+
+
+def test_a_planted_pickle_never_runs(cache: Path, tmp_path: Path) -> None:
+    """A file planted in the cache under a geometry's key (the old format was a pickle) is
+    never unpickled: the code in it does not run, and the mesh is built anew."""
+    import pickle
+
+    g = Geometry(kind="box", maxh=0.5)
+    _, src = build_mesh_timed(g)
+    marker = tmp_path / "pwned"
+
+    class Payload:
+        def __reduce__(self):
+            return (Path.write_text, (marker, "ran"))
+
+    for name in (f"{src.key}.pickle", f"{src.key}.vol", f"{src.key}.npz"):
+        (cache / name).write_bytes(pickle.dumps(Payload()))
+    mesh, again = build_mesh_timed(g)
+    assert again.source == "built" and mesh.ne > 0
+    proc = ngorgano("check", "turing_sphere", "--set", "geometry.maxh=0.5", cwd=tmp_path)
+    assert proc.returncode == 0, proc.stderr
+    assert not marker.exists()
 
 
 def test_cache_off_writes_nothing(tmp_path: Path, monkeypatch) -> None:
