@@ -33,11 +33,16 @@ What becomes what
   appended.
 - One compartment with species fills the whole domain. Several need each mapped to a
   tissue (``compartments = {cyt = "mesenchyme", ...}``, ``"all"`` for the whole domain); a
-  species then lives in its compartment's tissue.
+  species then lives in its compartment's tissue. A compartment of spatialDimensions 2 (a
+  surface) without species is only its size (an area) in the math, with a note.
+- A **stoichiometry** is its number (or its initial assignment's value), also where the
+  species reference says ``constant="false"`` while no rule or event changes it.
 
 What cannot be represented (events, delays, ``rateOf``, algebraic rules, fast reactions,
-non-constant compartments, variable stoichiometry, reactions without a kinetic law,
-constraints) is an error that lists each construct with its id; nothing is dropped
+non-constant compartments, compartments of 0 or 1 dimensions, surface compartments with
+species, a stoichiometry that a rule or event changes or ``stoichiometryMath`` gives,
+reactions without a kinetic law, constraints) is an error that lists each construct with
+its id; so is a function definition or kinetic law that uses itself. Nothing is dropped
 silently. Units are not converted: the model's numbers are used as they are.
 """
 
@@ -71,6 +76,23 @@ def _libsbml():
     return libsbml
 
 
+#: at most this many characters of a libSBML message (which may quote the file) in an error
+EXCERPT = 200
+
+
+def _error_text(error) -> str:
+    """libSBML's message as one short line: its short description and the detail that names
+    the offending attribute or element (the long description of the rule and its reference
+    to the specification left out), at most :data:`EXCERPT` characters."""
+    short = " ".join(error.getShortMessage().split())
+    lines = [" ".join(line.split()) for line in error.getMessage().replace("\\n", "\n").splitlines()]
+    lines = [line for line in lines if line]
+    refs = [k for k, line in enumerate(lines) if line.startswith("Reference:")]
+    detail = " ".join(lines[refs[-1] + 1 :] if refs else lines)
+    text = f"{short}: {detail}" if short and detail and refs else detail or short
+    return text if len(text) <= EXCERPT else text[: EXCERPT - 1].rstrip() + "…"
+
+
 def _num(value: float) -> str:
     value = float(value)
     if value.is_integer() and abs(value) < 1e15:
@@ -96,7 +118,7 @@ class _Model:
         if errors:
             first = errors[0]
             raise CaseError(
-                f"{path}: not valid SBML: line {first.getLine()}: {first.getMessage().strip()}"
+                f"{path}: not valid SBML: line {first.getLine()}: {_error_text(first)}"
                 + (f" (and {len(errors) - 1} more errors)" if len(errors) > 1 else "")
             )
         model = doc.getModel()
@@ -147,6 +169,18 @@ class _Model:
             c = m.getCompartment(i)
             if not c.getConstant():
                 bad.append(f"non-constant compartment '{c.getId()}'")
+            bad += self._dimension_problems(c)
+        # what changes a value while the model runs: rules and events (an initial assignment
+        # only gives the value at t = 0)
+        changed = {
+            m.getRule(i).getVariable(): "a rate rule" if m.getRule(i).isRate() else "an assignment rule"
+            for i in range(m.getNumRules())
+            if not m.getRule(i).isAlgebraic() and m.getRule(i).getMath() is not None
+        }
+        for i in range(m.getNumEvents()):
+            event = m.getEvent(i)
+            for k in range(event.getNumEventAssignments()):
+                changed.setdefault(event.getEventAssignment(k).getVariable(), "an event")
         for i in range(m.getNumReactions()):
             r = m.getReaction(i)
             if r.isSetFast() and r.getFast():
@@ -157,16 +191,48 @@ class _Model:
                 *(r.getReactant(k) for k in range(r.getNumReactants())),
                 *(r.getProduct(k) for k in range(r.getNumProducts())),
             ]:
-                variable = (
-                    ref.isSetStoichiometryMath() if hasattr(ref, "isSetStoichiometryMath") else False
-                ) or (m.getLevel() >= 3 and not ref.getConstant())
-                if variable:
-                    bad.append(f"variable stoichiometry of '{ref.getSpecies()}' in reaction '{r.getId()}'")
+                # constant="false" alone changes nothing: the stoichiometry is the number it
+                # is (as libSBML-based simulators take it) unless a rule or event sets it
+                where = f"variable stoichiometry of '{ref.getSpecies()}' in reaction '{r.getId()}'"
+                if hasattr(ref, "isSetStoichiometryMath") and ref.isSetStoichiometryMath():
+                    bad.append(f"{where} (stoichiometryMath)")
+                elif ref.isSetId() and ref.getId() in changed:
+                    bad.append(f"{where} ('{ref.getId()}', set by {changed[ref.getId()]})")
         # csymbols no case can express, wherever math appears
         for where, ast in self._all_math():
             for kind, label in ((lib.AST_FUNCTION_DELAY, "delay()"), (lib.AST_FUNCTION_RATE_OF, "rateOf()")):
                 if _contains(ast, kind):
                     bad.append(f"{label} in {where}")
+
+    def _species_in(self, cid: str) -> list[str]:
+        m = self.model
+        return [
+            m.getSpecies(i).getId()
+            for i in range(m.getNumSpecies())
+            if m.getSpecies(i).getCompartment() == cid
+        ]
+
+    def _dimension_problems(self, c) -> list[str]:
+        """Why a compartment that is not a volume cannot be imported (empty if it can: 3-D,
+        or 2-D without species, whose size is then only a number in the math)."""
+        dims = _dimensions(c)
+        if dims == 3.0:
+            return []
+        cid, label = c.getId(), f"{_num(dims)} ({_SHAPES.get(dims, 'not a volume')})"
+        inside = self._species_in(cid)
+        if dims == 2.0 and not inside:
+            return []
+        if dims == 2.0:
+            return [
+                f"compartment '{cid}' with spatialDimensions {label} holding species "
+                f"{', '.join(inside)}: a case has no surface species (they live in 3-D tissues; "
+                f"a boundary takes only fluxes); move them to a 3-D compartment, or declare '{cid}' "
+                'spatialDimensions="3" to treat it as a volume'
+            ]
+        return [
+            f"compartment '{cid}' with spatialDimensions {label}: a case's species live in 3-D tissues"
+            + (f" (it holds {', '.join(inside)})" if inside else "")
+        ]
 
     def _all_math(self):
         m = self.model
@@ -242,6 +308,11 @@ class _Model:
         for i in range(m.getNumCompartments()):
             cid = m.getCompartment(i).getId()
             self.parameters[self.name(cid)] = self.start[self.name(cid)]
+            if _dimensions(m.getCompartment(i)) == 2.0:
+                self.notes.append(
+                    f"compartment '{cid}' is a surface (spatialDimensions 2) without species: only its "
+                    f"size, an area, enters the math (as the parameter '{self.name(cid)}')"
+                )
         self.regions = self._tissues(compartments)
 
         for i in range(m.getNumParameters()):
@@ -431,9 +502,24 @@ class _Model:
 
     # ---------------------------------------------------------------- math
 
-    def math(self, ast, reaction: str | None = None, args: Mapping[str, str] | None = None) -> str:
-        """The expression of a MathML tree in the case language."""
-        return _Math(self, reaction, args or {}).text(ast)
+    def math(
+        self,
+        ast,
+        reaction: str | None = None,
+        args: Mapping[str, str] | None = None,
+        within: tuple[str, ...] = (),
+    ) -> str:
+        """The expression of a MathML tree in the case language (``within``: the functions and
+        reaction rates being written out around it, see :class:`_Math`)."""
+        if reaction is not None and not within:  # a reaction's own law: its rate is being written
+            within = (f"reaction '{reaction}'",)
+        try:
+            return _Math(self, reaction, args or {}, within).text(ast)
+        except RecursionError:
+            raise CaseError(
+                f"{self.path}: the math {'of reaction ' + repr(reaction) + ' ' if reaction else ''}"
+                "is nested too deeply to read"
+            ) from None
 
     def _tidy(self) -> None:
         """Each expression parsed and written back (fewest parentheses), unused parameters left out."""
@@ -474,6 +560,17 @@ def _side(reaction, kind: str) -> str:
     return " + ".join(terms) or "0"
 
 
+#: what a compartment of so many spatial dimensions is
+_SHAPES = {0.0: "a point", 1.0: "a line", 2.0: "a surface"}
+
+
+def _dimensions(c) -> float:
+    """A compartment's spatialDimensions (3 where Level 3 leaves it unset)."""
+    if c.getLevel() >= 3 and not c.isSetSpatialDimensions():
+        return 3.0
+    return float(c.getSpatialDimensionsAsDouble())
+
+
 def _stoichiometry(ref) -> float:
     value = ref.getStoichiometry()
     return 1.0 if value is None or math.isnan(value) else float(value)
@@ -488,11 +585,29 @@ def _contains(ast, kind) -> bool:
 class _Math:
     """MathML (a libsbml AST) to the case language, with names mapped and functions written out."""
 
-    def __init__(self, model: _Model, reaction: str | None, args: Mapping[str, str]):
+    def __init__(
+        self, model: _Model, reaction: str | None, args: Mapping[str, str], within: tuple[str, ...] = ()
+    ):
         self.m = model
         self.lib = model.lib
         self.reaction = reaction
         self.args = args
+        #: the function calls and reaction rates being written out around this math, outermost
+        #: first ("function 'f'", "reaction 'r1'"): one of them again is a cycle
+        self.within = within
+
+    def _cycle(self, label: str) -> None:
+        """A CaseError if ``label`` (a function or a reaction's rate) is already being written out."""
+        if label in self.within:
+            chain = [*self.within[self.within.index(label) :], label]
+            what = (
+                "calls itself" if label.startswith("function") else "has a kinetic law that uses its own rate"
+            )
+            through = " -> ".join(c.split(" ", 1)[1].strip("'") for c in chain)
+            raise CaseError(
+                f"{self.m.path}: {label} {what} ({through}): a recursive definition has no form in the "
+                "case language"
+            )
 
     def text(self, ast) -> str:
         return self.node(ast)
@@ -607,7 +722,14 @@ class _Math:
             return self.m.locals[self.reaction][sid]
         model = self.m.model
         if model.getReaction(sid) is not None:  # a reaction's id is its rate
-            return f"({self.m.math(model.getReaction(sid).getKineticLaw().getMath(), reaction=sid)})"
+            label = f"reaction '{sid}'"
+            self._cycle(label)
+            law = model.getReaction(sid).getKineticLaw()
+            if law is None or law.getMath() is None:
+                raise CaseError(
+                    f"{self.m.path}: the math uses the rate of reaction '{sid}', which has no kinetic law"
+                )
+            return f"({self.m.math(law.getMath(), reaction=sid, within=(*self.within, label))})"
         if sid in self.m._names:  # noqa: SLF001 - the model's own table
             return self.m.name(sid)
         raise CaseError(f"{self.m.path}: the math uses '{sid}', which is no id of the model")
@@ -626,8 +748,10 @@ class _Math:
                 f"{self.m.path}: function '{fid}' takes {len(params)} arguments, called with {len(args)}"
             )
         body = lam.getChild(lam.getNumChildren() - 1)
+        label = f"function '{fid}'"
+        self._cycle(label)
         # a function body sees only its arguments (and csymbols): no locals, no outer arguments
-        inner = _Math(self.m, None, dict(zip(params, args, strict=True)))
+        inner = _Math(self.m, None, dict(zip(params, args, strict=True)), (*self.within, label))
         return f"({inner.text(body)})"
 
 
@@ -663,7 +787,10 @@ def read_sbml(path: str | Path, compartments: Mapping[str, str] | None = None) -
         them, each with its id, in one message), or compartments that need a tissue.
     """
     path = Path(path)
-    model = _Model(path, compartments)
+    try:
+        model = _Model(path, compartments)
+    except RecursionError:  # MathML nested beyond what the reader's recursion reaches
+        raise CaseError(f"{path}: the model's math is nested too deeply to read") from None
     if model.unsupported:
         raise CaseError(
             f"{path}: the model uses what a case cannot represent: {'; '.join(model.unsupported)}"
