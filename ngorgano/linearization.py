@@ -3,13 +3,18 @@ r"""Will it pattern? Linear stability analysis of a case, by hand and on its own
 Three levels, each in the case's own units:
 
 1. **Kinetics alone**, per tissue: the homogeneous steady states :math:`f(u^*) = 0` (Newton's
-   method from the initial values and from several other starts), the Jacobian
-   :math:`J = \partial f/\partial u` there and its eigenvalues (stable without diffusion
-   when all have negative real parts). Boundary fluxes are not part of this level.
+   method from the initial values and from several other starts; a root counts where every
+   rate is zero to :data:`ROOT_TOLERANCE` of the magnitude of its terms, and the points of
+   one degenerate root are one state), the Jacobian :math:`J = \partial f/\partial u` there
+   and its eigenvalues (stable without diffusion when all have negative real parts,
+   marginal when the largest real part is 0, as at u = 0 of u' = u³ where J = 0). Boundary
+   fluxes are not part of this level. Rates near the floating-point range are scaled by a
+   power of two; rates beyond it are reported as such.
 2. **Dispersion relation** of each steady state:
    :math:`\sigma(k^2) = \max\operatorname{Re}\lambda(J - k^2 D)`; the unstable band (the
    :math:`k^2 > 0` with :math:`\sigma > 0`), the fastest wavenumber :math:`k_*^2`, its
-   wavelength :math:`2\pi/k_*` and growth time :math:`1/\sigma_{\max}`. For two species with
+   wavelength :math:`2\pi/k_*` and growth time :math:`1/\sigma_{\max}`. Without diffusion
+   :math:`\sigma(k^2) = \sigma(0)`: no band, and no Turing instability. For two species with
    one self-activating (:math:`J_{aa} > 0 > J_{ii}`) the Turing condition
    :math:`D_a J_{ii} + D_i J_{aa} > 2\sqrt{D_a D_i \det J}` gives the critical ratio
 
