@@ -11,7 +11,7 @@ import numpy as np
 
 from .errors import CaseError, NgorganoError
 from .numerics.threads import set_threads
-from .runs import checkpoint
+from .runs import checkpoint, ownership
 from .runs.observers import History, Progress, ProgressInfo, RunDirectory
 from .runs.simulation import Observer, Simulation, located
 from .spec.case import Case, load_case
@@ -106,6 +106,7 @@ def run(
     if resume:
         if out is None:
             raise CaseError("--resume: expected the run directory to continue (out), got none")
+        ownership.refuse_links(Path(out))  # the checkpoint is read only from the run's own files
         ck = checkpoint.load(Path(out) / "checkpoint")
         case = ck.adopt(case)
     history = History()

@@ -3,7 +3,8 @@
 Exit codes: 0 success, 2 invalid case (or geometry, or sweep file), 3 numerical failure, 4
 the run directory could not be written (disk full, ...) or some members of a sweep failed;
 130 or 143 when
-Ctrl-C or SIGTERM stopped a run (``run.json`` says so; ``--resume`` continues it).
+Ctrl-C or SIGTERM stopped a run (``run.json`` says so; ``--resume`` continues it); 1 for an
+internal error (a defect: one line, and the traceback with ``--debug``).
 """
 
 from __future__ import annotations
@@ -22,6 +23,7 @@ from .errors import CaseError, GeometryError, NgorganoError, NumericalError, Out
 
 EXIT_OK, EXIT_CASE, EXIT_NUMERICAL, EXIT_OUTPUT = 0, 2, 3, 4
 EXIT_INTERRUPTED, EXIT_TERMINATED = 130, 143  # 128 + SIGINT, 128 + SIGTERM
+EXIT_INTERNAL = 1  # a defect of ngorgano's own (one line; the traceback with --debug)
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -567,6 +569,21 @@ def main(argv: list[str] | None = None) -> int:
     except BrokenPipeError:  # output piped into e.g. `head`
         sys.stdout = open(os.devnull, "w")  # noqa: SIM115 - silence the flush at exit
         return EXIT_OK
+    except OSError as exc:  # an output no command wrapped: still the file and one line
+        if debug:
+            traceback.print_exc()
+        where = f"{exc.filename}: " if exc.filename else ""
+        print(f"failed: {where}cannot write or read: {exc.strerror or exc}", file=sys.stderr)
+        return EXIT_OUTPUT
+    except Exception as exc:  # a defect of ngorgano's own: one line, the traceback with --debug
+        if debug:
+            traceback.print_exc()
+        text = " ".join(str(exc).split())[:300]
+        print(
+            f"internal error: {type(exc).__name__}: {text} (run again with --debug for the traceback)",
+            file=sys.stderr,
+        )
+        return EXIT_INTERNAL
 
 
 if __name__ == "__main__":  # pragma: no cover

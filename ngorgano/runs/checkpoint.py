@@ -210,11 +210,12 @@ class Checkpoint:
                 f"{path}: --resume: expected a Netgen mesh, found an unreadable file ({exc})"
             ) from None
         reference = self.arrays["reference"]
-        coords = ngmesh.Coordinates()
+        found = len(ngmesh.Points())
+        coords = ngmesh.Coordinates() if found else np.zeros((0, 3))
         if coords.shape != reference.shape:
             raise CaseError(
-                f"{self.directory / self.meta['mesh']}: expected {len(reference)} vertices "
-                f"(from {STATE}), found {len(coords)}"
+                f"{self.directory / self.meta['mesh']}: --resume: expected {len(reference)} vertices "
+                f"(from {STATE}), found {found}"
             )
         coords[:] = reference
         ngmesh.Update()

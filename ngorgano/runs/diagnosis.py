@@ -139,6 +139,26 @@ def failure(disc, bad: str | None, u: np.ndarray, u_try: np.ndarray) -> str:
     return f"species '{bad}' became non-finite (NaN or inf) {place(disc, int(np.argmax(started)), i)}"
 
 
+def undefined_rates(disc, kinetics, t: float, u: np.ndarray) -> str | None:
+    """Why the reactions cannot be evaluated at the state ``u`` itself (a species whose rate
+    is NaN or infinite there, e.g. the square root or logarithm of a negative value), with
+    the place, or None when every rate is finite. No step size can make such a step."""
+    if kinetics.empty:
+        return None
+    rates = kinetics.rates(t, u)
+    finite = np.isfinite(rates)
+    if finite.all():
+        return None
+    i = int(np.argmin(finite.all(axis=1)))
+    vertex = int(np.argmin(finite[i]))
+    values = ", ".join(f"{n} = {u[k, vertex]:.4g}" for k, n in enumerate(disc.model.names))
+    return (
+        f"the rate of species '{disc.model.names[i]}' is {rates[i, vertex]} "
+        f"{place(disc, vertex, i)}, where {values}: its reaction or boundary flux is undefined there "
+        "(a square root, logarithm or power of a negative value, a division by zero, ...)"
+    )
+
+
 def stiffest(disc, kinetics, t: float, u: np.ndarray) -> dict | None:
     r"""The most negative real part of an eigenvalue of the vertex reaction Jacobians,
     with the species of the most negative diagonal entry there and the place; None without

@@ -26,7 +26,7 @@ from ..numerics.threads import blas_threads, parallel
 from ..shapes.geometry import build_mesh, build_mesh_timed, mesh_size, summarize
 from ..shapes.meshcache import MeshSource
 from ..spec.case import Case
-from .diagnosis import Diagnosis, changed_most, failure
+from .diagnosis import Diagnosis, changed_most, failure, undefined_rates
 from .stepcontrol import LADDER, PATTERN_FLOOR, StepControl, output_times
 
 
@@ -238,8 +238,20 @@ class Simulation:
             for obs in self.observers:
                 obs.finish(self, "failed", f"interrupted{why} at t = {self.t:.6g}")
             raise
+        except Exception as exc:  # a defect of ngorgano's own: the record still ends
+            for obs in self.observers:
+                obs.finish(self, "failed", f"internal error at t = {self.t:.6g}: {type(exc).__name__}: {exc}")
+            raise
         for obs in self.observers:
             obs.finish(self, "completed", None)
+
+    def _check_rates(self) -> None:
+        """A :class:`NumericalError` when the reactions are undefined at the current state:
+        then no smaller step can succeed, and the run stops now, saying where."""
+        with np.errstate(all="ignore"):
+            why = undefined_rates(self.disc, self.scheme.kinetics, self.t, self.u)
+        if why is not None:
+            raise NumericalError(f"t = {self.t:.6g}: {why}", t=self.t)
 
     def _pattern(self, u_new: np.ndarray, h: float) -> np.ndarray | None:
         r"""While modes grow, the size against which the step control weighs each species'
@@ -304,12 +316,18 @@ class Simulation:
                         result, geo_norm = self._attempt(h)
                 except np.linalg.LinAlgError:  # a singular stage matrix: the step is too large
                     result, geo_norm = StepResult(self.u, None, converged=False), 0.0
+                except RuntimeError as exc:  # SuperLU's word for the same
+                    if "singular" not in str(exc):
+                        raise
+                    result, geo_norm = StepResult(self.u, None, converged=False), 0.0
                 except NumericalError as exc:  # e.g. a linear solve that did not converge: say when
                     if exc.t is not None:
                         raise
                     raise NumericalError(f"t = {self.t:.6g}: {exc}", t=self.t, species=exc.species) from None
                 finite = np.isfinite(result.u).all(axis=1)
                 bad = None if finite.all() else self.names[int(np.argmin(finite))]
+                if bad is not None or not result.converged:
+                    self._check_rates()
                 t_land = t_out if n == 1 else None
                 if not tt.adaptive:
                     if bad is not None or not result.converged:

@@ -522,6 +522,10 @@ def _derived_fields(
     return {key: resolve(key, ()) for key in raw}
 
 
+#: the tightest relative tolerance: about 10^6 times the rounding of double precision
+RTOL_MIN = 1e-10
+
+
 def _validate_settings(case: Case, names: list[str]) -> None:
     """``[time]``, ``[output]`` and ``[solver]``."""
     t = case.time
@@ -530,7 +534,11 @@ def _validate_settings(case: Case, names: list[str]) -> None:
         v = getattr(t, key)
         if v is not None:
             check_number(v, f"time.{key}", minimum=0.0, strict=True)
-    check_number(t.rtol, "time.rtol", minimum=0.0, strict=True)
+    if check_number(t.rtol, "time.rtol", minimum=0.0, strict=True) < RTOL_MIN:
+        raise CaseError(
+            f"time.rtol: must be >= {RTOL_MIN:g} (below it a step's error is rounding in double "
+            f"precision and the steps shrink without end), got {t.rtol:g}"
+        )
     check_number(t.atol, "time.atol", minimum=0.0, strict=True)
     for key in ("adaptive", "resolve_instabilities"):
         if not isinstance(getattr(t, key), bool):
