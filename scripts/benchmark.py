@@ -531,7 +531,7 @@ def network(size: str = "100k", t_end: float | None = None):
     print(f"\n== network: the growing limb_network at about {size} tetrahedra, default settings")
     case = ngorgano.load_case("limb_network", overrides)
     t0 = time.perf_counter()
-    result = ngorgano.run(case, "runs/benchmark_network")
+    result = ngorgano.run(case, "runs/benchmark_network", overwrite=True)
     wall = time.perf_counter() - t0
     diagnosis = json.loads((result.directory / "run.json").read_text())["diagnosis"]
     row = {

@@ -50,7 +50,7 @@ def main() -> None:
     args = ap.parse_args()
 
     case = ngorgano.load_case("lung_growth", args.overrides)
-    result = ngorgano.run(case, args.out)
+    result = ngorgano.run(case, args.out, overwrite=True)
     h = result.history
     print(
         f"t = {result.t:g}: {result.steps_accepted} steps, {len(result.remesh_events)} remeshes, wall {result.wall_time:.0f} s"

@@ -73,7 +73,7 @@ class Spread(ngorgano.Observer):
         print(f"  t = {sim.t:6.3f}   R spread = {r.max() - r.min():.4f}")
 
 
-result = ngorgano.run(case, out=args.out, observers=[Spread()])
+result = ngorgano.run(case, out=args.out, observers=[Spread()], overwrite=True)
 
 # --- output --------------------------------------------------------------------------
 print(f"{result.steps_accepted} steps, {result.wall_time:.1f} s; frames in {args.out}/result.pvd")
