@@ -47,7 +47,7 @@ from ..shapes.geometry import (
 )
 from ..shapes.organs import MESH_OPTIONS
 from ..spec.case import RemeshSettings
-from .triangulation import Remesher, SurfaceIndex, Triangulation, features
+from .triangulation import Remesher, SurfaceIndex, Triangulation, closest_on_triangles, features
 
 #: Netgen's volume optimization for a remesh: that of the organ presets' first meshes
 #: (5 smoothing/swapping passes, worst elements weighted harder). On bone_growth it raises
@@ -339,6 +339,70 @@ def self_crossing(tri: Triangulation) -> tuple[str, int] | None:
         return None
     p = 0.5 * (x[tri.tris[i[0]]].mean(axis=0) + x[tri.tris[j[0]]].mean(axis=0))
     return "(" + ", ".join(f"{v:.4g}" for v in p) + ")", len(i)
+
+
+@dataclass(frozen=True)
+class Approach:
+    """Where a boundary triangulation comes closest to itself, for its local element size:
+    a vertex and the nearest point of a facing triangle that is not next to it."""
+
+    point: np.ndarray  # (3,) half way between the two
+    distance: float
+    size: float  # the mean length of the vertex's edges
+    inside: bool  # tissue between the two (an inward fold), not a gap outside
+
+    @property
+    def ratio(self) -> float:
+        return self.distance / self.size
+
+    @property
+    def where(self) -> str:
+        return "(" + ", ".join(f"{v:.4g}" for v in self.point) + ")"
+
+
+def self_approach(tri: Triangulation, reach: float = 1.0) -> Approach | None:
+    """The place where two parts of a boundary triangulation that face each other (their
+    normals more than 120 degrees apart) come closest, for the size of the elements there:
+    the vertex and triangle, not sharing a vertex with the vertex's triangles, with the
+    smallest distance / (mean edge length at the vertex), among those closer than ``reach``
+    times that length; ``None`` if there is none. A surface folding inwards pinches the tissue
+    between two of its parts (``inside``); two parts growing into each other close a gap."""
+    from scipy.spatial import cKDTree
+
+    x, t = tri.points, tri.tris
+    n = len(x)
+    if len(t) < 4:
+        return None
+    pairs = np.concatenate([t[:, [0, 1]], t[:, [1, 2]], t[:, [2, 0]]])
+    pairs = np.unique(np.sort(pairs, axis=1), axis=0)
+    length = np.linalg.norm(x[pairs[:, 0]] - x[pairs[:, 1]], axis=1)
+    count = np.bincount(pairs.ravel(), minlength=n)
+    size = np.bincount(pairs.ravel(), np.repeat(length, 2), n) / np.maximum(count, 1)
+    sign = 1.0 if tri.enclosed_volume() >= 0 else -1.0  # normals out of the tissue
+    fn = sign * np.cross(x[t[:, 1]] - x[t[:, 0]], x[t[:, 2]] - x[t[:, 0]])
+    fn /= np.maximum(np.linalg.norm(fn, axis=1, keepdims=True), 1e-300)
+    vn = sign * vertex_normals(x, t, n)
+    centre = x[t].mean(axis=1)
+    spread = np.linalg.norm(x[t] - centre[:, None], axis=2).max(axis=1)
+    used = np.flatnonzero(count > 0)
+    near = cKDTree(centre).query_ball_point(x[used], reach * size[used] + spread.max())
+    v = np.repeat(used, [len(k) for k in near])
+    f = np.fromiter((j for k in near for j in k), np.int64, len(v))
+    # not next to the vertex: no corner of the triangle on one of the vertex's edges
+    ring = np.unique(np.concatenate([pairs, pairs[:, ::-1], np.stack([used, used], axis=1)]) @ [n, 1])
+    apart = ~np.isin(v[:, None] * n + t[f], ring).any(axis=1)
+    facing = np.einsum("ij,ij->i", vn[v], fn[f]) < -0.5
+    v, f = v[apart & facing], f[apart & facing]
+    if not len(v):
+        return None
+    q, _ = closest_on_triangles(x[v], x[t[f, 0]], x[t[f, 1]], x[t[f, 2]])
+    distance = np.linalg.norm(x[v] - q, axis=1)
+    ratio = distance / size[v]
+    k = int(np.argmin(ratio))
+    if not ratio[k] < reach:
+        return None
+    inside = float(np.dot(x[v[k]] - q[k], fn[f[k]])) < 0
+    return Approach(0.5 * (x[v[k]] + q[k]), float(distance[k]), float(size[v[k]]), inside)
 
 
 def has_folds(mesh) -> bool:
@@ -642,10 +706,16 @@ def rebuild(
     ``vertex_sizes`` was given, those sizes carried to the new mesh's vertices (inf in
     the interior). ``folds``: treat sharp folds inside one boundary as features.
 
+    A shape that crosses itself is refused at once; a remeshed surface that crosses itself
+    (the shape comes closer to itself than the new elements resolve: a fold) fails its
+    attempt before Netgen sees it.
+
     Raises
     ------
     MeshQualityError
-        When no attempt gives a valid mesh.
+        When no attempt gives a valid mesh; when the shape or every remeshed surface crossed
+        itself (or Netgen found it overlapping), the message names the time and where the
+        surface folds (:func:`self_approach`).
     """
     # Long on purpose: the attempts loop: remesh the surface, fill it, carry sizes, improve slivers,
     # each with its timing and retry record.
@@ -663,6 +733,7 @@ def rebuild(
     local = None if vertex_sizes is None else np.asarray(vertex_sizes, float)[used]
     attempts = (1.0, *RETRY_FACTORS)
     best = None
+    folded = []  # where each attempt's surface crossed itself or Netgen found it overlapping
     for k, factor in enumerate(attempts):
         start = _clock.perf_counter()
         remesher = Remesher(old, sizes, local)
@@ -670,15 +741,28 @@ def rebuild(
             remesher.index.sizes = _refined_near_worst(mesh, old, remesher.index.sizes, factor)
         surface = remesher.run()
         event.surface_seconds += _clock.perf_counter() - start
+        retry = (
+            f"; retrying with {attempts[k + 1]:g} x the size near the worst elements"
+            if k + 1 < len(attempts)
+            else ""
+        )
+        crossing = self_crossing(surface)
+        if crossing is not None:  # the old surface is closer to itself than the new one resolves
+            folded.append(crossing[0])
+            event.retries.append(f"the remeshed surface crosses itself near {crossing[0]}{retry}")
+            continue
         start = _clock.perf_counter()
         try:
             new = volume_mesh(mesh, surface, maxh)
         except Exception as exc:  # Netgen raises plain exceptions
             lines = str(exc).strip().splitlines()
             why = f"volume meshing failed ({lines[-1] if lines else type(exc).__name__})"
-            if k + 1 < len(attempts):
-                why += f"; retrying with {attempts[k + 1]:g} x the size near the worst elements"
-            event.retries.append(why)
+            if "overlapping" in str(exc):
+                near = self_approach(surface, reach=2.0)
+                if near is not None:
+                    folded.append(near.where)
+                    why += f" near {near.where}"
+            event.retries.append(why + retry)
             event.volume_seconds += _clock.perf_counter() - start
             continue
         x, tets = vertices(new).copy(), tetrahedra(new)[0]
@@ -707,10 +791,32 @@ def rebuild(
         )
     if best is not None:
         return best
+    if folded:
+        raise MeshQualityError(_fold_message(event, old, folded[0], len(attempts)), t=event.t, species=None)
     raise MeshQualityError(
         f"t = {event.t:.6g}: remeshing failed after {len(attempts)} attempts: " + "; ".join(event.retries),
         t=event.t,
         species=None,
+    )
+
+
+def _fold_message(event: RemeshEvent, old: Triangulation, where: str, attempts: int) -> str:
+    """The failure of a remesh whose surfaces crossed themselves (or Netgen found them
+    overlapping) though the shape does not: where the shape comes closest to itself."""
+    near = self_approach(old)
+    if near is None:
+        return (
+            f"t = {event.t:.6g}: the surface folds onto itself near {where}: every remeshed surface "
+            f"({attempts} attempts) crosses itself there, so no mesh can fill it (the growth creases the "
+            "surface there; the frames so far are kept)"
+        )
+    between = "of tissue" if near.inside else "of open space"
+    how = "inwards" if near.inside else "onto itself"
+    return (
+        f"t = {event.t:.6g}: the surface folds {how} near {near.where}: two parts of it are {near.distance:.3g} "
+        f"apart with a layer {between} between them, {near.ratio:.2g} of the elements' size there "
+        f"({near.size:.3g}); every remeshed surface ({attempts} attempts) crosses itself near {where}, so no "
+        "mesh can fill it (the growth folds the surface there; the frames so far are kept)"
     )
 
 

@@ -9,8 +9,12 @@ and an inward fold of a growing surface, which is caught with its place instead 
 
 from __future__ import annotations
 
+import json
+import math
 import os
 import re
+import subprocess
+import sys
 from pathlib import Path
 
 import meshio
@@ -214,3 +218,147 @@ def test_repair_removes_both_copies_of_a_double_wall(tmp_path: Path) -> None:
     assert s.n_components == 1 and s.volume == pytest.approx(2.0)
     assert len(s.triangles) == 2 * (len(tris) - wall)
     assert not (np.abs(s.points[s.triangles].mean(axis=1)[:, 0] - 1) < 1e-9).any()  # no wall left
+
+
+# --------------------------------------------------------------------------- folds of a growing surface
+
+
+def triangulation(points: np.ndarray, tris: np.ndarray):
+    from ngorgano.moving.triangulation import Triangulation
+
+    return Triangulation(points, tris, np.zeros(len(tris), np.int64))
+
+
+def test_a_thin_layer_of_tissue_is_found_where_the_surface_approaches_itself_from_inside() -> None:
+    from ngorgano.moving.remesh import self_approach, self_crossing
+
+    points, tris = ball(24)
+    lip = points * [1.0, 1.0, 0.02]  # a disc of tissue 0.04 thick at most: its two faces nearly touch
+    tri = triangulation(lip, tris)
+    assert self_crossing(tri) is None  # it does not cross itself: the crossing test alone misses it
+    near = self_approach(tri)
+    assert near is not None and near.inside
+    assert near.distance < 0.04 and near.ratio < 0.5
+    assert abs(near.point[2]) < 0.02 and np.hypot(*near.point[:2]) < 1.0
+    assert self_approach(triangulation(points, tris)) is None  # a ball does not approach itself
+
+
+def test_a_closing_gap_between_two_parts_of_the_surface_is_not_tissue() -> None:
+    from ngorgano.moving.remesh import self_approach
+
+    points, tris = ball(24)
+    two = np.vstack([points - [1.01, 0, 0], points + [1.01, 0, 0]])  # 0.02 apart at the origin
+    near = self_approach(triangulation(two, np.vstack([tris, tris + len(points)])))
+    assert near is not None and not near.inside
+    assert 0.019 < near.distance < 0.03  # the nearest vertices lie a little off the equator
+    assert abs(near.point[0]) < 1e-9 and np.linalg.norm(near.point) < 0.1
+
+
+def test_a_remesh_whose_surface_crosses_itself_stops_with_the_place_before_netgen(monkeypatch) -> None:
+    """The inward fold of a growing surface: the shape does not cross itself, but its tissue is
+    thinner than the remesh's elements, and every remeshed surface crosses itself. Before, each
+    went to Netgen, which answered "boundary mesh is overlapping" without a place."""
+    import ngsolve as ngs
+    from netgen.occ import OCCGeometry, Pnt, Sphere
+
+    from ngorgano.errors import MeshQualityError, NumericalError
+    from ngorgano.moving import remesh
+
+    mesh = ngs.Mesh(OCCGeometry(Sphere(Pnt(0, 0, 0), 1.0)).GenerateMesh(maxh=0.5))
+    x = remesh.vertices(mesh).copy()
+    mesh.ngmesh.Coordinates()[:] = x * [1.0, 1.0, 0.03]  # flattened to a thin disc of tissue
+    mesh.ngmesh.Update()
+    old, _ = remesh.boundary(mesh)
+    shifted = old.points + [0.5, 0.0, 0.01]  # a copy half a radius along, through the original
+    crossing_surface = triangulation(
+        np.vstack([old.points, shifted]), np.vstack([old.tris, old.tris + len(old.points)])
+    )
+
+    class Crossing:
+        def __init__(self, *args):
+            self.index = type("Index", (), {"sizes": None})()
+
+        def run(self):
+            return crossing_surface
+
+    def netgen(*args):
+        raise AssertionError("a crossing surface must not reach Netgen")
+
+    monkeypatch.setattr(remesh, "Remesher", Crossing)
+    monkeypatch.setattr(remesh, "_refined_near_worst", lambda mesh, old, sizes, factor: sizes)
+    monkeypatch.setattr(remesh, "volume_mesh", netgen)
+    event = remesh.RemeshEvent(t=0.25, reason="quality", quality_before=0.01)
+    with pytest.raises(MeshQualityError) as info:
+        remesh.rebuild(mesh, np.full(1, 0.5), 0.5, event=event)
+    assert isinstance(info.value, NumericalError)
+    message = str(info.value)
+    m = re.fullmatch(
+        r"t = 0\.25: the surface folds inwards near \(([-0-9.e]+), ([-0-9.e]+), ([-0-9.e]+)\): two parts of it are "
+        r"([0-9.e-]+) apart with a layer of tissue between them, ([0-9.e-]+) of the elements' size there \([0-9.e-]+\); "
+        r"every remeshed surface \(3 attempts\) crosses itself near \([-0-9.e, ]+\), so no mesh can fill it "
+        r"\(the growth folds the surface there; the frames so far are kept\)",
+        message,
+    )
+    assert m, message
+    assert abs(float(m.group(3))) < 0.03 and float(m.group(4)) < 0.06
+    assert len(event.retries) == 3 and all(
+        "the remeshed surface crosses itself near (" in r for r in event.retries
+    )
+
+
+INWARD = """\
+name = "fold_in"
+[geometry]
+kind = "sphere"
+radius = 1.0
+maxh = 0.2
+[species.u]
+D = 0.1
+initial = "1"
+[growth]
+kind = "normal"
+boundary = "surface"
+speed = "-3*exp(-((X0-1)^2+Y0^2+Z0^2)/0.08)"
+[time]
+t_end = 1.0
+[output]
+every = 0.05
+"""
+
+
+@pytest.mark.slow
+def test_an_inward_fold_is_reported_where_it_folds(tmp_path: Path) -> None:
+    """The ball is pushed in at (1, 0, 0): the rim of the dent curls over into a lip of tissue
+    thinner than the elements, and every remesh of it crosses itself. Before, the run ended
+    at t = 0.40 after 19 remeshes in Netgen's "boundary mesh is overlapping" (three times), no
+    place named; 75-140 s here."""
+    (tmp_path / "fold_in.toml").write_text(INWARD)
+    proc = subprocess.run(
+        [sys.executable, "-m", "ngorgano", "run", "fold_in.toml", "--out", "run", "--quiet"],
+        cwd=tmp_path,
+        capture_output=True,
+        text=True,
+        timeout=400,
+    )
+    line = error_line(proc, 3)
+    number = r"([-0-9.e]+)"
+    m = re.fullmatch(
+        rf"failed: t = ([0-9.]+): the surface folds inwards near \({number}, {number}, {number}\): two parts of "
+        rf"it are {number} apart with a layer of tissue between them, {number} of the elements' size there "
+        rf"\({number}\); every remeshed surface \(3 attempts\) crosses itself near \({number}, {number}, {number}\), "
+        r"so no mesh can fill it \(the growth folds the surface there; the frames so far are kept\)",
+        line,
+    )
+    assert m, line
+    t, x, y, z, gap, ratio = (float(g) for g in m.groups()[:6])
+    assert 0.2 < t < 0.6
+    # the lip: on the rim of the dent, about 0.6 off the axis of the push
+    assert 0.6 < x < 0.95 and 0.4 < math.hypot(y, z) < 0.8
+    assert gap < 0.05 and ratio < 0.5
+    cx, cy, cz = (float(g) for g in m.groups()[7:10])
+    assert 0.6 < cx < 0.95 and 0.4 < math.hypot(cy, cz) < 0.8
+    assert "overlapping" not in line
+    record = json.loads((tmp_path / "run" / "run.json").read_text())
+    assert record["status"] == "failed" and record["message"] == line.removeprefix("failed: ")
+    frames = sorted((tmp_path / "run" / "frames").glob("frame_*.vtu"))
+    assert len(frames) == math.floor(t / 0.05) + 1  # every frame before the fold is kept
