@@ -8,6 +8,7 @@ t = 0.5 and t = 1.25; it runs in a few seconds.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import signal
@@ -376,3 +377,42 @@ def test_resume_of_a_tissue_flow_repeats_the_uninterrupted_run(tmp_path):
     resumed = ng.run("bone_growth", out, overrides=overrides, resume=True)
     assert resumed.resumed_from == 8.0
     assert_same_run(tmp_path / "full", out)
+
+
+def mesher_child(pid: int) -> int | None:
+    """The process id of a child that ``pid`` forked (the mesher of a remesh), if any."""
+    try:
+        children = Path(f"/proc/{pid}/task/{pid}/children").read_text().split()
+    except OSError:
+        return None
+    return int(children[0]) if children else None
+
+
+@pytest.mark.skipif(not Path("/proc/self/task").is_dir(), reason="needs /proc to see the mesher child")
+def test_resume_right_after_a_kill_during_a_remesh_is_accepted(tmp_path, uninterrupted):
+    """SIGKILL while the forked mesher child of a remesh is alive: the child does not hold
+    the run directory's lock, so ``--resume`` right away is accepted (it was refused with the
+    dead parent's process id for as long as the child ran), and repeats the run."""
+    (tmp_path / "growing.toml").write_text(GROWING, encoding="utf-8")
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "ngorgano", "run", "growing.toml", "--out", "run", "--quiet"],
+        cwd=tmp_path,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
+    deadline = time.monotonic() + TIMEOUT
+    child = None
+    try:
+        while child is None and proc.poll() is None and time.monotonic() < deadline:
+            child = mesher_child(proc.pid)
+        assert child is not None, "the run ended before a remesh could be caught"
+    finally:
+        os.kill(proc.pid, signal.SIGKILL)
+        proc.wait(TIMEOUT)
+    try:
+        done = ngorgano("run", "growing.toml", "--out", "run", "--resume", "--quiet", cwd=tmp_path)
+    finally:
+        with contextlib.suppress(ProcessLookupError):
+            os.kill(child, signal.SIGKILL)
+    assert done.returncode == 0, done.stderr
+    assert_same_run(uninterrupted, tmp_path / "run")
