@@ -140,6 +140,7 @@ class TuringReport:
         return self.states[0] if self.states else None
 
     def as_dict(self) -> dict:
+        """The report as plain data (numbers, lists, strings): what ``ngorgano turing --json`` prints."""
         p = self.primary
         disp = p.dispersion if p else None
         fastest = None

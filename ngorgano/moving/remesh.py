@@ -195,7 +195,7 @@ class RemeshControl:
     (``remesh.min_quality``; after a remesh that could not reach it, :data:`FRESH_MARGIN`
     times the fresh mesh's own worst quality, so that a sliver Netgen could not remove
     never triggers another remesh straight away: :func:`fresh_threshold`) or when a boundary's area has grown beyond
-    ``remesh.max_stretch``² times its area when the mesh was made.
+    ``remesh.max_stretch`` squared times its area when the mesh was made.
 
     Parameters
     ----------
@@ -230,7 +230,7 @@ class RemeshControl:
         return np.bincount(d.tri_boundary, triangle_areas(x, d.tris), len(self.sizes))
 
     def stretched(self, x: np.ndarray) -> bool:
-        """Has some boundary's area grown beyond ``remesh.max_stretch``² times its area
+        """Has some boundary's area grown beyond ``remesh.max_stretch`` squared times its area
         when the mesh was made (its edges, on average, beyond ``max_stretch`` times)?"""
         limit = self.settings.max_stretch
         if not limit:

@@ -112,7 +112,8 @@ def growth_rates(
         (nq,) squared wavenumbers, the same at every vertex, or (nv, nq), each vertex its own.
     blocks
         The strongly connected components of J's pattern
-        (:attr:`~ngorgano.numerics.discretization.VertexKinetics.blocks`): J and the shifted
+        (``VertexKinetics.blocks``, from
+        :func:`~ngorgano.numerics.discretization.dependency_blocks`): J and the shifted
         matrix are block triangular, so their eigenvalues are those of the diagonal blocks
         (for ``limb_network`` one of 11 species and four single ones instead of one of 15).
     floor

@@ -7,17 +7,17 @@ Every scheme advances the semi-discrete system of :mod:`ngorgano.numerics.discre
 by one step and returns the new state with an estimate of its local error (or
 ``None`` when it has none). The simulation owns step-size control.
 
-=========  =====  =============================================================
-name       order  method
-=========  =====  =============================================================
-``ros2``   2      Rosenbrock–W method ROS2 (Verwer et al. 1999) with the matrix
-                  :math:`W = (I-\gamma h J_f)(I-\gamma h J_D)` factored into a
-                  batched per-vertex reaction solve followed by an implicit
-                  diffusion solve per species; the default.
-``imex``   1      semi-implicit Euler: implicit diffusion, explicit reactions.
-``newton`` 1      implicit Euler, all species coupled in one compound space,
-                  solved by Newton's method (the classical robust approach).
-=========  =====  =============================================================
+==========  =====  =============================================================
+name        order  method
+==========  =====  =============================================================
+``ros2``    2      Rosenbrock–W method ROS2 (Verwer et al. 1999) with the matrix
+                   :math:`W = (I-\gamma h J_f)(I-\gamma h J_D)` factored into a
+                   batched per-vertex reaction solve followed by an implicit
+                   diffusion solve per species; the default.
+``imex``    1      semi-implicit Euler: implicit diffusion, explicit reactions.
+``newton``  1      implicit Euler, all species coupled in one compound space,
+                   solved by Newton's method (the classical robust approach).
+==========  =====  =============================================================
 
 ROS2 with :math:`\gamma = 1 + 1/\sqrt 2`:
 

@@ -95,6 +95,7 @@ class Snapshots(Observer):
         self.u: list[np.ndarray] = []
 
     def frame(self, sim: Simulation) -> None:
+        """Append the model time and a copy of the state (species × vertices)."""
         self.t.append(sim.t)
         self.u.append(sim.u.copy())
 

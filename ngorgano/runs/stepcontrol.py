@@ -118,7 +118,7 @@ class StepControl:
         self.segment = (0.0, 0.0, 0)
         #: per species its own absolute tolerance, NaN: time.atol scaled to its size
         self.species_atol = np.array([np.nan if a is None else a for a in atol], float)
-        #: per species the largest |u| so far (see :meth:`observe`)
+        #: per species the largest ``|u|`` so far (see :meth:`observe`)
         self.sizes = np.zeros(len(atol))
         #: per scheme variant, ||e||/h² of its last attempt; per variant but the default, that
         #: relative to the default's and the accepted steps since (see :meth:`reach`)

@@ -37,7 +37,7 @@ simulations). Its ``GenerateMesh(maxh)`` sets those local sizes, so a ``surface_
 ``limb_bud``
     Axes: proximal–distal = +z (the bud grows out of the flank's top face z = 0),
     anterior–posterior = x (posterior at +x), dorsal–ventral = y (the paddle is flattened
-    along y). The flank is the slab |x| <= Lx/2, |y| <= Ly/2, -T <= z <= 0 with
+    along y). The flank is the slab ``|x| <= Lx/2, |y| <= Ly/2, -T <= z <= 0`` with
     ``flank_size = [Lx, Ly, T]``; the bud is the half (z >= 0) of the ellipsoid centred at
     the origin with semi-axes ``bud_radii = [AP half-width, DV half-thickness, PD
     length]``, and the junction edge is filleted with ``fillet_radius``.

@@ -108,7 +108,11 @@ class BoundaryCondition:
     parameters.
     """
 
+    #: outward normal flux ``-D ∇X·n`` (a Robin or Neumann condition): an expression of
+    #: species, coordinates, ``t`` and parameters; give this or ``value``
     flux: str | float | None = None
+    #: fixed value on the boundary (Dirichlet): an expression of coordinates, ``t`` and
+    #: parameters; give this or ``flux``
     value: str | float | None = None
 
 
@@ -123,10 +127,15 @@ class Species:
     to the species' size, see :class:`TimeSettings`).
     """
 
+    #: diffusivity: a number >= 0 or an expression of parameters (0: immobile)
     D: str | float = 1.0
+    #: initial value: an expression of ``x, y, z`` and parameters
     initial: str | float = 0.0
+    #: the domain the species lives in (default: the whole tissue)
     region: str | None = None
+    #: boundary name -> condition (``flux`` or ``value``); boundaries not named have zero flux
     boundary: Mapping[str, BoundaryCondition] = field(default_factory=dict)
+    #: the species' own absolute error tolerance (default: ``time.atol`` scaled to its size)
     atol: float | None = None
 
 
@@ -134,9 +143,14 @@ class Species:
 class Geometry:
     """The domain: a builder ``kind`` (or a ``preset``) with its keys, and ``maxh``."""
 
+    #: the builder: ``sphere``, ``ellipsoid``, ``box``, ``cylinder``, ``lung_bud``,
+    #: ``limb_bud`` or ``surface`` (default: the preset's)
     kind: str | None = None
+    #: a named shape from ``geometries/`` (``ngorgano list``); keys given beside it override it
     preset: str | None = None
+    #: the largest element size (default: the kind's, from its size)
     maxh: float | None = None
+    #: the builder's own keys (radius, center, file, ...)
     options: Mapping[str, Any] = field(default_factory=dict)
 
 
@@ -166,13 +180,24 @@ class TimeSettings:
     it is inactive when nothing grows.
     """
 
+    #: the model time at which the run ends (required in a case file)
     t_end: float = 1.0
+    #: the first step (and every step without ``adaptive``); default: a hundredth of the
+    #: output interval
     dt: float | None = None
+    #: relative error tolerance of a step (at least 1e-10)
     rtol: float = 1e-3
+    #: absolute error tolerance of species of ordinary size (small ones: 1% of ``rtol`` of
+    #: their size)
     atol: float = 1e-6
+    #: the shortest step (default ``1e-14*t_end``); a step that must be shorter fails the run
     dt_min: float | None = None
+    #: the longest step (default: the output interval)
     dt_max: float | None = None
+    #: choose each step from its estimated error (else every step is ``dt``)
     adaptive: bool = True
+    #: with ``adaptive``, keep steps short enough to follow linearly growing modes at their
+    #: true rate
     resolve_instabilities: bool = True
 
 
@@ -182,8 +207,12 @@ class OutputSettings:
     written; ``checkpoint_every``: wall-clock seconds after which a checkpoint is also
     written between frames (0: at frames only)."""
 
+    #: model time between frames (default ``t_end/20``)
     every: float | None = None
+    #: the species and derived fields written to frames (default: all)
     fields: tuple[str, ...] | None = None
+    #: wall-clock seconds after which a checkpoint is also written between frames (0: at
+    #: frames only)
     checkpoint_every: float = 600.0
 
 
@@ -194,9 +223,15 @@ class SolverSettings:
     ``w``: ROS2's matrix, ``exact`` (all species coupled), ``factored`` (reactions, then
     diffusion per species) or ``auto`` (exact up to 2000 unknowns)."""
 
+    #: the time-stepping scheme: ``ros2``, ``imex`` or ``newton``
     scheme: str = "ros2"
+    #: the linear solver: ``direct`` (sparse factorization) or ``cg`` (conjugate gradients,
+    #: Jacobi preconditioner)
     linear: str = "direct"
+    #: keep concentrations non-negative (a mass-preserving clip after each step)
     positive: bool = True
+    #: ROS2's matrix: ``exact`` (all species coupled), ``factored`` (reactions, then
+    #: diffusion per species) or ``auto`` (exact up to 2000 unknowns)
     w: str = "auto"
 
 
@@ -217,17 +252,30 @@ class GrowthSettings:
     normal velocity on those in ``slip``, the others free.
     """
 
+    #: ``velocity``, ``normal`` or ``stokes`` (default, or ``"none"``: a fixed domain)
     kind: str | None = None
+    #: ``velocity``: the tissue's velocity, three expressions of x, y, z, t, material
+    #: coordinates, species and parameters
     velocity: tuple[str | float, ...] | None = None
+    #: ``normal``: the boundary that moves along its outward normal
     boundary: str | None = None
+    #: ``normal``: the boundary's normal speed, an expression that may use species values there
     speed: str | float | None = None
+    #: ``normal``: boundaries that stay put (all others slide tangentially)
     fixed: tuple[str, ...] = ()
+    #: ``normal``: how the interior follows the boundary, ``laplace`` or ``elastic``
     mesh_motion: str = "laplace"
+    #: ``normal`` on an interface: the domain the normal points out of (default: the smaller)
     region: str | None = None
+    #: ``stokes``: the volume source of the viscous tissue flow (an expression)
     source: str | float | None = None
+    #: ``stokes``: the tissue's viscosity (an expression)
     viscosity: str | float = 1.0
+    #: ``stokes``: an optional body force, three expressions (needs ``walls``)
     force: tuple[str | float, ...] | None = None
+    #: ``stokes``: faces with no slip (held in place)
     walls: tuple[str, ...] = ()
+    #: ``stokes``: faces with zero normal velocity (the others are free)
     slip: tuple[str, ...] = ()
 
 
@@ -241,9 +289,14 @@ class RemeshSettings:
     a growing domain keeps its resolution (0 turns this off). ``conservative`` rescales
     every species after the transfer so that no mass is created or destroyed."""
 
+    #: the worst element quality tolerated (1: a regular tetrahedron; 0 turns the check off)
     min_quality: float = 0.2
+    #: also remesh when a boundary's area has grown by this factor squared since the mesh was
+    #: made (0 turns this off)
     max_stretch: float = 1.5
+    #: rebuild the mesh from the current shape when it degrades (else the run stops)
     enabled: bool = True
+    #: rescale every species after the transfer so that no mass is created or destroyed
     conservative: bool = True
 
 
@@ -252,6 +305,7 @@ class RandomSettings:
     """``seed``: the seed of every ``noise(...)`` field of the case's expressions (a whole
     number; the same seed gives the same fields on any mesh)."""
 
+    #: the seed of every ``noise(...)`` field (a whole number >= 0)
     seed: int = 0
 
 
@@ -281,19 +335,34 @@ class Case:
     '-k*u'
     """
 
+    #: the case's name; it names the default run directory ``runs/<name>`` (default in a
+    #: file: the file's name)
     name: str = "case"
+    #: name -> number, usable in every expression (one that no expression uses is an error
+    #: unless its name starts with ``_``)
     parameters: Mapping[str, float] = field(default_factory=dict)
+    #: the domain: see ``[geometry]``
     geometry: Geometry = field(default_factory=lambda: Geometry(kind="sphere"))
+    #: name -> species: see ``[species.NAME]`` (at least one)
     species: Mapping[str, Species] = field(default_factory=dict)
+    #: species name -> its reaction rate, an expression of species, fields, coordinates,
+    #: ``t`` and parameters (a species without one only diffuses)
     reactions: Mapping[str, str | float | Expression] = field(default_factory=dict)
     #: derived fields: name -> expression of the species, coordinates, t and parameters
     fields: Mapping[str, str | float] = field(default_factory=dict)
+    #: time span and step-size control: see ``[time]``
     time: TimeSettings = field(default_factory=TimeSettings)
+    #: frames and checkpoints: see ``[output]``
     output: OutputSettings = field(default_factory=OutputSettings)
+    #: the time-stepping scheme and linear solver: see ``[solver]``
     solver: SolverSettings = field(default_factory=SolverSettings)
+    #: how the domain moves: see ``[growth]``
     growth: GrowthSettings = field(default_factory=GrowthSettings)
+    #: when the mesh is rebuilt: see ``[remesh]``
     remesh: RemeshSettings = field(default_factory=RemeshSettings)
+    #: the seed of the noise fields: see ``[random]``
     random: RandomSettings = field(default_factory=RandomSettings)
+    #: the case file it was read from (not a key of the file)
     source: Path | None = None
 
     def __post_init__(self) -> None:
@@ -313,10 +382,12 @@ class Case:
 
     @property
     def species_names(self) -> tuple[str, ...]:
+        """The species' names, in the order of the case."""
         return tuple(self.species)
 
     @property
     def output_every(self) -> float:
+        """Model time between frames: ``output.every``, or ``t_end/20``."""
         return self.output.every if self.output.every is not None else self.time.t_end / 20
 
     @property
