@@ -331,14 +331,14 @@ def test_an_inward_fold_is_reported_where_it_folds(tmp_path: Path) -> None:
     """The ball is pushed in at (1, 0, 0): the rim of the dent curls over into a lip of tissue
     thinner than the elements, and every remesh of it crosses itself. Before, the run ended
     at t = 0.40 after 19 remeshes in Netgen's "boundary mesh is overlapping" (three times), no
-    place named; 75-140 s here."""
+    place named; 75-250 s here (the machine shared)."""
     (tmp_path / "fold_in.toml").write_text(INWARD)
     proc = subprocess.run(
         [sys.executable, "-m", "ngorgano", "run", "fold_in.toml", "--out", "run", "--quiet"],
         cwd=tmp_path,
         capture_output=True,
         text=True,
-        timeout=400,
+        timeout=600,
     )
     line = error_line(proc, 3)
     number = r"([-0-9.e]+)"
