@@ -278,12 +278,8 @@ def _argument_rows(parser: argparse.ArgumentParser) -> list[tuple[str, str, str]
     for a in parser._actions:
         if isinstance(a, argparse._HelpAction | argparse._SubParsersAction):
             continue
-        if a.option_strings:
-            name = ", ".join(a.option_strings)
-            if a.nargs != 0:
-                name += " " + (a.metavar or a.dest.upper())
-        else:
-            name = a.metavar or a.dest
+        # as argparse's help shows it: "--out OUT", "--range LO HI", "-h, --help", "case"
+        name = argparse.HelpFormatter(parser.prog)._format_action_invocation(a)
         notes = []
         if a.required and a.option_strings:
             notes.append("required")
@@ -309,7 +305,8 @@ def _usage(parser: argparse.ArgumentParser) -> str:
     old = os.environ.get("COLUMNS")
     os.environ["COLUMNS"] = "90"
     try:
-        return parser.format_usage().strip().removeprefix("usage: ")
+        first, *rest = parser.format_usage().strip().removeprefix("usage: ").splitlines()
+        return "\n".join([first, *(line.removeprefix(" " * len("usage: ")) for line in rest)])
     finally:
         if old is None:
             del os.environ["COLUMNS"]
