@@ -144,6 +144,32 @@ def test_every_page_has_runnable_blocks():
         assert not unknown, (page, unknown)
 
 
+MY_PAGES = [
+    "README.md",
+    *(
+        f"docs/{n}.md"
+        for n in (
+            "getting-started case-files geometries growth numerics sweeps sbml benchmarks changelog".split()
+        )
+    ),
+]
+_IMAGE = re.compile(r"!\[[^\]]*\]\(([^)\s]+)\)|<img src=\"([^\"]+)\"")
+
+
+@pytest.mark.parametrize("page", MY_PAGES)
+def test_pictures_and_relative_links_exist(page):
+    """Every picture a page shows and every file it links to is in the repository."""
+    path = ROOT / page
+    text = path.read_text(encoding="utf-8")
+    for m in _IMAGE.finditer(text):
+        target = m.group(1) or m.group(2)
+        assert (path.parent / target).is_file(), f"{page}: picture {target} is missing"
+    for target in re.findall(r"\]\(([^)#\s]+)(?:#[^)]*)?\)", text):
+        if "://" in target or target.startswith("reference/") or "/reference/" in target:
+            continue  # the references are generated when the site is built
+        assert (path.parent / target).exists(), f"{page}: link to {target} is broken"
+
+
 @pytest.mark.parametrize("item", _all({"toml"}), ids=_id)
 def test_toml_block_is_a_valid_case(item, tmp_path):
     page, block = item
