@@ -15,10 +15,10 @@ renders the last frame:
   remeshes) and ``ngorgano.plot_history`` of its history;
 * ``bone_growth``: the mid-plane z = 25 µm early and at the end, the mesh with the label
   and the tissue velocity;
-* ``sbml_lung_pattern`` (``scripts/sbml/lung_pattern.toml``, kinetics from SBML): the
+* ``sbml_lung_pattern`` (``examples/lung_pattern.toml``, kinetics from SBML): the
   receptor R on the bud's surface and on the mid-plane.
 
-(``scripts/lung_growth.py`` renders the growing lung bud.)
+(The examples in ``examples/`` make the gallery's pictures, ``docs/_static/examples/``.)
 
 Usage::
 
@@ -205,7 +205,7 @@ def main() -> None:
         ("limb_network", limb_network, ".png"),
         ("lung_growth", lung_growth, ".gif"),
         ("bone_growth", bone_growth, ".png"),
-        (HERE / "sbml" / "lung_pattern.toml", sbml_lung, ".png"),
+        (HERE.parent / "examples" / "lung_pattern.toml", sbml_lung, ".png"),
     ):
         png = HERE / "figures" / f"{'sbml_lung_pattern' if isinstance(case, Path) else case}{suffix}"
         render(ensure_run(case, args.runs), png)

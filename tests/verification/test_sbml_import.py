@@ -775,17 +775,15 @@ def test_kinetics_errors_name_the_key_or_file(tmp_path, change, message):
 
 
 # ---------------------------------------------------------------------------------------
-# the README's worked example
+# the worked example of examples/plot_sbml_lung.py
 
-EXAMPLE = Path(__file__).resolve().parents[2] / "scripts" / "sbml"
+EXAMPLE = Path(__file__).resolve().parents[2] / "examples"
 
 
 def test_the_example_model_is_what_its_script_writes(tmp_path):
     import importlib.util
 
-    spec = importlib.util.spec_from_file_location(
-        "write_ligand_receptor", EXAMPLE / "write_ligand_receptor.py"
-    )
+    spec = importlib.util.spec_from_file_location("plot_sbml_lung", EXAMPLE / "plot_sbml_lung.py")
     script = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(script)
     write_sbml(script.build(), tmp_path / "again.xml")

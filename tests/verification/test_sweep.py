@@ -291,13 +291,13 @@ def test_a_member_that_blows_up_is_a_failed_row_and_the_sweep_exits_4(tmp_path):
     assert json.loads((out / "sweep.json").read_text())["skipped"] == 3
 
 
-PHASE = Path(__file__).resolve().parents[2] / "scripts" / "sweeps" / "turing_phase.toml"
+PHASE = Path(__file__).resolve().parents[2] / "examples" / "turing_phase.toml"
 D_C = 8.5676  # the critical ratio of the model (README, `ngorgano turing`)
 
 
 @pytest.fixture(scope="module")
 def phase(tmp_path_factory):
-    """The README's phase diagram: the sweep file of scripts/sweeps, defaults, 2 workers."""
+    """The phase diagram: the sweep file of examples/, defaults, 2 workers."""
     out = tmp_path_factory.mktemp("phase")
     proc = ngorgano("sweep", str(PHASE), "--out", str(out), "--workers", "2", "--quiet", cwd=out)
     assert proc.returncode == 0, proc.stderr
