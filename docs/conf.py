@@ -65,7 +65,8 @@ source_suffix = {".rst": "restructuredtext", ".md": "markdown"}
 root_doc = "index"
 exclude_patterns = ["_build", "_ext", "Thumbs.db", ".DS_Store", "gallery/*.ipynb", "gallery/*.py"]
 templates_path: list[str] = []
-html_static_path = ["_static"]
+# _static holds the examples' pictures once they have run; a fresh clone may have none
+html_static_path = ["_static"] if (HERE / "_static").is_dir() else []
 
 # Markdown
 myst_enable_extensions = ["colon_fence", "deflist", "dollarmath", "amsmath", "attrs_inline"]
