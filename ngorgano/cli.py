@@ -76,7 +76,8 @@ def _parser() -> argparse.ArgumentParser:
     tu.add_argument(
         "--out",
         type=Path,
-        help="directory for the plots, modes.vtu and turing.json (default: runs/<case name>/turing)",
+        help="directory for the plots, modes.vtu and turing.json (default: runs/<case name>/turing, "
+        "or runs/<case name>/turing_<the --set values> with --set)",
     )
     tu.add_argument(
         "--modes", type=int, default=6, help="eigenmodes of the discrete system to compute (0: none)"
@@ -97,6 +98,13 @@ def _parser() -> argparse.ArgumentParser:
         help="file; its suffix picks the format: .png, .gif, .mp4 (default: RUN/<field>.png|.gif)",
     )
     rd.add_argument("--size", default="1024x768", help="WIDTHxHEIGHT in pixels (default 1024x768)")
+    rd.add_argument(
+        "--range",
+        nargs=2,
+        type=float,
+        metavar=("LO", "HI"),
+        help="the colour range (default: the field's range over every frame of the run)",
+    )
     rd.add_argument("--debug", action="store_true", help="show tracebacks")
     pl = sub.add_parser(
         "plot",
@@ -242,7 +250,7 @@ def _cmd_check(args) -> int:
     from .shapes.surfaces import surface_of
     from .spec.case import load_case
 
-    case = load_case(args.case, args.overrides)
+    case = load_case(args.case, args.overrides, timeless=True)
     _, s, sim = mesh_summary(case)
     print(f"case {case.name}: {len(case.species)} species ({', '.join(case.species)}), valid")
     pieces = f", {s.components} separate pieces" if s.components > 1 else ""
@@ -251,10 +259,11 @@ def _cmd_check(args) -> int:
         f"quality min {s.min_quality:.3f} mean {s.mean_quality:.3f}"
     )
     if s.min_quality < QUALITY_WARNING:
+        surface_file = case.geometry.kind == "surface"
+        repair = "" if not surface_file or case.geometry.options.get("repair") else " or geometry.repair = true"
         print(
             f"warning: the worst element has quality {s.min_quality:.3f}, below {QUALITY_WARNING:g}: such slivers "
-            "make steps stiff and gradients inaccurate; try a smaller geometry.maxh or, for a surface file, "
-            "geometry.repair = true"
+            f"make steps stiff and gradients inaccurate; try a smaller geometry.maxh{repair}"
         )
     surface = surface_of(case.geometry)
     if surface is not None:
@@ -305,7 +314,7 @@ def _cmd_mesh(args) -> int:
 
     if args.out.suffix != ".vtu":
         raise CaseError(f"--out {args.out}: expected a .vtu file name")
-    case = load_case(args.case, args.overrides)
+    case = load_case(args.case, args.overrides, timeless=True)
     with output_file(args.out) as tmp:  # a path that cannot be written fails before meshing
         mesh, s, _ = mesh_summary(case)
         x = vertices(mesh)
@@ -321,14 +330,27 @@ def _fmt_state(values: dict[str, float]) -> str:
     return ", ".join(f"{k} = {v:.6g}" for k, v in values.items())
 
 
+def _analysis_name(overrides: list[str]) -> str:
+    """The default folder of a ``turing`` analysis: ``turing``, or with ``--set`` values a
+    folder of their own (``turing_parameters.d=30``), so one analysis never replaces another."""
+    if not overrides:
+        return "turing"
+    slug = "_".join(re.sub(r"[^A-Za-z0-9.=+-]+", "-", o).strip("-") for o in overrides)
+    if len(slug) > 80:
+        import hashlib
+
+        slug = slug[:60] + "-" + hashlib.sha256("\n".join(overrides).encode()).hexdigest()[:12]
+    return f"turing_{slug}"
+
+
 def _cmd_turing(args) -> int:
     import json
 
     from .linearization import turing
     from .spec.case import load_case
 
-    case = load_case(args.case, args.overrides)
-    out = args.out if args.out is not None else Path("runs") / case.name / "turing"
+    case = load_case(args.case, args.overrides, timeless=True)
+    out = args.out if args.out is not None else Path("runs") / case.name / _analysis_name(args.overrides)
     if args.modes < 0:
         raise CaseError(f"--modes: expected a number >= 0, got {args.modes}")
     report = turing(case, n_modes=args.modes, out=out)
@@ -411,7 +433,14 @@ def _cmd_render(args) -> int:
     }
     size = parse_size(args.size)
     done = render(
-        args.run, args.out, field=args.field, time=args.time, every_frame=args.all, size=size, **plane
+        args.run,
+        args.out,
+        field=args.field,
+        time=args.time,
+        every_frame=args.all,
+        size=size,
+        value_range=args.range,
+        **plane,
     )
     frames = f"{len(done.times)} frames" if len(done.times) > 1 else f"t = {done.times[0]:g}"
     print(

@@ -787,7 +787,7 @@ def turing(
     from .spec.case import load_case
 
     if not isinstance(case, Case):
-        case = load_case(case, overrides)
+        case = load_case(case, overrides, timeless=True)
     with located(case):
         sim = Simulation(case, mesh=mesh)
     notes: list[str] = []

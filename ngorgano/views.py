@@ -126,6 +126,7 @@ def render(
     slice: Cut | None = None,  # noqa: A002 - the option's name
     clip: Cut | None = None,
     size: tuple[int, int] = WINDOW,
+    value_range: tuple[float, float] | None = None,
 ) -> Rendered:
     """Render a species of a run as a PNG (one frame) or an animation (every frame).
 
@@ -147,12 +148,15 @@ def render(
         organ presets' views (the limb bud's mid-plane y = 0), else the whole surface.
     size
         Width and height in pixels (even numbers for MP4).
+    value_range
+        The colour range (low, high); default: the species' range over every frame of the
+        run, so that two pictures of one run, and the frames of an animation, share a scale.
 
     Returns
     -------
     Rendered
         The path written, the times drawn, the species and its colour range (the same for
-        every frame: the range of the species over all of them).
+        every frame).
     """
     # Long on purpose: argument checks, frame selection, the colour range and the drawing loop of
     # one picture or animation.
@@ -181,13 +185,18 @@ def render(
             raise CaseError(
                 f"--out {out}: MP4 needs imageio-ffmpeg (pip install 'ngorgano[video]'); .gif needs nothing"
             ) from None
-    entries = _frames(run)
+    if value_range is not None:
+        lo, hi = (float(v) for v in value_range)
+        if not (math.isfinite(lo) and math.isfinite(hi) and lo < hi):
+            raise CaseError(f"--range {lo:g} {hi:g}: expected two finite numbers LO < HI")
+    every = _frames(run)
+    entries = every
     if not animated:
         if time is None:
-            entries = entries[-1:]
+            entries = every[-1:]
         else:
-            k = int(np.argmin([abs(t - time) for t, _ in entries]))
-            entries = entries[k : k + 1]
+            k = int(np.argmin([abs(t - time) for t, _ in every]))
+            entries = every[k : k + 1]
     grids = [(t, _read_frame(f)) for t, f in entries]
     names = list(grids[0][1].point_data)
     species = [n for n in names if n != "velocity"]
@@ -202,13 +211,10 @@ def render(
     cut, camera = _default_view(_record(run))
     if slice is not None or clip is not None:
         cut = None
-    values = [np.asarray(g.point_data[field], float) for _, g in grids]
-    finite = np.concatenate([v[np.isfinite(v)] for v in values])
-    if finite.size == 0:
-        raise CaseError(f"--field {field}: no finite values in {run}")
-    clim = (float(finite.min()), float(finite.max()))
-    if clim[1] <= clim[0]:
-        clim = (clim[0] - 0.5, clim[0] + 0.5)
+    if value_range is not None:
+        clim = (lo, hi)
+    else:
+        clim = _run_range(run, field, {f: g for (_, g), (_, f) in zip(grids, entries, strict=True)}, every)
     for t, grid in grids:  # a plane that misses a frame draws nothing: say so before drawing
         _check_cut(grid, t, slice or cut, "--slice" if slice is not None else "the default section")
         _check_cut(grid, t, clip, "--clip", above=True)
@@ -245,13 +251,14 @@ def render(
             nan_color="lightgrey",
             scalar_bar_args={"title": field, "fmt": "%.4g", "color": "black"},
         )
-        plotter.add_text(f"t = {t:.4g}", position="upper_left", font_size=12, color="black")
+        # inset from the corner (at "upper_left" VTK clips the label's first character)
+        plotter.add_text(f"t = {t:.4g}", position=(0.03, 0.93), viewport=True, font_size=12, color="black")
 
     if suffix == ".mp4" and (size[0] % 16 or size[1] % 16):
         raise CaseError(f"--size {size[0]}x{size[1]}: MP4 frames need multiples of 16 pixels")
     if size[0] > MAX_SIZE or size[1] > MAX_SIZE:
         raise CaseError(f"--size {size[0]}x{size[1]}: at most {MAX_SIZE} pixels wide and high")
-    with output_file(out) as tmp:  # written under a temporary name, renamed when complete
+    with output_file(out) as tmp, _vtk_quiet():  # written under a temporary name, renamed when complete
         plotter = pv.Plotter(off_screen=True, window_size=list(size))
         plotter.set_background("white")
         try:
@@ -273,6 +280,40 @@ def render(
         finally:
             plotter.close()
     return Rendered(out, tuple(t for t, _ in grids), field, clim)
+
+
+def _run_range(run: Path, field: str, drawn: dict[Path, object], every: list[tuple[float, Path]]) -> tuple[float, float]:
+    """The finite range of ``field`` over every frame of the run (the frames in ``drawn``, by
+    file, are not read again); a constant field gets a unit-wide range about its value."""
+    lo, hi = math.inf, -math.inf
+    for _, f in every:
+        grid = drawn[f] if f in drawn else _read_frame(f)
+        if field not in grid.point_data:
+            continue
+        v = np.asarray(grid.point_data[field], float)
+        v = v[np.isfinite(v)]
+        if v.size:
+            lo, hi = min(lo, float(v.min())), max(hi, float(v.max()))
+    if not lo <= hi:
+        raise CaseError(f"--field {field}: no finite values in {run}")
+    return (lo, hi) if hi > lo else (lo - 0.5, lo + 0.5)
+
+
+class _vtk_quiet:
+    """VTK's own log lines (such as its warning that no X server is there, which an
+    off-screen picture does not need) kept out of the terminal while drawing."""
+
+    def __enter__(self):
+        from vtkmodules.vtkCommonCore import vtkLogger
+
+        self.level = vtkLogger.GetCurrentVerbosityCutoff()
+        vtkLogger.SetStderrVerbosity(vtkLogger.VERBOSITY_OFF)
+        return self
+
+    def __exit__(self, *exc) -> None:
+        from vtkmodules.vtkCommonCore import vtkLogger
+
+        vtkLogger.SetStderrVerbosity(vtkLogger.ConvertToVerbosity(int(self.level)))
 
 
 def _check_cut(grid, t: float, plane: Cut | None, what: str, above: bool = False) -> None:
@@ -378,8 +419,8 @@ def plot_history(run: str | Path, out: str | Path | None = None, size: tuple[int
         2, 2, figsize=(size[0] / dpi, size[1] / dpi), dpi=dpi, sharex=True, constrained_layout=True
     )
     ax = axes[0, 0]
-    for name in (k for k in h if k.startswith("mass_")):
-        ax.plot(t, h[name], marker=".", label=name[5:])
+    for column in (k for k in h if k.startswith("mass_")):
+        ax.plot(t, h[column], marker=".", label=column[5:])
     ax.set_ylabel("mass (amount over the species' domain)")
     ax.legend(loc="best", fontsize="small")
     ax = axes[0, 1]

@@ -340,6 +340,9 @@ class ProgressInfo:
 
 #: fraction of the run after which the progress line shows an ETA
 ETA_AFTER = 0.02
+#: accepted steps after which a small step counts as limited (the first steps start small
+#: on purpose and grow as the step control learns the error)
+SETTLED_STEPS = 20
 
 
 class Progress(Observer):
@@ -364,7 +367,8 @@ class Progress(Observer):
             if done >= ETA_AFTER * (t_end - t0) and done > 0:
                 eta = (now - wall0) * (t_end - sim.t) / done
         limiting = None
-        if sim.diagnosis.limiting is not None and 0 < sim.dt < COLLAPSED * sim.case.output_every:
+        settled = sim.stats.accepted >= SETTLED_STEPS  # a first step is small by design
+        if settled and sim.diagnosis.limiting is not None and 0 < sim.dt < COLLAPSED * sim.case.output_every:
             name, where = sim.diagnosis.limiting
             limiting = f"{name} {where}"
         return ProgressInfo(

@@ -1052,7 +1052,7 @@ def read_case_dict(case: str | Path) -> tuple[dict[str, Any], Path]:
         raise CaseError(f"{path}: invalid TOML: arrays or tables nested too deeply") from None
 
 
-def load_case(case: str | Path, overrides: Iterable[str] = ()) -> Case:
+def load_case(case: str | Path, overrides: Iterable[str] = (), *, timeless: bool = False) -> Case:
     """Load and validate a case from a TOML file or a built-in case name.
 
     Parameters
@@ -1061,6 +1061,9 @@ def load_case(case: str | Path, overrides: Iterable[str] = ()) -> Case:
         Path of a ``.toml`` file, or the name of a built-in case (see ``ngorgano list``).
     overrides
         ``key.path=value`` strings applied before validation (the CLI's ``--set``).
+    timeless
+        The case is checked, meshed or analysed, not run: it may leave out ``time.t_end``
+        (the default of :class:`TimeSettings` stands in).
 
     Raises
     ------
@@ -1068,8 +1071,17 @@ def load_case(case: str | Path, overrides: Iterable[str] = ()) -> Case:
         With a message that starts with the file name and names the offending key.
     """
     data, path = read_case_dict(case)
+    overrides = tuple(overrides)
     data = apply_overrides(data, overrides)
+    if timeless and isinstance(data.get("time", {}), dict) and "t_end" not in data.get("time", {}):
+        data = {**data, "time": {**data.get("time", {}), "t_end": TimeSettings.t_end}}
     try:
         return Case.from_dict(data, source=path)
     except CaseError as exc:
-        raise type(exc)(f"{path}: {exc}") from None
+        text = str(exc)
+        for item in overrides:  # a value the command line gave: name --set, not the file
+            parts = item.split("=", 1)[0].strip().split(".")
+            keys = [".".join(parts[: k + 1]) for k in range(len(parts))]
+            if text.startswith((*(f"{k}:" for k in keys), f"{keys[-1]}.", f"{keys[-1]}[")):
+                raise type(exc)(f"--set {item}: {text}") from None
+        raise type(exc)(f"{path}: {text}") from None

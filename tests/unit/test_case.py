@@ -659,12 +659,19 @@ def test_load_case_errors_name_the_file(tmp_path: Path) -> None:
     path.write_text(TINY_TOML, encoding="utf-8")
     with pytest.raises(CaseError) as info:
         load_case(path, ["species.u.D=-1"])
-    assert str(info.value) == f"{path}: species.u.D: must be >= 0, got -1"
+    assert str(info.value) == "--set species.u.D=-1: species.u.D: must be >= 0, got -1"
     with pytest.raises(CaseError) as info:
         load_case(path, ["time.tend=1"])
-    assert (
-        str(info.value) == f"{path}: time.tend: unknown key; did you mean 't_end'? (valid keys: {TIME_KEYS})"
+    assert str(info.value) == (
+        f"--set time.tend=1: time.tend: unknown key; did you mean 't_end'? (valid keys: {TIME_KEYS})"
     )
+    with pytest.raises(CaseError) as info:  # an error of the file itself names the file
+        load_case(path, ["time.t_end=2", "species.u.initial='1 +'"])
+    assert str(info.value).startswith("--set species.u.initial='1 +': species.u.initial:")
+    path.write_text(TINY_TOML.replace("D = 0.1", "D = -2"), encoding="utf-8")
+    with pytest.raises(CaseError) as info:
+        load_case(path, ["time.t_end=2"])
+    assert str(info.value).startswith(f"{path}: ")
 
 
 def test_malformed_toml(tmp_path: Path) -> None:

@@ -276,7 +276,7 @@ BAD_SET = [
     (
         ["parameters.kk=2"],
         [
-            "case.toml: parameters.kk: no expression uses the parameter 'kk'; did you mean 'k'? "
+            "--set parameters.kk=2: parameters.kk: no expression uses the parameter 'kk'; did you mean 'k'? "
             "A parameter whose name starts with '_' may stay unused."
         ],
     ),
@@ -688,7 +688,11 @@ def test_turing_report_and_set(tmp_path: Path) -> None:
     assert "  Turing: activator R, inhibitor L; critical ratio D_L/D_R = 8.56763 (this case: 5)" in lines
     assert "  no unstable band: small perturbations decay at every wavenumber" in lines
     assert any(line.startswith("on the mesh (") and line.endswith("0 growing") for line in lines)
-    assert (tmp_path / "runs" / "turing_sphere" / "turing" / "turing.json").exists()
+    # with --set, the analysis has a folder of its own: the default one is never replaced
+    assert (
+        tmp_path / "runs" / "turing_sphere" / "turing_geometry.maxh=0.3_parameters.d=5" / "turing.json"
+    ).exists()
+    assert not (tmp_path / "runs" / "turing_sphere" / "turing").exists()
 
 
 def test_turing_errors(tmp_path: Path) -> None:
@@ -696,5 +700,5 @@ def test_turing_errors(tmp_path: Path) -> None:
     assert error_line(proc, 2) == "error: --modes: expected a number >= 0, got -1"
     proc = ngorgano("turing", "turing_sphere", "--set", "time.tend=1", cwd=tmp_path)
     assert error_line(proc, 2).startswith(
-        "error: turing_sphere.toml: time.tend: unknown key; did you mean 't_end'?"
+        "error: --set time.tend=1: time.tend: unknown key; did you mean 't_end'?"
     )
