@@ -12,6 +12,7 @@ import ast
 import importlib.util
 import re
 import struct
+import sys
 from pathlib import Path
 
 import pytest
@@ -26,6 +27,7 @@ def load(name: str):
     """The example ``examples/<name>.py`` as a module (its main is not run)."""
     spec = importlib.util.spec_from_file_location(name, EXAMPLES / f"{name}.py")
     module = importlib.util.module_from_spec(spec)
+    sys.modules[name] = module  # dataclasses look their module up
     spec.loader.exec_module(module)
     return module
 
@@ -92,3 +94,71 @@ def test_every_example_has_a_title_equations_and_its_picture(path):
 
 # ---------------------------------------------------------------------------------------
 # every example, shortened
+
+
+@pytest.mark.slow
+def test_turing_sphere_grows_the_noise_at_the_predicted_rate(tmp_path):
+    """t_end = 0.15 (measured: 96 steps, 6 s): R's spread has grown from the noise's 0.02 to
+    1.2748 (the full run's value at t = 0.15 is 1.2744); 26.3 is the predicted rate."""
+    (result, spread), picture = run("plot_turing_sphere", tmp_path, "--t-end", "0.15")
+    r = result.field("R")
+    assert spread.values[0][1] == pytest.approx(0.02, rel=0.05)
+    assert float(r.max() - r.min()) == pytest.approx(1.2748, rel=0.02)
+    assert png_size(picture) == (800, 600)
+
+
+@pytest.mark.slow
+def test_lung_growth_moves_the_epithelium_and_keeps_the_receptor_mass(tmp_path):
+    """t_end = 20 (measured: 8 s): no remesh yet; the mass of R is 1.0879e5 (from 8.78e5 at
+    t = 0, as in the full run's history) and the boundaries' area has grown by 45.5 µm²
+    (the outer surface is fixed: the epithelium bulges)."""
+    result, picture = run("plot_lung_growth", tmp_path, "--t-end", "20")
+    h = result.history
+    assert len(result.remesh_events) == 0
+    assert h["mass_R"][-1] == pytest.approx(1.08788e5, rel=1e-3)
+    assert h["area"][-1] - h["area"][0] == pytest.approx(45.47, rel=0.05)
+    assert h["volume"][-1] == pytest.approx(h["volume"][0], rel=1e-9)
+    assert png_size(picture) == (800, 600)
+
+
+@pytest.mark.slow
+def test_will_it_pattern_predicts_the_rate_the_run_shows(tmp_path):
+    """t_end = 6, 2 modes (measured: 30 s): the fastest discrete mode grows at 0.26315 with
+    the planar wavelength 100.0 µm; the run's RMS deviation grows at 0.1908 over t = 2..6
+    (slower: the noise seeds the whole band) and is still in the linear phase (0.0114)."""
+    outcome, picture = run("plot_will_it_pattern", tmp_path, "--t-end", "6", "--modes", "2")
+    assert outcome.predicted_sigma == pytest.approx(0.26315, abs=2e-4)
+    assert outcome.wavelength == pytest.approx(100.0, rel=1e-3)
+    assert outcome.measured_sigma == pytest.approx(0.1908, rel=0.05)
+    assert outcome.deviation == pytest.approx(0.0114, rel=0.05)
+    assert (tmp_path / "out_turing" / "modes.png").is_file()
+    assert png_size(picture) == (1000, 460)
+
+
+@pytest.mark.slow
+def test_sbml_lung_imports_the_kinetics_and_patterns_the_bud(tmp_path):
+    """t_end = 20 (measured: 9 s): the written SBML is the committed one, its import has the
+    model's two rates, and std(R)/mean(R) has grown from 1% noise to 0.3176."""
+    pytest.importorskip("libsbml")
+    result, picture = run("plot_sbml_lung", tmp_path, "--t-end", "20")
+    assert (tmp_path / "out.xml").read_text() == (EXAMPLES / "ligand_receptor.xml").read_text()
+    assert "gamma*R^2*L" in (tmp_path / "out.toml").read_text()
+    r = result.field("R")
+    assert float(r.std() / r.mean()) == pytest.approx(0.3176, rel=0.02)
+    assert png_size(picture) == (800, 600)
+
+
+@pytest.mark.slow
+def test_turing_phase_sweep_separates_the_phases_at_d_c(tmp_path):
+    """t_end = 0.5, one worker (measured: 27 s): std(R)/mean(R) rises with d, from 2.6e-6 at
+    d = 5 (the noise decays) to 0.910 at d = 20; the members below d_c = 8.5676 stay below
+    the initial 1% noise, those above it have grown past it."""
+    pytest.importorskip("distributed")
+    spread, picture = run("plot_turing_phase", tmp_path, "--t-end", "0.5", "--workers", "1")
+    assert sorted(spread) == [5, 7, 8, 9, 10, 15, 20]
+    values = [spread[d] for d in sorted(spread)]
+    assert values == sorted(values)
+    assert spread[20.0] == pytest.approx(0.910, rel=0.03)
+    assert all(s < 1e-3 for d, s in spread.items() if d < 8.5676)
+    assert all(s > 3e-3 for d, s in spread.items() if d > 8.5676)
+    assert png_size(picture) == (660, 480)
