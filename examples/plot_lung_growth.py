@@ -21,7 +21,7 @@ cut faces stay put, and the interior follows by elastic mesh motion. Whenever an
 quality falls below 0.2 the whole domain is remeshed from its current shape and the fields
 are carried over.
 
-Run it (about 5 minutes)::
+Run it (5 to 8 minutes on a workstation)::
 
     python examples/plot_lung_growth.py                 # runs/lung_growth, t_end = 160
     python examples/plot_lung_growth.py --t-end 40      # the patterning phase only

@@ -26,8 +26,9 @@ Run it (``pip install "ngorgano[sbml]"``; about a minute)::
 
     python examples/plot_sbml_lung.py                  # runs/sbml_lung, t_end = 100
 
-What you should see: the imported reactions, then the spread std(R)/mean(R), from 1%
-noise at t = 0 to about 0.8 at the end: receptor spots through the bud, R from about 0.2
+What you should see: the model written to ``runs/sbml_lung.xml`` and imported to
+``runs/sbml_lung.toml`` (next to the run directory), its two rates, then the spread
+std(R)/mean(R), from 1% noise at t = 0 to about 0.8 at the end: receptor spots through the bud, R from about 0.2
 to 3.9. The picture is R at the end:
 
 .. image:: /_static/examples/sbml_lung.png
