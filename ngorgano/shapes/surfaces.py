@@ -84,10 +84,10 @@ import contextlib
 import dataclasses
 import functools
 import io
+import logging
 import math
 import os
 import re
-import stat
 import tempfile
 from dataclasses import dataclass
 from pathlib import Path
@@ -97,7 +97,10 @@ import numpy as np
 
 from ..errors import CaseError, GeometryError
 from ..spec.case import check_number
+from ..spec.files import read_regular, regular_stat
 from .geometry import builder, tet_volumes
+
+logger = logging.getLogger(__name__)
 
 DEFAULTS = {"file": "", "scale": 1.0, "merge_tolerance": 1e-9, "repair": False}
 #: repair closes holes up to this radius (of the hole's bounding sphere), a fraction of the
@@ -216,7 +219,7 @@ def load_surface(
     path, scale, tol, repair = _options(
         {"file": file, "scale": scale, "merge_tolerance": merge_tolerance, "repair": repair}
     )
-    st = _regular_stat(path)
+    st = regular_stat(path, _WHERE, _EXPECTED)
     return _load_cached(str(path), str(path.resolve()), st.st_mtime_ns, st.st_size, scale, tol, repair)
 
 
@@ -230,7 +233,14 @@ def _load_cached(
     if repair:
         soup, changes = repair_surface(soup, tol)
     surface = check_surface(soup, path, merge_tolerance=tol, scale=scale, repairs=changes if repair else None)
-    return dataclasses.replace(surface, repairs=changes) if repair else surface
+    if not repair:
+        return surface
+    # logged once the repaired surface passed its checks: a failure says what repair did itself
+    if changes:
+        logger.warning("%s: geometry.repair changed the surface: %s", path, "; ".join(changes))
+    else:
+        logger.info("%s: geometry.repair found nothing to change", path)
+    return dataclasses.replace(surface, repairs=changes)
 
 
 def surface_of(geometry) -> Surface | None:
@@ -278,52 +288,8 @@ def _excerpt(text: str, n: int = EXCERPT) -> str:
     return text if len(text) <= n else text[: n - 3] + "..."
 
 
-_NOT_REGULAR = (
-    (stat.S_ISDIR, "a directory"),
-    (stat.S_ISFIFO, "a named pipe (FIFO)"),
-    (stat.S_ISSOCK, "a socket"),
-    (stat.S_ISCHR, "a character device"),
-    (stat.S_ISBLK, "a block device"),
-)
-
-
-def _refuse_irregular(path: Path, mode: int) -> None:
-    if not stat.S_ISREG(mode):
-        what = next((name for test, name in _NOT_REGULAR if test(mode)), "not a regular file")
-        raise CaseError(f"geometry.file: {path}: is {what}, expected a surface file (a regular file)")
-
-
-def _regular_stat(path: Path) -> os.stat_result:
-    """The status of ``path``, which must be a regular file (symbolic links are followed);
-    a directory, pipe, socket or device is refused before anything opens it."""
-    try:
-        st = path.stat()
-    except FileNotFoundError:
-        raise CaseError(f"geometry.file: {path}: no such file") from None
-    except OSError as exc:
-        raise CaseError(f"geometry.file: {path}: cannot read the file: {exc.strerror}") from None
-    _refuse_irregular(path, st.st_mode)
-    return st
-
-
-def _read_regular(path: Path) -> bytes:
-    """The bytes of the regular file ``path``: opened without blocking (a pipe put in its
-    place after the check does not hang) and checked again on the open descriptor."""
-    where = f"geometry.file: {path}"
-    try:
-        fd = os.open(path, os.O_RDONLY | getattr(os, "O_NONBLOCK", 0))
-    except OSError as exc:
-        raise CaseError(f"{where}: cannot read the file: {exc.strerror}") from None
-    try:
-        _refuse_irregular(path, os.fstat(fd).st_mode)
-        if hasattr(os, "set_blocking"):
-            os.set_blocking(fd, True)
-        with os.fdopen(fd, "rb", closefd=False) as f:
-            return f.read()
-    except OSError as exc:
-        raise CaseError(f"{where}: cannot read the file: {exc.strerror}") from None
-    finally:
-        os.close(fd)
+#: how a surface file that is not a regular file is refused
+_WHERE, _EXPECTED = "geometry.file", "a surface file (a regular file)"
 
 
 _FLOAT = r"[-+]?(?:\d+\.?\d*|\.\d+)(?:[eE][-+]?\d+)?|[-+]?(?:nan|inf(?:inity)?)"
@@ -336,7 +302,7 @@ def read_triangles(path: Path) -> np.ndarray:
     """The triangles of a surface file as an (n, 3, 3) float64 array (a triangle soup)."""
     where = f"geometry.file: {path}"
     if path.suffix.lower() in (".stl", ".obj"):
-        data = _read_regular(path)
+        data = read_regular(path, _WHERE, _EXPECTED)
         soup = _parse_stl(data, where) if path.suffix.lower() == ".stl" else _parse_obj(data, where)
     else:
         soup = _read_meshio(path, where)
@@ -445,7 +411,7 @@ _VOLUME_CELLS = {"tetra", "hexahedron", "wedge", "pyramid", "tetra10", "hexahedr
 def _read_meshio(path: Path, where: str) -> np.ndarray:
     import meshio
 
-    _regular_stat(path)  # meshio opens the path itself
+    regular_stat(path, _WHERE, _EXPECTED)  # meshio opens the path itself
 
     captured = io.StringIO()
     try:

@@ -31,6 +31,7 @@ from typing import Any
 
 from ..errors import CaseError
 from .expressions import Expression, parse
+from .files import file_kind
 
 COORDINATES = ("x", "y", "z")
 MATERIAL_COORDINATES = ("X0", "Y0", "Z0")
@@ -972,27 +973,10 @@ def builtin_cases() -> dict[str, str]:
     return out
 
 
-def _kind_of(path: Path) -> str:
-    """What ``path`` is, for a message: 'a directory', 'a named pipe', ..."""
-    import stat
-
-    mode = path.stat().st_mode
-    for test, what in (
-        (stat.S_ISDIR, "a directory"),
-        (stat.S_ISFIFO, "a named pipe"),
-        (stat.S_ISSOCK, "a socket"),
-        (stat.S_ISCHR, "a character device"),
-        (stat.S_ISBLK, "a block device"),
-    ):
-        if test(mode):
-            return what
-    return "not a regular file"
-
-
 def _read(case: str | Path) -> tuple[str, Path]:
     path = Path(case)
     if path.exists() and not path.is_file():
-        raise CaseError(f"{path}: expected a case file (.toml), got {_kind_of(path)}")
+        raise CaseError(f"{path}: expected a case file (.toml), got {file_kind(path.stat().st_mode)}")
     if path.is_file():
         try:
             return path.read_text(encoding="utf-8"), path

@@ -57,6 +57,7 @@ from typing import Any
 
 from ..errors import CaseError
 from .expressions import FUNCTIONS, parse
+from .files import refuse_irregular
 
 #: the tissue name that maps a compartment to the whole domain
 WHOLE_DOMAIN = "all"
@@ -107,8 +108,9 @@ class _Model:
         libsbml = _libsbml()
         self.lib = libsbml
         self.path = path
-        if not path.is_file():
+        if not path.exists():
             raise CaseError(f"{path}: no such SBML file")
+        refuse_irregular(path, path.stat().st_mode, "kinetics.sbml", "an SBML file (a regular file)")
         doc = libsbml.readSBMLFromFile(str(path))
         errors = [
             doc.getError(i)

@@ -211,7 +211,7 @@ def test_a_reaction_that_turns_nan_is_exit_3_with_a_final_record(tmp_path: Path,
 def test_a_tolerance_below_rounding_is_refused_up_front(capsys) -> None:
     line = one_line(capsys, 2, ["check", "turing_sphere", "--set", "time.rtol=1e-30"])
     assert line == (
-        "error: turing_sphere.toml: time.rtol: must be >= 1e-10 (below it a step's error is rounding in "
+        "error: --set time.rtol=1e-30: time.rtol: must be >= 1e-10 (below it a step's error is rounding in "
         "double precision and the steps shrink without end), got 1e-30"
     )
 
@@ -227,7 +227,7 @@ def test_toml_nested_too_deeply_is_an_invalid_case(tmp_path: Path, monkeypatch, 
 def test_a_case_file_that_is_not_a_regular_file(tmp_path: Path, kind: str) -> None:
     path = tmp_path / "case.toml"
     os.mkfifo(path) if kind == "fifo" else path.mkdir()
-    what = "a named pipe" if kind == "fifo" else "a directory"
+    what = "a named pipe (FIFO)" if kind == "fifo" else "a directory"
     line = error_line(ngorgano("check", "case.toml", cwd=tmp_path), 2)
     assert line == f"error: case.toml: expected a case file (.toml), got {what}"
 

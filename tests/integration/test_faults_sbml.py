@@ -191,3 +191,26 @@ def test_an_invalid_document_is_one_short_line(tmp_path: Path, capsys) -> None:
     assert "\\n" not in err and "Reference:" not in err  # libSBML's line breaks and rule text
     assert "may have the optional attributes" not in err  # the long description of the rule
     assert secret not in err and len(err) < len(str(xml)) + 300  # a short excerpt at most
+
+
+@pytest.mark.parametrize("kind", ["fifo", "directory"])
+def test_an_sbml_file_that_is_not_a_regular_file_is_refused(tmp_path: Path, capsys, kind: str) -> None:
+    """``[kinetics] sbml`` and ``import-sbml`` read only a regular file: a named pipe (which
+    would block the reader) or a directory is refused by name, before anything opens it."""
+    import os
+
+    xml = tmp_path / "model.xml"
+    os.mkfifo(xml) if kind == "fifo" else xml.mkdir()
+    what = "a named pipe (FIFO)" if kind == "fifo" else "a directory"
+    code, _, line = import_sbml(tmp_path, capsys, xml)
+    assert (code, line) == (
+        2,
+        f"error: kinetics.sbml: {xml}: is {what}, expected an SBML file (a regular file)",
+    )
+    (tmp_path / "case.toml").write_text('[kinetics]\nsbml = "model.xml"\n[time]\nt_end = 1.0\n')
+    assert main(["check", str(tmp_path / "case.toml")]) == 2
+    err = capsys.readouterr().err
+    assert (
+        err
+        == f"error: {tmp_path / 'case.toml'}: kinetics.sbml: {xml}: is {what}, expected an SBML file (a regular file)\n"
+    )
