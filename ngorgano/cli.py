@@ -468,6 +468,8 @@ def _cmd_plot(args) -> int:
 
 
 def _cmd_sweep(args) -> int:
+    if args.workers is not None and args.workers < 1:
+        raise CaseError(f"--workers: expected a number of worker processes >= 1, got {args.workers}")
     try:
         from .sweeps import sweep
     except ImportError as exc:

@@ -6,6 +6,10 @@ Layout of ``--out DIR``::
     DIR/results.csv             one row per member: varied values, metrics, status, message
     DIR/runs/NNNN-k=v,.../      a normal run directory, plus member.json (digest, row)
 
+The directory belongs to one driver at a time: it holds the lock file ``.ngorgano.lock``
+(see :mod:`ngorgano.runs.ownership`) while it runs, and a second driver on it is refused.
+Nothing in it is written through a symbolic link.
+
 A member's ``member.json`` is written when its task starts (status ``running``, the digest
 of its resolved case) and when it ends. Running the sweep again skips a member whose
 ``member.json`` says ``completed`` for the same digest, resumes one that has a checkpoint of
@@ -16,9 +20,11 @@ Netgen), is a failed row with its message; the others go on.
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import io
 import json
+import logging
 import os
 import shutil
 import time
@@ -28,13 +34,20 @@ from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
-from ..errors import CaseError, NgorganoError
+from ..errors import CaseError, NgorganoError, OutputError
 from ..io import atomic_write_text
+from ..runs import ownership
 from .metrics import State, check_regions, evaluate, parse_metric, spot_count
 from .spec import BUILTIN_COLUMNS, Spots, Sweep, case_hash, format_value, load_sweep
 
 #: how long a member waits for a run directory another (orphaned) process still holds
 LOCK_WAIT = 600.0
+#: how long the driver waits for a scheduler given by address to answer (seconds)
+SCHEDULER_TIMEOUT = 5.0
+#: the files of a sweep directory the driver writes (besides ``runs/*/`` and the lock)
+SWEEP_FILES = ("sweep.json", ".sweep.json.tmp", "results.csv", ".results.csv.tmp", "plot.png", "runs")
+#: the files of a member directory the driver's tasks write besides the run's own
+MEMBER_FILES = ("member.json", ".member.json.tmp")
 
 
 @dataclass(frozen=True)
@@ -185,6 +198,63 @@ def _table_text(sweep: Sweep, rows: list[dict]) -> str:
     return out.getvalue()
 
 
+def _write(path: Path, text: str) -> None:
+    """``atomic_write_text``; an operating-system error (disk full, ...) is an
+    :class:`OutputError` naming the file, and no temporary file stays behind."""
+    try:
+        atomic_write_text(path, text)
+    except OSError as exc:
+        with contextlib.suppress(OSError):
+            path.with_name(f".{path.name}.tmp").unlink(missing_ok=True)
+        raise OutputError(f"--out: cannot write {path}: {exc.strerror or exc}") from None
+
+
+def _handshake(address: str) -> None:
+    """Dask's handshake with ``address``, all of it within :data:`SCHEDULER_TIMEOUT` (the
+    client bounds the connection but then waits for the peer's handshake without limit: a
+    server that accepts and stays silent would hold the sweep forever)."""
+    import asyncio
+
+    from distributed.comm import connect
+
+    async def handshake() -> None:
+        comm = await connect(address, timeout=SCHEDULER_TIMEOUT)
+        await comm.close()
+
+    async def bounded() -> None:
+        await asyncio.wait_for(handshake(), SCHEDULER_TIMEOUT)
+
+    asyncio.run(bounded())
+
+
+def _connect(address: str):
+    """A client of the Dask scheduler at ``address``, or a :class:`CaseError` naming
+    ``--scheduler`` when none answers there within :data:`SCHEDULER_TIMEOUT`."""
+    from distributed import Client
+    from distributed.comm.addressing import get_address_host_port
+
+    try:
+        get_address_host_port(address)
+    except ValueError as exc:  # the address itself: no port, unknown protocol
+        raise CaseError(
+            f"--scheduler {address[:100]}: cannot use it: not an address of a scheduler "
+            f"(tcp://host:port): {str(exc)[:200]}"
+        ) from None
+    log = logging.getLogger("distributed")
+    level = log.level
+    log.setLevel(logging.CRITICAL + 1)  # a failed connection is one line of ours, not Dask's log
+    try:
+        _handshake(address)
+        return Client(address, timeout=SCHEDULER_TIMEOUT)
+    except (OSError, TimeoutError) as exc:
+        reason = f"no scheduler answered within {SCHEDULER_TIMEOUT:g} s ({type(exc).__name__})"
+    except Exception as exc:  # garbage read as Dask's protocol: MemoryError, ValueError, decoding errors
+        reason = f"what answered there is not a Dask scheduler ({type(exc).__name__})"
+    finally:
+        log.setLevel(level)
+    raise CaseError(f"--scheduler {address[:100]}: cannot use it: {reason[:200]}")
+
+
 def _client(workers: int | None, scheduler: str | None):
     """A client of the scheduler at ``scheduler``, or of a local cluster of ``workers``
     processes with one thread each (and the cluster, to close)."""
@@ -192,7 +262,7 @@ def _client(workers: int | None, scheduler: str | None):
     from distributed import Client, LocalCluster
 
     if scheduler is not None:
-        return Client(scheduler), None
+        return _connect(scheduler), None
     n = workers or max(1, os.cpu_count() or 1)
     for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
         os.environ.setdefault(var, "1")  # inherited by the worker processes
@@ -230,8 +300,8 @@ def sweep(
     out
         The sweep directory (created; an earlier sweep there is continued).
     workers
-        Worker processes of the local cluster, one NGSolve thread each (default: one per
-        core).
+        Worker processes of the local cluster (at least 1), one NGSolve thread each
+        (default: one per core).
     scheduler
         Address of a running Dask scheduler (``tcp://host:8786``) instead of a local cluster.
     retry_failed
@@ -244,11 +314,45 @@ def sweep(
     list of dict, or a pandas DataFrame if pandas is installed
         One row per member: the varied values, the built-in metrics, the metrics, status
         and message.
+
+    Raises
+    ------
+    CaseError
+        An invalid sweep file, ``workers`` below 1, a scheduler that does not answer, a sweep
+        directory another driver holds or one with a symbolic link where the sweep writes.
+    OutputError
+        A file of the sweep directory that cannot be written (it is named).
     """
+    if workers is not None and (isinstance(workers, bool) or not isinstance(workers, int) or workers < 1):
+        raise CaseError(f"workers: expected a number of worker processes >= 1, got {workers!r}")
     sw = load_sweep(path, overrides)
     out = Path(out)
+    try:
+        lock = ownership.lock(out, what="sweep directory", by="sweep")
+    except OSError as exc:
+        raise OutputError(f"--out: cannot write the sweep directory '{out}': {exc.strerror or exc}") from None
+    try:
+        return _sweep(sw, out, workers, scheduler, retry_failed, progress, plot)
+    finally:
+        lock.close()
+
+
+def _sweep(
+    sw: Sweep,
+    out: Path,
+    workers: int | None,
+    scheduler: str | None,
+    retry_failed: bool,
+    progress: Callable[[Progress], None] | None,
+    plot: bool,
+):
+    """:func:`sweep` in a sweep directory this process holds."""
+    ownership.refuse_links(out, option="--out", names=SWEEP_FILES)
     runs = out / "runs"
-    runs.mkdir(parents=True, exist_ok=True)
+    try:
+        runs.mkdir(exist_ok=True)
+    except OSError as exc:
+        raise OutputError(f"--out: cannot write {runs}: {exc.strerror or exc}") from None
     names, params = (*sw.cases[0].species_names, *sw.cases[0].derived), tuple(sw.cases[0].parameters)
     tasks, rows, pending = [], [], []
     for member, case in zip(sw.members, sw.cases, strict=True):
@@ -266,6 +370,8 @@ def sweep(
             params,
         )
         tasks.append(task)
+        if directory.is_dir():
+            ownership.refuse_links(directory, option="--out", names=MEMBER_FILES)
         row = {"member": member.name, **{k: format_value(v) for k, v in member.values.items()}}
         old = _read_json(directory / "member.json")
         if old is not None and old.get("digest") == digest and old.get("status") in ("completed", "failed"):
@@ -285,8 +391,8 @@ def sweep(
         "skipped": skipped,
         "scheduler": scheduler or "local",
     }
-    atomic_write_text(out / "sweep.json", json.dumps(record, indent=1, default=str))
-    atomic_write_text(out / "results.csv", _table_text(sw, rows))
+    _write(out / "sweep.json", json.dumps(record, indent=1, default=str))
+    _write(out / "results.csv", _table_text(sw, rows))
 
     slots = 1
 
@@ -324,7 +430,7 @@ def sweep(
                     done += 1
                 else:
                     failed += 1
-                atomic_write_text(out / "results.csv", _table_text(sw, rows))
+                _write(out / "results.csv", _table_text(sw, rows))
                 report(done, failed)
         finally:
             client.close()
@@ -332,11 +438,14 @@ def sweep(
                 cluster.close()
     record.update(end=datetime.now(UTC).isoformat(timespec="seconds"), wall_time=time.time() - started)
     record["failed"] = sum(r.get("status") != "completed" for r in rows)
-    atomic_write_text(out / "sweep.json", json.dumps(record, indent=1, default=str))
+    _write(out / "sweep.json", json.dumps(record, indent=1, default=str))
     if plot and sw.plot is not None:
         from .plot import plot_sweep
 
-        plot_sweep(out)
+        try:
+            plot_sweep(out)
+        except OSError as exc:
+            raise OutputError(f"--out: cannot write {out / 'plot.png'}: {exc.strerror or exc}") from None
     return _table(rows)
 
 

@@ -19,7 +19,10 @@ A range is ``start``, ``stop``, ``num`` and ``scale = "linear" | "log"``; in ``s
 ``num`` is not needed.
 
 Every varied key is checked against the base case before anything runs: each member's case
-is loaded and validated (unknown keys get the case's did-you-mean), and so is every metric.
+is loaded and validated (unknown keys get the case's did-you-mean, a key of a table the base
+case leaves out is as valid as in the case file), its geometry keys are checked, and so is
+every metric (a ``region='...'`` against the regions of the first member's mesh). A sweep has
+at most :data:`MAX_MEMBERS` members.
 """
 
 from __future__ import annotations
@@ -28,6 +31,7 @@ import hashlib
 import json
 import math
 import re
+import stat
 import tomllib
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
@@ -36,14 +40,26 @@ from typing import Any
 
 import numpy as np
 
-from ..errors import CaseError
-from ..spec.case import Case, apply_overrides, builtin_cases, check_keys, read_case_dict, suggest
-from .metrics import Metric, parse_metric
+from ..errors import CaseError, GeometryError
+from ..spec.case import (
+    SECTION_KEYS,
+    Case,
+    apply_overrides,
+    builtin_cases,
+    check_keys,
+    read_case_dict,
+    suggest,
+)
+from .metrics import Metric, check_regions, parse_metric
 
 MODES = ("grid", "zip", "sample")
 #: the built-in columns of every row of the results table (besides mass_<species>)
 BUILTIN_COLUMNS = ("status", "wall_time", "steps", "remeshes", "volume", "spots")
 TOP_KEYS = ("base", "mode", "seed", "samples", "set", "vary", "metrics", "spots", "plot")
+#: the most members a sweep may have (each is validated before anything runs)
+MAX_MEMBERS = 10_000
+#: the longest member name (its run directory's); a longer one is cut and ends in a digest
+NAME_LENGTH = 80
 
 
 @dataclass(frozen=True)
@@ -75,9 +91,14 @@ class Member:
 
     @property
     def name(self) -> str:
-        """``NNNN-key=value,...`` with each key's last part (the run directory's name)."""
+        """``NNNN-key=value,...`` with each key's last part (the run directory's name); one
+        longer than :data:`NAME_LENGTH` is cut and ends in a digest of all the values."""
         parts = ",".join(f"{key.split('.')[-1]}={format_value(v)}" for key, v in self.values.items())
-        return re.sub(r"[^A-Za-z0-9_.,=+-]", "_", f"{self.index:04d}-{parts}")
+        name = re.sub(r"[^A-Za-z0-9_.,=+-]", "_", f"{self.index:04d}-{parts}")
+        if len(name) <= NAME_LENGTH:
+            return name
+        digest = hashlib.sha256(parts.encode("utf-8", "backslashreplace")).hexdigest()[:8]
+        return f"{name[: NAME_LENGTH - len(digest) - 1]}-{digest}"
 
 
 @dataclass
@@ -146,6 +167,10 @@ def _values(key: str, spec: Any, mode: str, where: str) -> list[Any] | tuple[flo
     if isinstance(spec, list):
         if not spec:
             raise CaseError(f"{where}: empty list of values")
+        if len(spec) > MAX_MEMBERS:
+            raise CaseError(
+                f"{where}: {len(spec)} values, more than the {MAX_MEMBERS} members a sweep may have"
+            )
         return spec
     if not isinstance(spec, Mapping):
         raise CaseError(f"{where}: expected a list of values or a range {{start, stop, num}}, got {spec!r}")
@@ -166,6 +191,8 @@ def _values(key: str, spec: Any, mode: str, where: str) -> list[Any] | tuple[flo
     num = spec["num"]
     if not isinstance(num, int) or isinstance(num, bool) or num < 1:
         raise CaseError(f"{where}.num: expected an integer >= 1, got {num!r}")
+    if num > MAX_MEMBERS:
+        raise CaseError(f"{where}.num: at most {MAX_MEMBERS} (the members a sweep may have), got {num}")
     grid = np.geomspace(start, stop, num) if scale == "log" else np.linspace(start, stop, num)
     return [float(v) for v in grid]
 
@@ -192,6 +219,13 @@ def _latin_hypercube(ranges: dict[str, Any], samples: int, seed: int) -> list[di
 def _combinations(vary: dict[str, Any], mode: str, samples: int | None, seed: int, where: str) -> list[dict]:
     keys = list(vary)
     if mode == "grid":
+        total = math.prod(len(vary[k]) for k in keys)
+        if total > MAX_MEMBERS:
+            sizes = " x ".join(str(len(vary[k])) for k in keys)
+            raise CaseError(
+                f"{where}: the grid has {total} members ({sizes}), more than the {MAX_MEMBERS} a sweep "
+                "may have; split it into several sweeps"
+            )
         grids = np.meshgrid(*[np.arange(len(vary[k])) for k in keys], indexing="ij")
         idx = np.stack([g.ravel() for g in grids], axis=1)
         return [{k: vary[k][int(i)] for k, i in zip(keys, row, strict=True)} for row in idx]
@@ -218,27 +252,60 @@ def load_sweep(path: str | Path, overrides: Sequence[str] = ()) -> Sweep:
         a metric that names an unknown species.
     """
     path = Path(path)
+    if path.exists() and not path.is_file():
+        raise CaseError(f"{path}: expected a sweep file (.toml), got {_kind(path)}")
     try:
         data = tomllib.loads(path.read_text(encoding="utf-8"))
     except OSError as exc:
         raise CaseError(f"{path}: cannot read the sweep file: {exc.strerror}") from None
+    except UnicodeDecodeError as exc:
+        raise CaseError(
+            f"{path}: invalid TOML: expected UTF-8 text, got byte {exc.object[exc.start]:#04x} "
+            f"at offset {exc.start}"
+        ) from None
     except tomllib.TOMLDecodeError as exc:
         raise CaseError(f"{path}: invalid TOML: {exc}") from None
+    except RecursionError:
+        raise CaseError(f"{path}: invalid TOML: arrays or tables nested too deeply") from None
     try:
         return _build(path, data, overrides)
-    except CaseError as exc:
+    except (CaseError, GeometryError) as exc:
         message = str(exc)
         raise type(exc)(message if message.startswith(f"{path}:") else f"{path}: {message}") from None
 
 
+def _kind(path: Path) -> str:
+    """What a path that is not a regular file is, for a message."""
+    mode = path.stat().st_mode
+    for test, what in (
+        (stat.S_ISDIR, "a directory"),
+        (stat.S_ISFIFO, "a named pipe"),
+        (stat.S_ISSOCK, "a socket"),
+        (stat.S_ISCHR, "a character device"),
+        (stat.S_ISBLK, "a block device"),
+    ):
+        if test(mode):
+            return what
+    return "not a regular file"
+
+
 def _base_path(path: Path, base: Any) -> str:
+    """The base case: a case file next to the sweep file, a built-in name, or a case file
+    (a regular file: never a directory, a pipe or a device)."""
     if not isinstance(base, str) or not base:
         raise CaseError(f"base: expected a built-in case name or a case file, got {base!r}")
     local = path.parent / base
     if local.is_file():
         return str(local)
-    if base in builtin_cases() or Path(base).is_file():
+    if base in builtin_cases():
         return base
+    for candidate in (local, Path(base)):
+        if candidate.exists():
+            if candidate.is_file():
+                return base
+            raise CaseError(
+                f"base: '{base}' is {_kind(candidate)}; expected a case file (.toml) or a built-in case name"
+            )
     names = ", ".join(builtin_cases())
     raise CaseError(
         f"base: '{base}' is neither a case file next to the sweep file nor a built-in case ({names})"
@@ -254,9 +321,13 @@ def _build(path: Path, data: dict[str, Any], overrides: Sequence[str]) -> Sweep:
     if mode not in MODES:
         raise CaseError(f"mode: expected one of {', '.join(MODES)}, got {mode!r}")
     seed = data.get("seed", 0)
+    if not isinstance(seed, int) or isinstance(seed, bool) or seed < 0:
+        raise CaseError(f"seed: expected a whole number >= 0, got {seed!r}")
     samples = data.get("samples")
     if samples is not None and (not isinstance(samples, int) or isinstance(samples, bool) or samples < 1):
         raise CaseError(f"samples: expected an integer >= 1, got {samples!r}")
+    if samples is not None and samples > MAX_MEMBERS:
+        raise CaseError(f"samples: at most {MAX_MEMBERS} (the members a sweep may have), got {samples}")
     fixed_table = data.get("set", {})
     if not isinstance(fixed_table, Mapping):
         raise CaseError(f"set: expected a table of key = value, got {fixed_table!r}")
@@ -265,21 +336,24 @@ def _build(path: Path, data: dict[str, Any], overrides: Sequence[str]) -> Sweep:
     if not isinstance(vary_table, Mapping) or not vary_table:
         raise CaseError("vary: expected a table of at least one dotted key = list of values or range")
     vary = {k: _values(k, v, mode, f"vary.{k}") for k, v in vary_table.items()}
-    combos = _combinations(vary, mode, samples, int(seed), "vary")
+    combos = _combinations(vary, mode, samples, seed, "vary")
     members = [
         Member(i, combo, fixed + tuple(f"{k}={toml_value(v)}" for k, v in combo.items()))
         for i, combo in enumerate(combos)
     ]
     # every member's case: unknown keys and invalid values fail here, before anything runs
     base_dict, base_source = read_case_dict(base)
+    for key in vary:
+        _check_key(base_dict, key, f"vary.{key}")
     cases = []
+    geometries: set[str] = set()  # the geometries checked so far (most members share one)
     for m in members:
-        for key in m.values:
-            _check_key(base_dict, key, f"vary.{key}")
         try:
-            cases.append(Case.from_dict(apply_overrides(base_dict, m.overrides), source=base_source))
+            case = Case.from_dict(apply_overrides(base_dict, m.overrides), source=base_source)
+            _check_geometry(case, geometries)
         except CaseError as exc:
             raise CaseError(f"member {m.name} ({base_source.name}): {exc}") from None
+        cases.append(case)
     case = cases[0]
     names = (*case.species_names, *case.derived)  # species and derived fields
     params = tuple(case.parameters)
@@ -295,33 +369,63 @@ def _build(path: Path, data: dict[str, Any], overrides: Sequence[str]) -> Sweep:
         for name, text in metrics_table.items()
     }
     spots = _spots(data.get("spots"), names)
+    _check_regions(case, metrics, spots)
     plot = _plot(data.get("plot"), list(vary), list(metrics))
     resolved_vary = {k: v if isinstance(v, list) else [m.values[k] for m in members] for k, v in vary.items()}
-    return Sweep(path, base, mode, fixed, resolved_vary, metrics, spots, plot, int(seed), members, cases)
+    return Sweep(path, base, mode, fixed, resolved_vary, metrics, spots, plot, seed, members, cases)
 
 
 def _check_key(base: dict[str, Any], key: str, where: str) -> None:
-    """A varied key must name a value the base case has, or a species' or a parameter's."""
+    """A varied key must name a value the base case has, or a key of a case section that the
+    base case leaves out (each member's case then validates it); never a parameter the base
+    case does not have, nor a setting of a species it does not have."""
     parts = key.split(".")
+    sections = SECTION_KEYS[""]
     node: Any = base
     for depth, part in enumerate(parts):
         if not isinstance(node, Mapping):
             raise CaseError(f"{where}: '{'.'.join(parts[:depth])}' is a value, not a table")
         if part not in node:
-            # a new parameter, species setting or section key is validated by the case itself
-            if depth == len(parts) - 1 and parts[0] in (
-                "time",
-                "solver",
-                "output",
-                "remesh",
-                "geometry",
-                "species",
-            ):
-                return
+            new_species = parts[0] == "species" and depth == 1 and len(parts) > 2
+            if parts[0] in sections and parts[0] != "parameters" and not new_species:
+                return  # validated by each member's case
+            options = [*node, *sections] if depth == 0 else node
             raise CaseError(
-                f"{where}: the base case has no '{'.'.join(parts[: depth + 1])}'{suggest(part, node)}"
+                f"{where}: the base case has no '{'.'.join(parts[: depth + 1])}'{suggest(part, options)}"
             )
         node = node[part]
+
+
+def _check_geometry(case: Case, checked: set[str]) -> None:
+    """The geometry's kind and keys (known without meshing)."""
+    from ..shapes.geometry import resolve
+
+    g = case.geometry
+    key = json.dumps([g.kind, g.preset, g.maxh, dict(g.options)], sort_keys=True, default=str)
+    if key not in checked:
+        resolve(g)
+        checked.add(key)
+
+
+def _check_regions(case: Case, metrics: dict[str, Metric], spots: Spots | None) -> None:
+    """Every ``region='...'`` of a metric a tissue, and the spots' boundary a boundary, of the
+    first member's mesh (built only when one is named)."""
+    named = any(m.regions for m in metrics.values()) or (spots is not None and spots.boundary is not None)
+    if not named:
+        return
+    from ..shapes.geometry import build_mesh
+
+    mesh = build_mesh(case.geometry)
+    tissues = tuple(dict.fromkeys(mesh.GetMaterials()))
+    for name, metric in metrics.items():
+        check_regions(metric, tissues, f"metrics.{name}")
+    if spots is not None and spots.boundary is not None:
+        boundaries = tuple(dict.fromkeys(mesh.GetBoundaries()))
+        if spots.boundary not in boundaries:
+            raise CaseError(
+                f"spots.boundary: unknown boundary {spots.boundary!r}{suggest(spots.boundary, boundaries)} "
+                f"(boundaries: {', '.join(boundaries)})"
+            )
 
 
 def _spots(table: Any, names: tuple[str, ...]) -> Spots | None:
