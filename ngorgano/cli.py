@@ -145,6 +145,13 @@ def _parser() -> argparse.ArgumentParser:
         help="put the species of SBML compartment ID in TISSUE ('all': the whole domain); repeatable",
     )
     im.add_argument("--debug", action="store_true", help="show tracebacks")
+    br = sub.add_parser(
+        "branches", help="tips, branch tree and branching events of a run's growing surface, per frame"
+    )
+    br.add_argument("run", type=Path, help="run directory (a case with growth.kind = 'normal')")
+    br.add_argument("--json", action="store_true", help="print one JSON object instead of the report")
+    br.add_argument("--out", type=Path, help="PNG picture of the branch tree over time")
+    br.add_argument("--debug", action="store_true", help="show tracebacks")
     ls = sub.add_parser("list", help="built-in cases and geometry kinds")
     ls.add_argument("--debug", action="store_true", help="show tracebacks")
     return p
@@ -533,6 +540,17 @@ def _cmd_import_sbml(args) -> int:
     return EXIT_OK
 
 
+def _cmd_branches(args) -> int:
+    from .branching import analyse, plot_tree
+
+    report = analyse(args.run)
+    picture = plot_tree(report, args.out) if args.out is not None else None
+    print(json.dumps(report.as_dict(), indent=2) if args.json else report.text())
+    if picture is not None and not args.json:
+        print(f"wrote {picture}")
+    return EXIT_OK
+
+
 def _cmd_list(args) -> int:
     from .shapes.geometry import BUILDERS, presets
     from .spec.case import builtin_cases
@@ -562,6 +580,7 @@ COMMANDS = {
     "plot": _cmd_plot,
     "sweep": _cmd_sweep,
     "import-sbml": _cmd_import_sbml,
+    "branches": _cmd_branches,
     "list": _cmd_list,
 }
 

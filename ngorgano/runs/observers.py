@@ -69,6 +69,8 @@ class History(Observer):
             "min_quality": sim.min_quality,
             "remeshes": sim.stats.remeshes,
         }
+        if sim.case.growth.kind == "normal":
+            row["tips"] = moving_tips(sim)
         row.update({f"mass_{k}": v for k, v in sim.masses().items()})
         self.rows.append(row)
 
@@ -85,6 +87,19 @@ class History(Observer):
             for r in self.rows:
                 writer.writerow({k: repr(v) if isinstance(v, float) else v for k, v in r.items()})
         return buf.getvalue()
+
+
+def moving_tips(sim: Simulation) -> int:
+    """The number of tips of the moving boundary (``growth.boundary``), held at its vertices on
+    the ``growth.fixed`` boundaries (see :mod:`ngorgano.shapes.branches`)."""
+    from ..shapes.branches import count_tips
+
+    g = sim.case.growth
+    names = sim.mesh.GetBoundaries()
+    tris, index = sim.disc.tris, sim.disc.tri_boundary
+    moving = tris[np.isin(index, [i for i, n in enumerate(names) if n == g.boundary])]
+    fixed = np.unique(tris[np.isin(index, [i for i, n in enumerate(names) if n in g.fixed])])
+    return count_tips(sim.disc.points, moving, fixed)
 
 
 class Snapshots(Observer):
