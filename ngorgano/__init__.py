@@ -5,6 +5,11 @@ The Python API and the ``ngorgano`` command are two doors into the same objects:
     import ngorgano
     result = ngorgano.run("turing_sphere", out="runs/turing")
     result.history["mass_R"]
+
+The package logs through :mod:`logging` under the ``ngorgano`` logger (remesh decisions,
+meshing retries, linear-solver fallbacks, surface repairs, clipped negative values, mesh
+cache hits); it never configures a handler: ``logging.basicConfig(level=logging.INFO)``
+shows them. The ``ngorgano`` command shows warnings, and more with ``--verbose``.
 """
 
 # the organ shapes and surface files register their geometry kinds on import
@@ -38,8 +43,11 @@ from .runs.simulation import Observer, Simulation
 from .views import plot_history, render
 from .sweeps import sweep  # Dask is imported only when a sweep runs
 from .spec.sbml import import_sbml  # libsbml is imported only when a model is read
+import logging
 
 __version__ = "0.1.0"
+
+logging.getLogger(__name__).addHandler(logging.NullHandler())
 
 __all__ = [
     "BoundaryCondition",

@@ -31,6 +31,7 @@ positions, which the step-size control weighs together with that of the species.
 
 from __future__ import annotations
 
+import logging
 from abc import ABC, abstractmethod
 
 import numpy as np
@@ -40,11 +41,11 @@ from ..numerics.discretization import Discretization, bit_array, cg_converged, c
 from ..numerics.model import GrowthModel, Model
 from ..shapes.geometry import vertex_normals
 
+logger = logging.getLogger(__name__)
+
 #: up to this many unknowns the elastic mesh-motion matrix (constant: it lives on the
-#: reference mesh) is factorized once; beyond, CG from the previous solution. Measured on
-#: limb_network: at 68k unknowns (100k tetrahedra) a solve takes 83 ms against CG's 240 ms
-#: (80 iterations), the factor 1 s and 170 MB; at 131k (212k tetrahedra) 155 ms, 40 s and
-#: 460 MB. Beyond that the factor's time and memory grow faster than a run saves.
+#: reference mesh) is factorized once; beyond, CG from the previous solution: there the
+#: factor's time and memory grow faster than its faster solves save.
 DIRECT_ELASTIC_DOFS = 150_000
 MOTION_MAXITER = 10_000  # CG iterations of the elastic mesh motion before a direct solve
 
@@ -403,6 +404,12 @@ class _ElasticMotion(_LaplaceMotion):
         dx.data = inv * self.rhs
         if cg and not cg_converged(inv) and np.isfinite(self.rhs.FV().NumPy()).all():
             # stopped at the iteration limit: factorize this system and solve it directly
+            logger.warning(
+                "the CG solve of the mesh motion stopped at its iteration limit (%d iterations, relative "
+                "residual %.3g); solved it with a factorization instead",
+                inv.iterations,
+                cg_residual(inv),
+            )
             self.disc.fallbacks.append(
                 {
                     "species": None,

@@ -26,6 +26,7 @@ non-negative.
 
 from __future__ import annotations
 
+import logging
 import os
 import tempfile
 import time as _clock
@@ -49,9 +50,11 @@ from ..shapes.organs import MESH_OPTIONS
 from ..spec.case import RemeshSettings
 from .triangulation import Remesher, SurfaceIndex, Triangulation, closest_on_triangles, features
 
+logger = logging.getLogger(__name__)
+
 #: Netgen's volume optimization for a remesh: that of the organ presets' first meshes
-#: (5 smoothing/swapping passes, worst elements weighted harder). On bone_growth it raises
-#: the worst fresh element from 0.24-0.40 to 0.30-0.40, at twice the volume meshing time.
+#: (5 smoothing/swapping passes, worst elements weighted harder): better worst fresh elements
+#: for about twice the volume meshing time.
 VOLUME_OPTIONS = MESH_OPTIONS
 #: fresh elements below this quality have their free vertices moved to improve them
 SLIVER_TARGET = 0.4
@@ -217,6 +220,8 @@ class RemeshControl:
         self.base_sizes = made_sizes(disc)
         self.folds = has_folds(mesh)
         self.due = False
+        #: why the last remesh was due, in words (for the log)
+        self.trigger = ""
         self.renew(disc)
 
     def renew(self, disc) -> None:
@@ -269,6 +274,16 @@ class RemeshControl:
             else "requested"
         )
         event = RemeshEvent(t=t, reason=reason, quality_before=min_quality)
+        if reason == "quality":
+            self.trigger = f"worst element quality {min_quality:.3g} below {self.threshold:.3g}"
+        elif reason == "stretch":
+            grown = self.boundary_areas(self._disc.points) / np.maximum(self._areas_made, 1e-300)
+            self.trigger = (
+                f"a boundary's edges stretched {float(np.sqrt(grown.max())):.3g} times, beyond "
+                f"remesh.max_stretch = {self.settings.max_stretch:g}"
+            )
+        else:
+            self.trigger = "requested"
         new, fresh, self.base_sizes = rebuild(
             mesh,
             self.sizes,
@@ -279,6 +294,32 @@ class RemeshControl:
             min_quality=self.settings.min_quality,
         )
         return new, fresh, event
+
+    def report(self, event: RemeshEvent) -> None:
+        """Log a finished remesh: its trigger, quality and sizes before and after (INFO), and
+        its timings (DEBUG)."""
+        logger.info(
+            "t = %.6g: remeshed (%s): worst quality %.3g -> %.3g, %d -> %d elements, %d -> %d vertices",
+            event.t,
+            self.trigger or event.reason,
+            event.quality_before,
+            event.quality_after,
+            event.elements_before,
+            event.elements_after,
+            event.vertices_before,
+            event.vertices_after,
+        )
+        logger.debug(
+            "t = %.6g: remesh took %.3g s (surface %.3g s, volume %.3g s, transfer %.3g s, setup %.3g s); "
+            "next remesh below quality %.3g",
+            event.t,
+            event.wall_seconds,
+            event.surface_seconds,
+            event.volume_seconds,
+            event.transfer_seconds,
+            event.setup_seconds,
+            event.threshold_after,
+        )
 
     def remeshed(self, disc, fresh: float) -> None:
         """The run goes on on ``disc``, a fresh mesh whose worst quality is ``fresh``."""
@@ -784,13 +825,13 @@ def rebuild(
         if best is None or quality > best[1]:
             best = (new, quality, carried)
         if quality >= min_quality or k + 1 == len(attempts):
-            return best
+            return _kept(best, event)
         event.retries.append(
             f"worst fresh element {quality:.3g} below remesh.min_quality = {min_quality:g}; "
             f"retrying with {attempts[k + 1]:g} x the size near the worst elements"
         )
     if best is not None:
-        return best
+        return _kept(best, event)
     if folded:
         raise MeshQualityError(_fold_message(event, old, folded[0], len(attempts)), t=event.t, species=None)
     raise MeshQualityError(
@@ -798,6 +839,19 @@ def rebuild(
         t=event.t,
         species=None,
     )
+
+
+def _kept(best: tuple, event: RemeshEvent) -> tuple:
+    """``best``, the attempt a remesh keeps, after logging the retries it took (a failed
+    remesh says them in its error instead)."""
+    if event.retries:
+        logger.warning(
+            "t = %.6g: meshing retried (%s); kept a mesh of worst quality %.3g",
+            event.t,
+            "; ".join(event.retries),
+            best[1],
+        )
+    return best
 
 
 def _fold_message(event: RemeshEvent, old: Triangulation, where: str, attempts: int) -> str:

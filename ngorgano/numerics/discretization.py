@@ -21,6 +21,7 @@ Linear systems :math:`(M_L + c\,K)` are formed from the stored values of :math:`
 
 from __future__ import annotations
 
+import logging
 import math
 from collections import OrderedDict
 from collections.abc import Callable, Sequence
@@ -31,6 +32,8 @@ from ..errors import CaseError, NumericalError
 from ..shapes.geometry import surface_triangles, tet_geometry, tetrahedra, triangle_areas, vertices
 from .model import Model
 from .threads import parallel
+
+logger = logging.getLogger(__name__)
 
 
 def _vertex_rule(ngs, element):
@@ -49,9 +52,8 @@ def vertex_intrules(ngs) -> dict:
 # condition number: nearly diagonal systems always use Jacobi-CG (a few iterations); up to
 # CG_FIRST_UNTIL a system starts with CG and is factorized after LAZY_USES solves, so step
 # sizes that are used a few times (while the step grows) never pay for a factorization.
-# On large meshes the sparse Cholesky factors fill in (at 30k vertices a solve costs as
-# much as 70-100 Jacobi-CG iterations, measured), so there the systems that start with CG
-# stay with CG.
+# On large meshes the sparse Cholesky factors fill in (a solve costs as much as many
+# Jacobi-CG iterations), so there the systems that start with CG stay with CG.
 CG_ALWAYS_UNTIL = 5.0
 CG_FIRST_UNTIL = 1e3
 LAZY_USES = 16
@@ -621,6 +623,16 @@ class _System:
                 f"{self.tol:g}); try solver.linear = 'direct'",
                 species=name,
             )
+        first = not any(f["species"] == name for f in disc.fallbacks)
+        (logger.warning if first else logger.debug)(
+            "%s stopped at its iteration limit (%d iterations, relative residual %.3g > %g); solved it "
+            "with a factorization instead%s",
+            what,
+            it,
+            residual,
+            self.tol,
+            " (further fallbacks of this species are logged at debug level)" if first else "",
+        )
         disc.fallbacks.append(
             {
                 "species": name,

@@ -21,6 +21,7 @@ from __future__ import annotations
 import dataclasses
 import io
 import json
+import logging
 import os
 import zipfile
 from dataclasses import dataclass
@@ -34,6 +35,8 @@ from ..io import discard_temporary, fresh_temporary
 from ..moving.remesh import RemeshEvent
 from ..spec.case import Case
 from .simulation import Observer, Simulation, Stats
+
+logger = logging.getLogger(__name__)
 
 FORMAT = 1
 STATE = "state.npz"
@@ -87,6 +90,7 @@ def save(directory: Path, sim: Simulation, run: dict[str, Any], mesh_saved: obje
     for old in directory.glob("mesh_*.vol"):
         if old.name != mesh_name:
             old.unlink()
+    logger.debug("t = %.6g: checkpoint written to %s", sim.t, directory)
     return sim.mesh
 
 

@@ -7,6 +7,7 @@ a checkpoint's state is read and written by :mod:`ngorgano.runs.checkpoint`.
 
 from __future__ import annotations
 
+import logging
 import math
 import time as _clock
 from collections.abc import Iterable
@@ -28,6 +29,8 @@ from ..shapes.meshcache import MeshSource
 from ..spec.case import Case
 from .diagnosis import Diagnosis, changed_most, failure, undefined_rates
 from .stepcontrol import LADDER, PATTERN_FLOOR, StepControl, output_times
+
+logger = logging.getLogger(__name__)
 
 
 @dataclass
@@ -119,6 +122,8 @@ class Simulation:
         self.t = 0.0
         self.dt = 0.0
         self.stats = Stats()
+        #: the species whose clipped negative values were beyond the tolerance (warned once)
+        self._clip_warned: set[str] = set()
         self.remesh_events: list[_remesh.RemeshEvent] = []
         #: what limited the steps, per output interval
         self.diagnosis = Diagnosis(self.names)
@@ -407,7 +412,9 @@ class Simulation:
             self._accept_geometry(h, u_new, x_old)
         self.scheme.accepted(self.t, h, self.u, u_new)
         if self.case.solver.positive:
-            clip_negative(self.disc, u_new, self.stats)
+            clipped = clip_negative(self.disc, u_new, self.stats)
+            if clipped:
+                self._log_clips(self.t + h, clipped, self.steps.atol(self.u, u_new, h))
         self.u = u_new
         self.steps.observe(u_new)
         self.t = self.steps.land(self.t, h, t_land)
@@ -417,6 +424,24 @@ class Simulation:
             self.remesh()
         for obs in self.observers:
             obs.step(self)
+
+    def _log_clips(self, t: float, clipped: dict[int, float], atol: np.ndarray) -> None:
+        """Log the negative values the step to ``t`` clipped (species index: the largest):
+        a WARNING the first time a species' clip exceeds its absolute tolerance, else DEBUG."""
+        for i, value in clipped.items():
+            name = self.names[i]
+            if value > atol[i] and name not in self._clip_warned:
+                self._clip_warned.add(name)
+                logger.warning(
+                    "t = %.6g: species %s went negative (down to %.3g, beyond its atol %.3g) and was clipped "
+                    "to 0, its mass kept; further clips are logged at debug level and counted in run.json",
+                    t,
+                    name,
+                    -value,
+                    atol[i],
+                )
+            else:
+                logger.debug("t = %.6g: clipped %s from %.3g to 0", t, name, -value)
 
     def _accept_geometry(self, h: float, u_new: np.ndarray, x_old: np.ndarray) -> None:
         """Book-keeping of an accepted step on a growing domain; flag a remesh when an
@@ -461,6 +486,7 @@ class Simulation:
         event.wall_seconds = _clock.perf_counter() - start
         self.remesh_events.append(event)
         self.stats.remeshes += 1
+        self.remeshing.report(event)
 
 
 def initial_values(case: Case, model: Model, disc: Discretization) -> np.ndarray:
@@ -481,7 +507,7 @@ def initial_values(case: Case, model: Model, disc: Discretization) -> np.ndarray
     return u
 
 
-def clip_negative(disc: Discretization, u: np.ndarray, stats: Stats) -> None:
+def clip_negative(disc: Discretization, u: np.ndarray, stats: Stats) -> dict[int, float]:
     r"""Set negative values to 0 and rescale the species to its mass before the clip.
 
     Neither the schemes nor P1 diffusion on meshes with obtuse dihedral angles are
@@ -491,8 +517,10 @@ def clip_negative(disc: Discretization, u: np.ndarray, stats: Stats) -> None:
     species, hence every conserved linear combination, exactly; it changes nothing
     while the solution is non-negative. A species whose mass is not positive is left
     alone (it is not a concentration: set ``[solver] positive = false`` for signed
-    fields). ``stats`` counts the clips.
+    fields). ``stats`` counts the clips. Returns the largest negative value clipped (its
+    magnitude) of each species it clipped, by species index.
     """
+    clipped = {}
     for i in np.flatnonzero((u < 0).any(axis=1)):
         fixed = disc.dirichlet[i][0]
         row = u[i]
@@ -506,10 +534,12 @@ def clip_negative(disc: Discretization, u: np.ndarray, stats: Stats) -> None:
         before = float(m[free] @ row[free])
         if before <= 0:
             continue
-        stats.clipped = max(stats.clipped, float(-row[neg].min()))
+        clipped[int(i)] = float(-row[neg].min())
+        stats.clipped = max(stats.clipped, clipped[int(i)])
         row[neg] = 0.0
         row[free] *= before / float(m[free] @ row[free])
         stats.clips += 1
+    return clipped
 
 
 def summarize_boundary_area(disc: Discretization) -> dict[str, float]:

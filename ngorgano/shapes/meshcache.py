@@ -24,12 +24,15 @@ from __future__ import annotations
 import contextlib
 import hashlib
 import json
+import logging
 import os
 import time
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+
+logger = logging.getLogger(__name__)
 
 ENV = "NGORGANO_MESH_CACHE"
 #: part of every key: raise it when the meshes this package builds change
@@ -88,6 +91,7 @@ def load(k: str):
     """The cached mesh of key ``k``, or ``None`` (also for a damaged or foreign entry)."""
     where = cache_dir()
     if where is None:
+        logger.debug("mesh cache off (%s)", ENV)
         return None
     vol, arrays = _paths(where, k)
     if not (vol.is_file() and arrays.is_file()) or vol.is_symlink() or arrays.is_symlink():
@@ -95,12 +99,18 @@ def load(k: str):
     try:
         with np.load(arrays, allow_pickle=False) as data:
             if str(data["key"]) != k:
+                logger.debug("mesh cache: ignored %s, it names another key", arrays)
                 return None
             digest, points = str(data["vol_sha256"]), np.array(data["points"], dtype=float)
         if hashlib.sha256(vol.read_bytes()).hexdigest() != digest:
+            logger.debug("mesh cache: ignored %s, its digest differs", vol)
             return None
-        return _mesh(vol, points)
-    except Exception:  # noqa: BLE001 - a truncated or foreign entry: mesh again and replace it
+        mesh = _mesh(vol, points)
+        if mesh is None:
+            logger.debug("mesh cache: ignored %s, its vertices differ from %s", vol, arrays)
+        return mesh
+    except Exception as exc:  # noqa: BLE001 - a truncated or foreign entry: mesh again and replace it
+        logger.debug("mesh cache: ignored the damaged entry %s (%s)", vol, exc)
         return None
 
 
@@ -139,8 +149,9 @@ def store(k: str, mesh) -> None:
             np.savez(f, key=np.array(k), vol_sha256=np.array(digest), points=points)
         os.replace(tmp_vol, vol)  # the arrays last: an entry is read only once both are there
         os.replace(tmp_arrays, arrays)
-    except OSError:
-        pass
+        logger.debug("mesh cache: stored %s", vol)
+    except OSError as exc:
+        logger.debug("mesh cache: could not store the mesh in %s (%s)", where, exc)
     finally:
         for tmp in (tmp_vol, tmp_arrays):
             with contextlib.suppress(OSError):
@@ -154,9 +165,14 @@ def timed(build, k: str | None):
     if k is not None:
         mesh = load(k)
         if mesh is not None:
-            return mesh, MeshSource("cache", time.perf_counter() - start, k)
+            seconds = time.perf_counter() - start
+            logger.info(
+                "mesh cache hit: %s vertices from the cache in %.2g s (key %s)", mesh.nv, seconds, k[:12]
+            )
+            return mesh, MeshSource("cache", seconds, k)
     mesh = build()
     seconds = time.perf_counter() - start
     if k is not None:
+        logger.info("mesh cache miss: meshed %s vertices in %.3g s (key %s)", mesh.nv, seconds, k[:12])
         store(k, mesh)
     return mesh, MeshSource("built", seconds, k)

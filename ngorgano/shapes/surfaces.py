@@ -698,9 +698,8 @@ def repair_surface(soup: np.ndarray, merge_tolerance: float) -> tuple[np.ndarray
     ``vtkPolyDataNormals`` through pyvista); :func:`check_surface` then turns each component
     outwards. VTK is already a dependency and propagates orientation robustly (pymeshlab
     would add a large binary dependency, trimesh a second mesh library for one call). Its
-    ``vtkFillHolesFilter`` was not used: its size criterion, a "bounding circumsphere
-    radius", did not match the holes' radius (a hole of radius 1.9 was filled only from a
-    size of 5), and the fan keeps the limit exact.
+    ``vtkFillHolesFilter`` is not used: its size criterion, a "bounding circumsphere
+    radius", does not match a hole's radius, and the fan keeps the limit exact.
     """
     # Long on purpose: the repair stages run in this order and each is a few lines; split, the order
     # would be harder to see.
