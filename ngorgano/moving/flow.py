@@ -111,7 +111,7 @@ class StokesGrowth(Growth):
             form = form + self.eps * u * w
         self.a = ngs.BilinearForm(self.X, symmetric=True)
         # with a constant viscosity the integrand is quadratic: a degree-2 rule is exact and
-        # assembles 1.6x faster than NGSolve's default (degree 4, kept for a variable one)
+        # assembles faster than NGSolve's default (degree 4, kept for a variable one)
         exact = {ngs.TET: ngs.IntegrationRule(ngs.TET, 2)} if not law.viscosity.names else {}
         self.a += form * ngs.dx(intrules=exact)
         rhs = -source * q
@@ -213,7 +213,7 @@ class StokesGrowth(Growth):
 
     def _factorize(self):
         """LDL^T (NGSolve's sparse Cholesky, no pivoting) of the symmetric saddle-point
-        matrix: 2x faster to factor and 6x faster to apply than UMFPACK here. A zero pivot
+        matrix: faster to factor and to apply than UMFPACK here. A zero pivot
         cannot be ruled out for an indefinite matrix, so the solution's residual is
         checked and UMFPACK (pivoting LU) takes over when it is not small."""
         self.disc.factorizations += 1

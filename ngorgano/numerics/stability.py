@@ -23,15 +23,12 @@ fastest growing mode at each vertex, :math:`\mu(h)`, follows the exact one:
 so the growth rate of every mode that matters is right to 0.1% of the fastest one, whatever
 the amplitude of the perturbation. A pattern that grows from noise of amplitude a has grown
 by about ln(1/a) + 10 e-folds when it forms (19 from 10⁻⁴), and a rate error of ε·σ_max
-can shift its amplitude by that many times ε: on the lung bud from 10⁻⁴ noise (d = 20) the
-default run was 4.7% of the range off a reference at rtol = 10⁻⁷ when the pattern formed
-with ε = 0.003, and 1.7% with ε = 0.001, in 474 steps instead of 430; tightening rtol instead
-did not help (1.8%, 2.5% and 1.9% at rtol 10⁻³, 10⁻⁴ and 10⁻⁵, the last in 2608 steps).
+can shift its amplitude by that many times ε; tightening rtol instead does not bound this
+error, because the L-stable step damps the error estimate along with the mode.
 
 The limit is not lifted once a pattern has formed. The frozen-coefficient rates of a formed,
-nonlinear pattern overestimate its growth (about 40 on the ball of the README's pattern
-benchmark, where the discrete Jacobian's rightmost eigenvalue is 9 to 14), but they are not
-empty: the pattern keeps rearranging along those modes, and with the limit lifted the long
+nonlinear pattern overestimate its growth (several times the rightmost eigenvalue of the
+discrete Jacobian), but they are not empty: the pattern keeps rearranging along those modes, and with the limit lifted the long
 L-stable steps damped them and froze the pattern on an unstable arrangement. It is off
 when nothing grows (:math:`\sigma_{\max} t_{\mathrm{end}} \le 0.01`: diffusion, decay,
 binding), and a step the controller chose that already meets the bound is left alone.
@@ -125,12 +122,12 @@ def growth_rates(
                   < \mathrm{floor}_v,
 
         that bound is returned instead of the rate (three or more species: the eigenvalue
-        solves are skipped there; on ``limb_patterning`` about 90% of them, the fast
-        diffusion of large wavenumbers). With three or four species the Routh–Hurwitz
+        solves are skipped there, typically for most of the large wavenumbers, where diffusion
+        is fast). With three or four species the Routh–Hurwitz
         conditions then decide for the rest whether every eigenvalue lies left of the floor
-        (:func:`_hurwitz`); where they do, ``floor`` less a rounding margin is returned (on
-        ``complex_formation``, where nothing grows and binding's large off-diagonal entries
-        defeat the discs, all but a few of the solves). Where the rate is at or above the
+        (:func:`_hurwitz`); where they do, ``floor`` less a rounding margin is returned (this
+        skips the solves where nothing grows but large off-diagonal entries, as of binding,
+        defeat the discs). Where the rate is at or above the
         floor, it is the eigenvalues' own.
 
     Returns

@@ -70,14 +70,12 @@ from .threads import parallel
 SCHEMES: dict[str, type[Scheme]] = {}
 W_LADDER = 2.0**0.5
 #: up to this many unknowns (species × vertices) ROS2 uses the exact coupled W by default: a
-#: sparse LU of it costs a few factored steps there (1360 unknowns: 10 ms against 4.2 ms for
-#: a factored ROS2 step), and grows far faster than a step beyond (3438: 65 ms against 7.8 ms;
-#: 6442: 0.24 s)
+#: sparse LU of it costs a few factored steps there, and its cost grows far faster than a
+#: step's beyond
 EXACT_W_UNKNOWNS = 2000
 #: a stage's rate enters u times h, and the step's error is held to rtol: CG solves the
-#: rates to this fraction of rtol (1e-7 at the default rtol = 1e-3). At 1e-10, as before, a
-#: step of limb_network on a fixed 108k-tetrahedron bud took 12.9 CG iterations per solve
-#: on average; at 1e-7, 9.3 (dt = 0.1).
+#: rates to this fraction of rtol (1e-7 at the default rtol = 1e-3): tighter only costs CG
+#: iterations
 RATE_TOL_PER_RTOL = 1e-4
 #: the values of ``[solver] w``
 W_CHOICES = ("auto", "exact", "factored")
@@ -292,13 +290,12 @@ class BlockLU:
     vertex, on the block's sparsity pattern.
 
     Each entry of the filled pattern is one row of an (entries, nv) array, so every
-    elimination step is one vector operation over all vertices. For ``limb_network``'s
-    block of 11 species that is 43 entries instead of 121, and at 22.6k vertices about
-    16-19 ms per factorization (2 ms per solve) against 63 ms for numpy's batched dense
-    inverse (5 ms to apply it). The
-    elimination is unpivoted, which loses at most a factor of the growth (the largest
-    entry of the factors, or of a pivot's reciprocal, over W's largest entry) in accuracy:
-    a vertex where it exceeds :data:`MAX_GROWTH` gets a pivoted dense solve instead.
+    elimination step is one vector operation over all vertices; for a sparse block (11
+    species with 43 entries instead of 121) it factors and solves several times faster than
+    numpy's batched dense inverse. The elimination is unpivoted, which loses at most a
+    factor of the growth (the largest entry of the factors, or of a pivot's reciprocal, over
+    W's largest entry) in accuracy: a vertex where it exceeds :data:`MAX_GROWTH` gets a
+    pivoted dense solve instead.
 
     Parameters
     ----------
@@ -468,8 +465,7 @@ class CoupledW:
         self.coupling = rows[:, self.fixed]
         # the pattern of A is symmetric (K is, J_f couples species at one vertex): a minimum
         # degree ordering of A^T + A with the diagonal preferred as pivot (threshold 0.1)
-        # factors 1.6-1.8x faster than SuperLU's default COLAMD with partial pivoting (this
-        # method as a whole, with the assembly above, 1.4-1.5x)
+        # factors faster than SuperLU's default COLAMD with partial pivoting
         self.lu = splu(
             rows[:, self.free].tocsc(),
             permc_spec="MMD_AT_PLUS_A",
@@ -559,9 +555,7 @@ class ROS2(Scheme):
 
         The diffusion solves of a stage start from that stage's rates of the step before
         (they change little from step to step); the stopping test is that of a start from
-        zero, so this changes the rates only within the CG tolerance. On ``limb_network``'s
-        fixed 108k-tetrahedron bud at dt = 0.1 (steps 20-40) a solve took 7.8 CG iterations
-        on average instead of 9.5.
+        zero, so this changes the rates only within the CG tolerance and saves iterations.
 
         On the prescribed vertices of each species (Dirichlet, or outside its domain) the
         rate is the prescribed one before the reaction solve, not the kinetics' value there:

@@ -7,10 +7,8 @@ thread, so ngorgano runs single-threaded unless asked otherwise (``--threads N``
 
 The BLAS libraries loaded with numpy and NGSolve (OpenBLAS) start one thread per core of
 their own. A run holds them to the same number (:func:`blas_threads`, with threadpoolctl):
-on the 100k ``limb_network`` bud, resumed at t = 132 for 46 steps on 2 idle cores (medians
-of 3, the threads limited by environment variables), their extra threads cost 24% more CPU
-time (38.0 s against 30.6 s) and no less wall time (33.0 s against 30.6 s), and on a
-machine whose cores run a sweep's other members that CPU is taken from them.
+their extra threads cost CPU time without saving wall time, and on a machine whose cores
+run a sweep's other members that CPU is taken from them.
 """
 
 from __future__ import annotations

@@ -28,16 +28,13 @@ above becomes its minimum with the species' range over its domain,
 :math:`1/\sigma_\max` at the step's rate, if either is more
 (:meth:`~ngorgano.runs.simulation.Simulation._pattern`). A Turing seed of 1% on a
 state of 1 is what the run is about; weighed against the level, the controller accepts an
-error of 10⁻³ per step on a perturbation of 10⁻², and the growth amplifies it. On
-``turing_sphere`` the default run was 21% of the range off a reference at rtol = 10⁻⁶ when
-the spots formed, and its final max R 5.1%; weighed against the pattern (and with the
-growth rates to 0.1%, :mod:`ngorgano.numerics.stability`), 0.70% and 0.06%, in 1333 steps
-instead of 1322. The floor keeps a seed of 10⁻⁴ from being held to 10⁻⁷ of the level,
-which made such runs worse, not better (the lung bud at d = 20: 2.25% off the reference
-without it, 1.29% with it). The mean's move keeps a bulk transient, such as the receptor
-of ``lung_growth`` falling from 1 to 0.12 in its first ten time units while its 1% noise
-is all the pattern there is, from being held to the noise: 207 steps there weighed
-against the range, 135 with the move, 126 against the level.
+error of 10⁻³ per step on a perturbation of 10⁻², and the growth amplifies it. Weighed
+against the pattern (and with the growth rates resolved,
+:mod:`ngorgano.numerics.stability`), a pattern forms where a tight reference run puts it,
+for about as many steps. The floor keeps a seed of 10⁻⁴ from being held to 10⁻⁷ of the
+level, which makes such runs less accurate, not more. The mean's move keeps a bulk
+transient (a receptor falling from 1 to 0.12 while its 1% noise is all the pattern there
+is) from being held to the noise, which would cost many more steps.
 
 A scheme may step with another variant than the one whose error set the step
 (:class:`~ngorgano.numerics.stability.ModeLimiter` picks ROS2's γ = 1 − 1/√2 when that
@@ -45,9 +42,8 @@ resolves the growing modes in a longer step). Its error constant differs, so the
 remembers, per variant, :math:`c_v = \|e\|/h^2` of its last attempt relative to the
 default's, and offers a variant other than the one of the last attempt only the steps at which
 :math:`(c_v/c_0)\,c_0^{\mathrm{last}}\,h^2 \le 1` (:meth:`StepControl.reach`), for
-:data:`VARIANT_MEMORY` accepted steps. Without it, late in ``lung_growth`` (noise seed 2,
-t = 150–160) the variant's longer step failed the error test after every accepted step of the
-default: 407 rejections against 506 accepted steps.
+:data:`VARIANT_MEMORY` accepted steps. Without it the variant's longer step can fail the
+error test after every accepted step of the default, nearly doubling the attempts.
 """
 
 from __future__ import annotations

@@ -363,9 +363,8 @@ def barycentric_gradients_by_inverse(points: np.ndarray, tets: np.ndarray) -> tu
     :math:`|\det E|/6`.
 
     The same quantities rounded differently in the last bits. The gradient recovery of a
-    remesh uses this form: the cross-product form moves limb_growth's fields by 2.8e-4
-    (relative) after its three remeshes, through slightly different new meshes, and the
-    built-in cases are kept bit for bit across refactors.
+    remesh uses this form: rounded the other way, the new meshes, and with them a growing
+    case's fields, come out slightly different, and the built-in cases are kept bit for bit.
     """
     p = points[tets]
     jac = np.stack([p[:, 1] - p[:, 0], p[:, 2] - p[:, 0], p[:, 3] - p[:, 0]], axis=2)  # columns

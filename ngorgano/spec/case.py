@@ -4,7 +4,7 @@ Nothing numerical happens here and NGSolve is not imported. Every string express
 parsed exactly once, when the :class:`Case` is created, against the names it may use, so
 a misspelt species or parameter is reported before any mesh is built.
 
-The file format is documented in the README; in short::
+The file format is documented in ``docs/case-files.md``; in short::
 
     name = "turing"
     [parameters]            a = 0.1
@@ -238,7 +238,7 @@ class SolverSettings:
 
 @dataclass(frozen=True)
 class GrowthSettings:
-    """How the domain moves (SPEC §3 ``[growth]``); ``kind = None``: a fixed domain.
+    """How the domain moves (the ``[growth]`` section); ``kind = None``: a fixed domain.
 
     ``kind = "velocity"``: every tissue point moves with ``velocity`` (three expressions
     of x, y, z, t, material coordinates, species and parameters).
@@ -283,8 +283,9 @@ class GrowthSettings:
 @dataclass(frozen=True)
 class RemeshSettings:
     """When elements degrade: ``min_quality`` is the worst element quality tolerated
-    (SPEC quality: 1 for a regular tetrahedron; 0 turns the check off); below it the
-    mesh is rebuilt from the current shape if ``enabled``, else the run stops.
+    (:func:`~ngorgano.shapes.geometry.element_quality`: 1 for a regular tetrahedron; 0 turns
+    the check off); below it the mesh is rebuilt from the current shape if ``enabled``, else
+    the run stops.
     ``max_stretch``: the mesh is also rebuilt when a boundary's area has grown by this
     factor squared since the mesh was made (its edges by this factor on average), so that
     a growing domain keeps its resolution (0 turns this off). ``conservative`` rescales
