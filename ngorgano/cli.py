@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import logging
 import math
 import os
 import re
@@ -38,10 +39,20 @@ def _parser() -> argparse.ArgumentParser:
             "--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE", help=help
         )
 
+    def debug_args(sp) -> None:
+        sp.add_argument("--debug", action="store_true", help="show tracebacks")
+        sp.add_argument(
+            "--verbose",
+            action="count",
+            default=0,
+            help="log what the program decides on stderr (remeshes, the mesh cache); twice (-vv): details too",
+        )
+        sp.add_argument("-v", dest="verbose", action="count", default=0, help="short for --verbose")
+
     def case_args(sp):
         sp.add_argument("case", help="a case file (.toml) or a built-in case name (see 'ngorgano list')")
         set_arg(sp, "override a case key, e.g. --set parameters.gamma=30 --set time.t_end=2")
-        sp.add_argument("--debug", action="store_true", help="show tracebacks")
+        debug_args(sp)
 
     r = sub.add_parser("run", help="run a case")
     case_args(r)
@@ -105,7 +116,7 @@ def _parser() -> argparse.ArgumentParser:
         metavar=("LO", "HI"),
         help="the colour range (default: the field's range over every frame of the run)",
     )
-    rd.add_argument("--debug", action="store_true", help="show tracebacks")
+    debug_args(rd)
     pl = sub.add_parser(
         "plot",
         help="PNG plots of a run's history.csv (masses, volume and area, quality, step size), "
@@ -117,7 +128,7 @@ def _parser() -> argparse.ArgumentParser:
     pl.add_argument("--x", help="a sweep: the varied key along x")
     pl.add_argument("--y", help="a sweep: a second varied key (a map)")
     pl.add_argument("--size", default="1100x750", help="WIDTHxHEIGHT in pixels (default 1100x750)")
-    pl.add_argument("--debug", action="store_true", help="show tracebacks")
+    debug_args(pl)
     sw = sub.add_parser("sweep", help="run a parameter sweep on Dask (needs ngorgano[sweep])")
     sw.add_argument("sweep", type=Path, help="the sweep file (.toml)")
     sw.add_argument("--out", type=Path, required=True, help="sweep directory (running again continues it)")
@@ -131,7 +142,7 @@ def _parser() -> argparse.ArgumentParser:
     sw.add_argument("--retry-failed", action="store_true", help="run members that failed before again")
     set_arg(sw, "override a case key of every member, e.g. --set time.t_end=1")
     sw.add_argument("--quiet", action="store_true", help="no progress line")
-    sw.add_argument("--debug", action="store_true", help="show tracebacks")
+    debug_args(sw)
     im = sub.add_parser(
         "import-sbml", help="write a case file from an SBML model's kinetics (needs ngorgano[sbml])"
     )
@@ -144,16 +155,16 @@ def _parser() -> argparse.ArgumentParser:
         metavar="ID=TISSUE",
         help="put the species of SBML compartment ID in TISSUE ('all': the whole domain); repeatable",
     )
-    im.add_argument("--debug", action="store_true", help="show tracebacks")
+    debug_args(im)
     br = sub.add_parser(
         "branches", help="tips, branch tree and branching events of a run's growing surface, per frame"
     )
     br.add_argument("run", type=Path, help="run directory (a case with growth.kind = 'normal')")
     br.add_argument("--json", action="store_true", help="print one JSON object instead of the report")
     br.add_argument("--out", type=Path, help="PNG picture of the branch tree over time")
-    br.add_argument("--debug", action="store_true", help="show tracebacks")
+    debug_args(br)
     ls = sub.add_parser("list", help="built-in cases and geometry kinds")
-    ls.add_argument("--debug", action="store_true", help="show tracebacks")
+    debug_args(ls)
     return p
 
 
@@ -585,6 +596,39 @@ COMMANDS = {
 }
 
 
+class _LogLine(logging.Formatter):
+    """``warning: message``: a log record as one line of the command's stderr (on a terminal
+    it first clears the progress line it interrupts)."""
+
+    def __init__(self, stream):
+        super().__init__()
+        self._clear = "\r\x1b[K" if getattr(stream, "isatty", lambda: False)() else ""
+
+    def format(self, record: logging.LogRecord) -> str:
+        return f"{self._clear}{record.levelname.lower()}: {record.getMessage()}"
+
+
+def _log_to_stderr(verbose: int):
+    """Show the package's log on stderr: warnings and above, INFO with ``-v``, DEBUG with
+    ``-vv``. Returns the function that takes the handler away again."""
+    logger = logging.getLogger("ngorgano")
+    level = logging.WARNING if not verbose else logging.INFO if verbose == 1 else logging.DEBUG
+    handler = logging.StreamHandler(sys.stderr)
+    handler.setFormatter(_LogLine(sys.stderr))
+    handler.setLevel(level)
+    previous = logger.level, logger.propagate
+    logger.addHandler(handler)
+    logger.setLevel(level)
+    logger.propagate = False  # one line per record, whatever the caller's root logger does
+
+    def restore() -> None:
+        logger.removeHandler(handler)
+        logger.setLevel(previous[0])
+        logger.propagate = previous[1]
+
+    return restore
+
+
 def main(argv: list[str] | None = None) -> int:
     """Entry point of the ``ngorgano`` console script; returns the exit code."""
     parser = _parser()
@@ -592,7 +636,15 @@ def main(argv: list[str] | None = None) -> int:
     if args.command is None:  # plain `ngorgano`: what it can do
         parser.print_help()
         return EXIT_OK
-    debug = getattr(args, "debug", False)
+    restore = _log_to_stderr(getattr(args, "verbose", 0))
+    try:
+        return _command(args, getattr(args, "debug", False))
+    finally:
+        restore()
+
+
+def _command(args, debug: bool) -> int:
+    """Run the command: every error becomes one line on stderr and its exit code."""
     try:
         return COMMANDS[args.command](args)
     except (CaseError, GeometryError) as exc:
