@@ -169,9 +169,11 @@ class NormalGrowth(Growth):
         bnames = disc.mesh.GetBoundaries()
         fixed_ids = [i for i, n in enumerate(bnames) if n in g.fixed]
         fixed = np.unique(tris[np.isin(index, fixed_ids)])
-        # sliding: outer faces that neither move nor are fixed
+        # sliding: outer faces that neither move nor are fixed nor free
         slide_ids = [
-            i for i, n in enumerate(bnames) if n != g.boundary and n not in g.fixed and None in faces[i]
+            i
+            for i, n in enumerate(bnames)
+            if n != g.boundary and n not in g.fixed and n not in g.free and None in faces[i]
         ]
         self.sliding_tris = [tris[index == i] for i in slide_ids]
         self.fixed = fixed
@@ -185,6 +187,26 @@ class NormalGrowth(Growth):
         # the unit normals of its sliding faces, computed on the reference mesh
         self._slide_normals = [vertex_normals(self.reference, t, disc.nv) for t in self.sliding_tris]
         self.motion = _make_motion(law.mesh_motion, disc, self.reference, self.moving, fixed, self.sliding)
+        # tissues that grow in volume: their accumulated growth strain since the mesh was made
+        self.tissues = tuple(law.volume_growth)
+        self.rates = tuple(law.volume_growth[d] for d in self.tissues)
+        self.strain = np.zeros(len(self.tissues))
+        self._proposed = self.strain
+        if self.tissues:
+            self.motion.add_growth(self.tissues)
+        self.contact = Contact(self.reference, self.tris, self.moving, law.contact)
+
+    def _rates(self, t: float) -> np.ndarray:
+        """The tissues' relative volume growth rates at time ``t``."""
+        env = {"t": t}
+        return np.array([float(np.broadcast_to(r.numpy(env), ()).item()) for r in self.rates])
+
+    def _strain_after(self, t: float, h: float) -> np.ndarray:
+        r"""The growth strain at ``t + h`` from the accepted one at ``t``: the volume grows by
+        :math:`\exp(\int g\,dt)`, the trapezoidal rule for the integral, so each length by
+        the cube root of that."""
+        g = 0.5 * (self._rates(t) + self._rates(t + h))
+        return (1.0 + self.strain) * np.exp(h * g / 3.0) - 1.0
 
     def boundary_velocity(self, x: np.ndarray, t: float, u: np.ndarray) -> np.ndarray:
         """Velocity of the moving vertices, (len(moving), 3), with the rim constraints applied."""
@@ -194,6 +216,9 @@ class NormalGrowth(Growth):
             s = np.broadcast_to(self.speed.numpy(env), (len(self.moving),))
         v = s[:, None] * n
         v[np.isin(self.moving, self.fixed)] = 0.0
+        factor = self.contact.factor(x, n)
+        if factor is not None:
+            v *= factor[:, None]
         return self._slide(v, self.moving)
 
     def _slide(self, v: np.ndarray, verts: np.ndarray) -> np.ndarray:
@@ -205,14 +230,25 @@ class NormalGrowth(Growth):
         return v
 
     def state(self) -> dict[str, np.ndarray]:
-        return self.motion.state()
+        out = self.motion.state()
+        if self.tissues:
+            out["strain"] = self.strain
+        return out
 
     def restore(self, state: dict[str, np.ndarray]) -> None:
         self.motion.restore(state)
+        if self.tissues:
+            self.strain = self._proposed = np.array(state["strain"])
+
+    def accepted(self, h: float) -> None:
+        self.strain = self._proposed
 
     def velocity(self, t, u):
-        # the extension is linear: that of the boundary velocity is the interior velocity
-        return self.motion.extend(self.boundary_velocity(self.disc.points, t, u), self._slide, keep=False)
+        # the extension is linear: that of the boundary velocity is the interior velocity (and
+        # that of the growth strain's rate of change, the growing tissues' share)
+        rate = (1.0 + self.strain) * self._rates(t) / 3.0 if self.tissues else None
+        v = self.boundary_velocity(self.disc.points, t, u)
+        return self.motion.extend(v, self._slide, keep=False, strain=rate)
 
     def advance(self, t, h, u, u_end):
         x = self.disc.points
@@ -221,10 +257,78 @@ class NormalGrowth(Growth):
         xb[self.moving] = x[self.moving] + h * v0
         v1 = self.boundary_velocity(xb, t + h, u_end)
         moved = x[self.moving] + 0.5 * h * (v0 + v1)
-        disp = self.motion.extend(moved - self.reference[self.moving], self._slide)
+        strain = None
+        if self.tissues:
+            strain = self._proposed = self._strain_after(t, h)
+        disp = self.motion.extend(moved - self.reference[self.moving], self._slide, strain=strain)
         err = np.zeros_like(x)
         err[self.moving] = 0.5 * h * (v1 - v0)
         return self.reference + disp, err
+
+
+class Contact:
+    r"""Tissues do not pass through each other: where two parts of the moving boundary face
+    each other, their normal speed falls to zero before they meet.
+
+    Two moving vertices :math:`i, j` face each other when their normals point against each
+    other (:math:`n_i\cdot n_j < -1/2`) and each lies ahead of the other
+    (:math:`(x_j - x_i)\cdot n_i > 0`, :math:`(x_i - x_j)\cdot n_j > 0`), as on two
+    neighbouring branches growing into each other (never across a tube: its walls face away
+    from each other). Their gap is the larger of the two distances along the normals,
+    :math:`\max((x_j - x_i)\cdot n_i, (x_i - x_j)\cdot n_j)` (the walls' separation, however
+    their vertices are offset along them), and :math:`\delta_i` is the smallest gap of
+    vertex :math:`i` among the facing vertices within :math:`2c + \bar h` (:math:`\bar h`: the
+    boundary's mean edge length). The speed is multiplied by
+
+    .. math:: f(\delta) = \operatorname{smoothstep}\big((\delta - c)/c\big),
+
+    0 at the contact distance :math:`c` and closer, 1 from :math:`2c` on; the speed of a
+    vertex without a facing one is left as it is (bit for bit). ``distance = None`` takes
+    :math:`\bar h` on the reference mesh, the finest gap the mesh resolves; 0 turns contact
+    off.
+    """
+
+    def __init__(self, reference, tris, moving: np.ndarray, distance: float | None):
+        edges = np.concatenate([tris[:, [0, 1]], tris[:, [1, 2]], tris[:, [2, 0]]])
+        self.edge = (
+            float(np.linalg.norm(reference[edges[:, 0]] - reference[edges[:, 1]], axis=1).mean())
+            if len(edges)
+            else 0.0
+        )
+        self.distance = self.edge if distance is None else float(distance)
+        self.moving = moving
+
+    def gaps(self, x: np.ndarray, normals: np.ndarray) -> np.ndarray:
+        r""":math:`\delta_i` of every moving vertex (inf where none faces it nearby)."""
+        from scipy.spatial import cKDTree
+
+        p = x[self.moving]
+        gap = np.full(len(p), np.inf)
+        pairs = cKDTree(p).query_pairs(2.0 * self.distance + self.edge, output_type="ndarray")
+        if len(pairs) == 0:
+            return gap
+        i, j = pairs[:, 0], pairs[:, 1]
+        d = p[j] - p[i]
+        ahead_i = np.einsum("ij,ij->i", d, normals[i])
+        ahead_j = -np.einsum("ij,ij->i", d, normals[j])
+        facing = (np.einsum("ij,ij->i", normals[i], normals[j]) < -0.5) & (ahead_i > 0) & (ahead_j > 0)
+        length = np.maximum(ahead_i, ahead_j)[facing]
+        np.minimum.at(gap, i[facing], length)
+        np.minimum.at(gap, j[facing], length)
+        return gap
+
+    def factor(self, x: np.ndarray, normals: np.ndarray) -> np.ndarray | None:
+        """The speed factor of every moving vertex, or None where no vertex is near contact."""
+        if self.distance <= 0:
+            return None
+        gap = self.gaps(x, normals)
+        near = gap < 2.0 * self.distance
+        if not near.any():
+            return None
+        s = np.clip((gap[near] - self.distance) / self.distance, 0.0, 1.0)
+        out = np.ones(len(gap))
+        out[near] = s * s * (3.0 - 2.0 * s)
+        return out
 
 
 def make_growth(model: Model, disc: Discretization) -> Growth | None:
@@ -313,9 +417,14 @@ class _LaplaceMotion:
             out[prescribed, c] = values[:, c]
         return out
 
-    def extend(self, moving_disp: np.ndarray, slide, keep: bool = True) -> np.ndarray:
+    def add_growth(self, tissues: tuple[str, ...]) -> None:
+        """Tissues that grow in volume: only the elastic motion has a growth strain."""
+        raise CaseError("growth.volume_growth: needs growth.mesh_motion = 'elastic'")
+
+    def extend(self, moving_disp: np.ndarray, slide, keep: bool = True, strain=None) -> np.ndarray:
         """Extend the moving vertices' displacement to every vertex (``keep``: it is the
-        motion's new state; else a one-off, e.g. of a velocity)."""
+        motion's new state; else a one-off, e.g. of a velocity). ``strain``: the growth
+        strain of the growing tissues (see :meth:`_ElasticMotion.add_growth`)."""
         fixed_only = np.setdiff1d(self.fixed, self.moving)
         pres = np.concatenate([self.moving, fixed_only])
         vals = np.concatenate([moving_disp, np.zeros((len(fixed_only), 3))])
@@ -352,6 +461,8 @@ class _ElasticMotion(_LaplaceMotion):
         self._unit: dict[int, float] = {}
         self._free: dict[int, object] = {}  # each CG solver's free dofs (for a direct fallback)
         self.iterations = 0
+        self.growth_loads: list[np.ndarray] = []  # per growing tissue (see add_growth)
+        self._load: np.ndarray | None = None  # the growth strain's load of the current solve
         self.inv1 = self._cg(np.union1d(moving, fixed))
         self.inv2 = self._cg(np.union1d(np.union1d(moving, fixed), sliding)) if len(sliding) else None
 
@@ -379,8 +490,31 @@ class _ElasticMotion(_LaplaceMotion):
         self._free[id(cg)] = free
         return cg
 
-    def extend(self, moving_disp: np.ndarray, slide, keep: bool = True) -> np.ndarray:
+    def add_growth(self, tissues: tuple[str, ...]) -> None:
+        r"""Let ``tissues`` grow in volume: an isotropic growth strain :math:`e_D` in each,
+        so the displacement solves
+
+        .. math:: \int_\Omega s\,\sigma(d):\varepsilon(v)\,dx
+                  = \sum_D e_D \int_D s\,(2\mu + 3\lambda)\,\nabla\cdot v\,dx,
+                  \qquad \sigma(d) = 2\mu\,\varepsilon(d) + \lambda\,(\nabla\cdot d)\,I,
+
+        with :math:`\mu = \lambda = 1` and the stiffening :math:`s = 1/|T|`: a free tissue
+        of strain :math:`e_D` expands by :math:`1 + e_D` in every direction."""
+        ngs = self.ngs
+        v = self.fes.TestFunction()
+        stiff = ngs.specialcf.mesh_size ** (-3)
+        self.growth_loads = []
+        for tissue in tissues:
+            form = ngs.LinearForm(
+                stiff * 5.0 * ngs.div(v) * ngs.dx(definedon=self.disc.mesh.Materials(tissue))
+            )
+            self.growth_loads.append(np.array(form.Assemble().vec.FV().NumPy()))
+
+    def extend(self, moving_disp: np.ndarray, slide, keep: bool = True, strain=None) -> np.ndarray:
         last = self.last
+        self._load = None
+        if strain is not None:
+            self._load = sum(e * f for e, f in zip(strain, self.growth_loads, strict=True))
         out = super().extend(moving_disp, slide, keep)
         if not keep:
             self.last = last
@@ -392,6 +526,8 @@ class _ElasticMotion(_LaplaceMotion):
         self.sol.FV().NumPy()[:] = g.ravel()
         self.rhs.data = self.mat * self.sol
         self.rhs.FV().NumPy()[:] *= -1.0
+        if self._load is not None:  # the growing tissues' strain
+            self.rhs.FV().NumPy()[:] += self._load
         # Converge to 1e-8 of the residual a zero guess would have (it scales with the
         # boundary displacement), not of the small one left by the previous solution.
         cg = hasattr(inv, "iterations")

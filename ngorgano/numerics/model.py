@@ -15,7 +15,7 @@ valid ones) and substitutes the parameters; it holds no discrete state.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 from ..errors import CaseError
 from ..spec.case import Case, suggest
@@ -54,6 +54,9 @@ class GrowthModel:
     force: tuple[Expression, ...] | None = None  # the body force (or None),
     walls: tuple[str, ...] = ()  # the no-slip faces
     slip: tuple[str, ...] = ()  # and the faces of zero normal velocity
+    free: tuple[str, ...] = ()  # kind "normal": boundaries moved by the tissue behind them
+    volume_growth: dict[str, Expression] = field(default_factory=dict)  # tissue: relative rate
+    contact: float | None = None  # kind "normal": the contact distance (None: the default)
 
 
 @dataclass(frozen=True)
@@ -133,22 +136,31 @@ def build_model(case: Case, boundaries: tuple[str, ...], domains: tuple[str, ...
         parameters=dict(p),
         boundaries=unique_bnd,
         domains=unique_dom,
-        growth=_bind_growth(case, bind, unique_bnd),
+        growth=_bind_growth(case, bind, unique_bnd, unique_dom),
     )
 
 
-def _bind_growth(case: Case, bind, boundaries: tuple[str, ...]) -> GrowthModel | None:
+def _bind_growth(
+    case: Case, bind, boundaries: tuple[str, ...], domains: tuple[str, ...]
+) -> GrowthModel | None:
     g = case.growth
     if g.kind is None:
         return None
     named = [("growth.boundary", g.boundary)] if g.boundary is not None else []
     named += [("growth.fixed", b) for b in g.fixed]
     named += [("growth.walls", b) for b in g.walls] + [("growth.slip", b) for b in g.slip]
+    named += [("growth.free", b) for b in g.free]
     for key, b in named:
         if b not in boundaries:
             raise CaseError(
                 f"{key}: unknown boundary '{b}'{suggest(b, boundaries)} "
                 f"(boundaries of this geometry: {', '.join(boundaries)})"
+            )
+    for tissue in case.growth_volume:
+        if tissue not in domains:
+            raise CaseError(
+                f"growth.volume_growth.{tissue}: unknown region '{tissue}'{suggest(tissue, domains)} "
+                f"(domains of this geometry: {', '.join(domains)})"
             )
     flow = None if case.growth_flow is None else tuple(bind(e) for e in case.growth_flow)
     return GrowthModel(
@@ -164,6 +176,9 @@ def _bind_growth(case: Case, bind, boundaries: tuple[str, ...]) -> GrowthModel |
         force=None if flow is None or len(flow) == 2 else flow[2:],
         walls=tuple(g.walls),
         slip=tuple(g.slip),
+        free=tuple(g.free),
+        volume_growth={k: bind(e) for k, e in case.growth_volume.items()},
+        contact=g.contact,
     )
 
 

@@ -247,6 +247,9 @@ class GrowthSettings:
     ``fixed`` stay put, all others slide tangentially; the interior follows by
     ``mesh_motion`` (``"laplace"`` or ``"elastic"``). On an interface the normal points
     out of ``region`` (default: the smaller of its two domains).
+    ``free`` lists boundaries that move with the tissue behind them instead of sliding;
+    ``volume_growth`` gives tissues that grow in volume at a relative rate (elastic mesh
+    motion); ``contact`` is the distance at which facing parts of the moving boundary stop.
     ``kind = "stokes"``: the tissue flows as a viscous fluid with the volume ``source``
     (creeping flow, :mod:`ngorgano.moving.flow`), of ``viscosity`` (default 1), with an
     optional body ``force`` (three expressions); no slip on the faces in ``walls``, zero
@@ -268,6 +271,16 @@ class GrowthSettings:
     mesh_motion: str = "laplace"
     #: ``normal`` on an interface: the domain the normal points out of (default: the smaller)
     region: str | None = None
+    #: ``normal``: boundaries that move with the tissue behind them (traction-free: neither
+    #: held nor sliding), e.g. the mesenchyme's outer surface, so it makes room
+    free: tuple[str, ...] = ()
+    #: ``normal`` with ``mesh_motion = "elastic"``: the tissues that grow in volume, each with
+    #: its relative rate of volume growth (1/time), an expression of parameters and t
+    volume_growth: Mapping[str, str | float] = field(default_factory=dict)
+    #: ``normal``: the contact distance: where two parts of the moving boundary face each
+    #: other closer than twice this, their speed falls smoothly to zero at this distance
+    #: (0 turns it off; default: the moving boundary's mean edge length when the mesh was made)
+    contact: float | None = None
     #: ``stokes``: the volume source of the viscous tissue flow (an expression)
     source: str | float | None = None
     #: ``stokes``: the tissue's viscosity (an expression)
@@ -375,6 +388,7 @@ class Case:
     growth_speed: Expression | None = field(init=False, repr=False, default=None)
     #: kind "stokes": the source, the viscosity and the force's components
     growth_flow: tuple[Expression, ...] | None = field(init=False, repr=False, default=None)
+    growth_volume: dict[str, Expression] = field(init=False, repr=False, default_factory=dict)
     diffusivity: Mapping[str, float] = field(init=False, repr=False, default_factory=dict)
     initial: Mapping[str, Expression] = field(init=False, repr=False, default_factory=dict)
     flux: Mapping[tuple[str, str], Expression] = field(init=False, repr=False, default_factory=dict)
@@ -456,6 +470,12 @@ class Case:
                 growth["mesh_motion"] = g.mesh_motion
                 if g.region is not None:
                     growth["region"] = g.region
+                if g.free:
+                    growth["free"] = list(g.free)
+                if self.growth_volume:
+                    growth["volume_growth"] = {k: e.text for k, e in self.growth_volume.items()}
+                if g.contact is not None:
+                    growth["contact"] = g.contact
             out["growth"] = growth
         out["remesh"] = _plain(self.remesh)
         out["random"] = _plain(self.random)
@@ -662,7 +682,7 @@ def _check_unused(case: Case, params: dict[str, float], used: set[str]) -> None:
     """A parameter that no expression uses is a typo until its name says otherwise."""
     exprs = [*case.initial.values(), *case.flux.values(), *case.value.values(), *case.reactions.values()]
     exprs += [*(case.growth_velocity or ()), *([case.growth_speed] if case.growth_speed else [])]
-    exprs += [*(case.growth_flow or ()), *case.derived.values()]
+    exprs += [*(case.growth_flow or ()), *case.growth_volume.values(), *case.derived.values()]
     for e in exprs:
         used.update(e.names)
     unused = [p for p in params if p not in used and not p.startswith("_")]
@@ -712,9 +732,11 @@ def _validate_growth(case: Case, params: dict[str, float], names: list[str], spa
         for key in ("velocity", "boundary", "speed", "region", "source", "force"):
             if getattr(g, key) is not None:
                 raise CaseError(f"growth.{key}: set growth.kind ({_one_of(GROWTH_KINDS)}) first")
-        for key in ("fixed", "walls", "slip"):
+        for key in ("fixed", "walls", "slip", "free", "volume_growth"):
             if getattr(g, key):
                 raise CaseError(f"growth.{key}: set growth.kind ({_one_of(GROWTH_KINDS)}) first")
+        if g.contact is not None:
+            raise CaseError(f"growth.contact: set growth.kind ({_one_of(GROWTH_KINDS)}) first")
         return
     if g.kind not in GROWTH_KINDS:
         raise CaseError(
@@ -722,6 +744,12 @@ def _validate_growth(case: Case, params: dict[str, float], names: list[str], spa
             f"(available: {', '.join(GROWTH_KINDS)})"
         )
     allowed = (*params, *names, *space)
+    if g.kind != "normal":
+        for key in ("free", "volume_growth"):
+            if getattr(g, key):
+                raise CaseError(f"growth.{key}: only for growth.kind = 'normal'")
+        if g.contact is not None:
+            raise CaseError("growth.contact: only for growth.kind = 'normal'")
     flow_keys = {"source": g.source, "force": g.force, "walls": g.walls, "slip": g.slip}
     if g.kind != "stokes":
         for key, value in flow_keys.items():
@@ -769,6 +797,33 @@ def _validate_growth(case: Case, params: dict[str, float], names: list[str], spa
         )
     if g.region is not None and not isinstance(g.region, str):
         raise CaseError(f"growth.region: expected a domain name, got {g.region!r}")
+    _validate_tissue_growth(case, params)
+
+
+def _validate_tissue_growth(case: Case, params: dict[str, float]) -> None:
+    """``growth.free``, ``growth.volume_growth`` and ``growth.contact`` of a normal growth."""
+    g = case.growth
+    free = g.free
+    if isinstance(free, str) or not isinstance(free, list | tuple) or not all(isinstance(f, str) for f in free):
+        raise CaseError(f"growth.free: expected a list of boundary names, got {free!r}")
+    object.__setattr__(g, "free", tuple(free))
+    for name in g.free:
+        if name == g.boundary or name in g.fixed:
+            what = "the moving boundary" if name == g.boundary else "in growth.fixed"
+            raise CaseError(f"growth.free: boundary '{name}' is {what}; a boundary has one law")
+    rates = _table(g.volume_growth, "growth.volume_growth")
+    if rates and g.mesh_motion != "elastic":
+        raise CaseError(
+            "growth.volume_growth: needs growth.mesh_motion = 'elastic' (the tissue's growth is a strain "
+            f"of the elastic mesh motion), got '{g.mesh_motion}'"
+        )
+    exprs = {}
+    for tissue, rate in rates.items():
+        _name(tissue, f"growth.volume_growth.{tissue}")
+        exprs[tissue] = _expression(rate, f"growth.volume_growth.{tissue}", (*params, "t"))
+    object.__setattr__(case, "growth_volume", exprs)
+    if g.contact is not None:
+        object.__setattr__(g, "contact", check_number(g.contact, "growth.contact", minimum=0.0))
 
 
 def _one_of(names: tuple[str, ...]) -> str:
@@ -905,7 +960,7 @@ def _from_dict(data: Mapping[str, Any], source: Path | None) -> Case:
 
     gt = dict(_table(data.get("growth", {}), "growth"))
     check_keys(gt, SECTION_KEYS["growth"], "growth")
-    for key in ("velocity", "fixed", "force", "walls", "slip"):
+    for key in ("velocity", "fixed", "force", "walls", "slip", "free"):
         if isinstance(gt.get(key), list):
             gt[key] = tuple(gt[key])
     growth = GrowthSettings(**gt)

@@ -421,7 +421,7 @@ GROWTH_ERRORS = [
         {"kind": "normal", "boundary": "surface", "sped": 1.0},
         "growth.sped: unknown key; did you mean 'speed'? "
         "(valid keys: kind, velocity, boundary, speed, fixed, mesh_motion, region, "
-        "source, viscosity, force, walls, slip)",
+        "free, volume_growth, contact, source, viscosity, force, walls, slip)",
     ),
     (
         "unknown-name-in-velocity",
