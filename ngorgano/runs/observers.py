@@ -82,7 +82,9 @@ class History(Observer):
     def csv(self) -> str:
         buf = io.StringIO()
         if self.rows:
-            writer = csv.DictWriter(buf, fieldnames=list(self.rows[0]), lineterminator="\n")
+            # every row's columns (a run resumed from an older checkpoint gains columns: blank before)
+            columns = list(dict.fromkeys(k for r in self.rows for k in r))
+            writer = csv.DictWriter(buf, fieldnames=columns, restval="", lineterminator="\n")
             writer.writeheader()
             for r in self.rows:
                 writer.writerow({k: repr(v) if isinstance(v, float) else v for k, v in r.items()})

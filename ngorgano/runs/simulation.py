@@ -321,14 +321,14 @@ class Simulation:
                         result, geo_norm = self._attempt(h)
                 except np.linalg.LinAlgError:  # a singular stage matrix: the step is too large
                     result, geo_norm = StepResult(self.u, None, converged=False), 0.0
-                except RuntimeError as exc:  # SuperLU's word for the same
-                    if "singular" not in str(exc):
-                        raise
-                    result, geo_norm = StepResult(self.u, None, converged=False), 0.0
                 except NumericalError as exc:  # e.g. a linear solve that did not converge: say when
                     if exc.t is not None:
                         raise
                     raise NumericalError(f"t = {self.t:.6g}: {exc}", t=self.t, species=exc.species) from None
+                except RuntimeError as exc:  # SuperLU's word for a singular stage matrix
+                    if "singular" not in str(exc):
+                        raise
+                    result, geo_norm = StepResult(self.u, None, converged=False), 0.0
                 finite = np.isfinite(result.u).all(axis=1)
                 bad = None if finite.all() else self.names[int(np.argmin(finite))]
                 if bad is not None or not result.converged:

@@ -61,7 +61,7 @@ def test_the_progress_line_names_what_limits_a_collapsed_step():
         dt=0.5 * COLLAPSED * 0.5,
         case=SimpleNamespace(time=SimpleNamespace(t_end=1.0), output_every=0.5),
         mesh=SimpleNamespace(ne=10),
-        stats=SimpleNamespace(wall_start=0.0, remeshes=0, accepted=3),
+        stats=SimpleNamespace(wall_start=0.0, remeshes=0, accepted=observers.SETTLED_STEPS),
         diagnosis=SimpleNamespace(limiting=("C", where)),
     )
     shown = []

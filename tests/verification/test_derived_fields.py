@@ -174,4 +174,6 @@ def test_a_field_error_from_the_command_line_is_one_line(tmp_path):
         "run", "derived.toml", "--out", "run", "--set", "fields.ratio=signal/(u + w)", cwd=tmp_path
     )
     line = error_line(proc, 2)
-    assert line.startswith("error: derived.toml: fields.ratio: unknown name 'w' in 'signal/(u + w)'")
+    assert line.startswith(
+        "error: --set fields.ratio=signal/(u + w): fields.ratio: unknown name 'w' in 'signal/(u + w)'"
+    )

@@ -5,6 +5,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -295,6 +296,11 @@ def test_an_interrupted_isolated_work_leaves_no_child_behind():
     def interrupt(*_):
         raise Interrupted
 
+    def children() -> set[int]:  # this process's children, zombies included (other tests' too)
+        tasks = Path(f"/proc/{os.getpid()}/task")
+        return {int(c) for t in tasks.iterdir() for c in (t / "children").read_text().split()}
+
+    before = children()
     previous = signal.signal(signal.SIGALRM, interrupt)
     signal.setitimer(signal.ITIMER_REAL, 0.3)  # not inherited by the child
     try:
@@ -302,8 +308,7 @@ def test_an_interrupted_isolated_work_leaves_no_child_behind():
             isolated(time.sleep, 60)
     finally:
         signal.signal(signal.SIGALRM, previous)
-    with pytest.raises(ChildProcessError):  # the child was killed and reaped
-        os.waitpid(-1, os.WNOHANG)
+    assert children() <= before  # the child was killed and reaped
 
 
 def test_remeshing_off_stops_at_the_threshold():

@@ -100,4 +100,4 @@ def test_a_species_atol_is_its_absolute_tolerance(case, reference) -> None:
 def test_a_species_atol_must_be_a_positive_number(case, value, message) -> None:
     with pytest.raises(CaseError) as raised:
         ng.load_case(case, [f"species.B.atol={value}"])
-    assert str(raised.value) == f"{case}: {message}"
+    assert str(raised.value) == f"--set species.B.atol={value}: {message}"  # the value came from --set
