@@ -67,7 +67,7 @@ def _parser() -> argparse.ArgumentParser:
         action="store_true",
         help="replace an earlier run in --out (without it, or --resume, such a directory is refused)",
     )
-    r.add_argument("--quiet", action="store_true", help="no progress line")
+    r.add_argument("--quiet", action="store_true", help="no progress line (the summary line stays)")
     r.add_argument(
         "--diagnose",
         action="store_true",
@@ -248,14 +248,14 @@ def _cmd_run(args) -> int:
         signal.signal(signal.SIGTERM, previous)
         if show is not None:
             sys.stderr.write("\n")
-    if not args.quiet:
-        resumed = f" (resumed at t = {result.resumed_from:g})" if result.resumed_from is not None else ""
-        print(
-            f"completed: {case.name}{resumed} to t = {result.t:g} in {result.steps_accepted} steps "
-            f"({result.steps_rejected} rejected){_remeshes(result)}, wall {result.wall_time:.1f} s"
-            f"{_mesh_source(result)}; "
-            f"results in {out}/result.pvd"
-        )
+    # --quiet silences the progress line, not the one line that says what was done
+    resumed = f" (resumed at t = {result.resumed_from:g})" if result.resumed_from is not None else ""
+    print(
+        f"completed: {case.name}{resumed} to t = {result.t:g} in {result.steps_accepted} steps "
+        f"({result.steps_rejected} rejected){_remeshes(result)}, wall {result.wall_time:.1f} s"
+        f"{_mesh_source(result)}; "
+        f"results in {out}/result.pvd"
+    )
     return EXIT_OK
 
 
@@ -495,12 +495,20 @@ def _cmd_sweep(args) -> int:
             f'sweep: needs Dask ({exc.name} is not installed): pip install "ngorgano[sweep]"'
         ) from None
 
+    terminal = sys.stderr.isatty()
+    shown = []  # a log (not a terminal) gets a line each time a member ends, no carriage returns
+
     def show(p) -> None:
         eta = f"ETA {p.eta:.0f} s" if p.eta is not None else "ETA ?"
-        sys.stderr.write(
-            f"\r  {p.done} of {p.total} done ({p.skipped} from before), {p.running} running, "
-            f"{p.failed} failed, {p.elapsed:.0f} s, {eta}   "
+        text = (
+            f"  {p.done} of {p.total} done ({p.skipped} from before), {p.running} running, "
+            f"{p.failed} failed, {p.elapsed:.0f} s, {eta}"
         )
+        if terminal:
+            sys.stderr.write(f"\r{text}   ")
+        elif shown[-1:] != [p.done]:
+            shown.append(p.done)
+            sys.stderr.write(text + "\n")
         sys.stderr.flush()
 
     rows = sweep(
@@ -513,7 +521,7 @@ def _cmd_sweep(args) -> int:
         progress=None if args.quiet else show,
     )
     rows = rows.to_dict("records") if hasattr(rows, "to_dict") else rows
-    if not args.quiet:
+    if not args.quiet and terminal:
         sys.stderr.write("\n")
     failed = [r for r in rows if r.get("status") != "completed"]
     print(

@@ -280,6 +280,17 @@ def _client(workers: int | None, scheduler: str | None):
     return Client(cluster), cluster
 
 
+def require_dask() -> None:
+    """A :class:`CaseError` that says which extra to install when Dask is missing."""
+    try:
+        import dask  # noqa: F401
+        import distributed  # noqa: F401
+    except ImportError as exc:
+        raise CaseError(
+            f'sweep: needs Dask ({exc.name or "dask"} is not installed): pip install "ngorgano[sweep]"'
+        ) from None
+
+
 def sweep(
     path: str | Path,
     out: str | Path,
@@ -325,6 +336,7 @@ def sweep(
     """
     if workers is not None and (isinstance(workers, bool) or not isinstance(workers, int) or workers < 1):
         raise CaseError(f"workers: expected a number of worker processes >= 1, got {workers!r}")
+    require_dask()
     sw = load_sweep(path, overrides)
     out = Path(out)
     try:

@@ -156,3 +156,49 @@ def test_the_first_steps_of_a_healthy_run_name_no_limit() -> None:
 
     assert progress._info(sim(1)).limiting is None
     assert progress._info(sim(SETTLED_STEPS)).limiting == "u near (0, 0, 0)"
+
+
+SWEEP = """\
+base = "turing_sphere"
+[vary]
+"parameters.d" = [5.0, 6.0]
+"""
+SWEEP_SETS = ["--set", "geometry.maxh=0.5", "--set", "time.t_end=0.01", "--set", "output.every=0.01"]
+
+
+def test_a_sweep_without_dask_says_which_extra_to_install(tmp_path, monkeypatch, capsys) -> None:
+    import sys
+
+    class Missing:  # as if the sweep extra were not installed
+        def find_spec(self, name, path=None, target=None):
+            if name.split(".")[0] in ("dask", "distributed"):
+                raise ModuleNotFoundError(f"No module named {name!r}", name=name.split(".")[0])
+
+    for name in [m for m in sys.modules if m.split(".")[0] in ("dask", "distributed")]:
+        monkeypatch.delitem(sys.modules, name)
+    monkeypatch.setattr(sys, "meta_path", [Missing(), *sys.meta_path])
+    (tmp_path / "sweep.toml").write_text(SWEEP)
+    args = ["sweep", str(tmp_path / "sweep.toml"), "--out", str(tmp_path / "out"), "--workers", "1"]
+    assert cli.main(args) == 2
+    err = capsys.readouterr().err
+    assert err.splitlines() == [
+        'error: sweep: needs Dask (dask is not installed): pip install "ngorgano[sweep]"'
+    ], err
+
+
+def test_the_sweep_progress_in_a_log_is_lines_without_carriage_returns(tmp_path) -> None:
+    (tmp_path / "sweep.toml").write_text(SWEEP)
+    proc = ngorgano("sweep", "sweep.toml", "--out", "out", "--workers", "1", *SWEEP_SETS, cwd=tmp_path)
+    assert proc.returncode == 0, proc.stderr
+    assert "\r" not in proc.stderr
+    lines = proc.stderr.splitlines()
+    assert lines[-1].startswith("  2 of 2 done (0 from before), 0 running, 0 failed, ")
+    assert proc.stdout.startswith("sweep: 2 of 2 members completed; table in out/results.csv")
+
+
+def test_run_quiet_keeps_the_summary_line(tmp_path, capsys) -> None:
+    args = ["run", "turing_sphere", "--out", str(tmp_path / "run"), "--quiet", *SETS]
+    assert cli.main(args) == 0
+    captured = capsys.readouterr()
+    assert captured.out.startswith("completed: turing_sphere to t = 0.05 in ")
+    assert captured.err == ""
