@@ -306,17 +306,24 @@ def _damped_newton(f, solve, x0: np.ndarray, tol, final: float, lam_min: float, 
         step = solve(x, r)
         if step is None:
             return None
-        lam, norm = 1.0, _norm(r)
-        while lam > lam_min:
-            trial = x + lam * step
-            rt = f(trial)
-            if np.all(np.isfinite(rt)) and _norm(rt) < norm * (1 - 1e-4 * lam):
-                break
-            lam /= 2
-        else:
+        found = _line_search(f, x, r, step, lam_min)
+        if found is None:
             return None
-        x, r = trial, rt
+        x, r = found
     return x if float(np.abs(r).max()) <= final else None
+
+
+def _line_search(f, x: np.ndarray, r: np.ndarray, step: np.ndarray, lam_min: float):
+    """``(x + lam*step, f(x + lam*step))`` for the first of lam = 1, 1/2, ... above ``lam_min``
+    whose residual is finite and smaller than ``r``'s by the Armijo factor, or None."""
+    lam, norm = 1.0, _norm(r)
+    while lam > lam_min:
+        trial = x + lam * step
+        rt = f(trial)
+        if np.all(np.isfinite(rt)) and _norm(rt) < norm * (1 - 1e-4 * lam):
+            return trial, rt
+        lam /= 2
+    return None
 
 
 def _norm(r: np.ndarray) -> float:
@@ -351,16 +358,10 @@ def _newton(f, jac, u0: np.ndarray, converged, iterations: int = 100) -> np.ndar
             return None
         c = _power_of_two(float(np.abs(j).max()))
         step = np.linalg.lstsq(j / c, -r / c, rcond=None)[0]
-        lam, norm = 1.0, _norm(r)
-        while lam > 1e-6:
-            trial = x + lam * step
-            rt = f(trial)
-            if np.all(np.isfinite(rt)) and _norm(rt) < norm * (1 - 1e-4 * lam):
-                break
-            lam /= 2
-        else:
+        found = _line_search(f, x, r, step, 1e-6)
+        if found is None:
             return x
-        x, r = trial, rt
+        x, r = found
     return x if np.all(np.isfinite(r)) else None
 
 
