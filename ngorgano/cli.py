@@ -42,12 +42,12 @@ def _parser() -> argparse.ArgumentParser:
     def debug_args(sp) -> None:
         sp.add_argument("--debug", action="store_true", help="show tracebacks")
         sp.add_argument(
+            "-v",
             "--verbose",
             action="count",
             default=0,
             help="log what the program decides on stderr (remeshes, the mesh cache); twice (-vv): details too",
         )
-        sp.add_argument("-v", dest="verbose", action="count", default=0, help="short for --verbose")
 
     def case_args(sp):
         sp.add_argument("case", help="a case file (.toml) or a built-in case name (see 'ngorgano list')")

@@ -296,7 +296,7 @@ def _argument_rows(parser: argparse.ArgumentParser) -> list[tuple[str, str, str]
             help_text = ""
         if notes:
             help_text = f"{help_text} ({'; '.join(notes)})" if help_text else "; ".join(notes)
-        rows.append((f"`{name}`", shown, help_text))
+        rows.append((", ".join(f"`{part}`" for part in name.split(", ")), shown, help_text))
     return rows
 
 
