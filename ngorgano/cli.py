@@ -94,6 +94,13 @@ def _parser() -> argparse.ArgumentParser:
         "--modes", type=int, default=6, help="eigenmodes of the discrete system to compute (0: none)"
     )
     tu.add_argument("--json", action="store_true", help="print one JSON object instead of the report")
+    tu.add_argument(
+        "--at",
+        metavar="RUN:T",
+        help="the analysis about the state of the run directory RUN at model time T (its nearest frame, "
+        "on that frame's mesh) instead of about a homogeneous steady state; CASE must be the run's case; "
+        "files are written only with --out",
+    )
     rd = sub.add_parser("render", help="PNG of a frame or GIF/MP4 of a whole run (off-screen)")
     rd.add_argument("run", type=Path, help="run directory")
     rd.add_argument("--field", help="species to colour by (default: the first)")
@@ -371,6 +378,8 @@ def _cmd_turing(args) -> int:
     out = args.out if args.out is not None else Path("runs") / case.name / _analysis_name(args.overrides)
     if args.modes < 0:
         raise CaseError(f"--modes: expected a number >= 0, got {args.modes}")
+    if args.at is not None:
+        return _turing_at(args, case)
     report = turing(case, n_modes=args.modes, out=out)
     if args.json:
         print(json.dumps(report.as_dict()))
@@ -425,10 +434,48 @@ def _cmd_turing(args) -> int:
             )
     for note in report.notes:
         print(f"note: {note}")
+    _print_modes(report, "on the mesh")
+    if report.files:
+        print(f"wrote {', '.join(str(p) for p in report.files.values())}")
+    return EXIT_OK
+
+
+def _turing_at(args, case) -> int:
+    """``turing CASE --at RUN:T``: the leading modes about the state of a run's frame."""
+    import json
+
+    from .linearization import turing_at
+
+    run, sep, stamp = args.at.rpartition(":")
+    try:
+        t = float(stamp)
+    except ValueError:
+        t = None
+    if not sep or not run or t is None:
+        raise CaseError(f"--at: expected RUN:T (a run directory and a model time), found {args.at!r}")
+    report = turing_at(case, Path(run), t, n_modes=args.modes, out=args.out)
+    if args.json:
+        print(json.dumps(report.as_dict()))
+        return EXIT_OK
+    asked = "" if report.at == t else f", the frame nearest t = {t:g}"
+    print(
+        f"{case.name}: linear analysis of {len(report.species)} species ({', '.join(report.species)}) about "
+        f"the state of {run} at t = {report.at:g} ({report.frame.name}{asked})"
+    )
+    for note in report.notes:
+        print(f"note: {note}")
+    _print_modes(report, "on the frame's mesh")
+    if report.files:
+        print(f"wrote {', '.join(str(p) for p in report.files.values())}")
+    return EXIT_OK
+
+
+def _print_modes(report, where: str) -> None:
+    """The leading modes of a :class:`~ngorgano.linearization.TuringReport` with their rates."""
     if report.modes:
         grow = sum(m.sigma.real > 0 for m in report.modes)
         print(
-            f"on the mesh ({report.n_vertices} vertices): the {len(report.modes)} leading modes, {grow} growing"
+            f"{where} ({report.n_vertices} vertices): the {len(report.modes)} leading modes, {grow} growing"
         )
         for k, m in enumerate(report.modes, 1):
             osc = (
@@ -437,9 +484,6 @@ def _cmd_turing(args) -> int:
                 else ""
             )
             print(f"  mode {k}: sigma = {m.sigma.real:.6g}{osc}")
-    if report.files:
-        print(f"wrote {', '.join(str(p) for p in report.files.values())}")
-    return EXIT_OK
 
 
 def _cmd_render(args) -> int:

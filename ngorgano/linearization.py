@@ -128,6 +128,10 @@ class TuringReport:
     n_vertices: int = 0
     files: dict[str, Path] = field(default_factory=dict)
     mesh: object = None
+    #: the analysis about a run's state (:func:`turing_at`): the frame's time, the run and the frame
+    at: float | None = None
+    run: Path | None = None
+    frame: Path | None = None
 
     @property
     def diffusion(self) -> bool:
@@ -141,6 +145,18 @@ class TuringReport:
 
     def as_dict(self) -> dict:
         """The report as plain data (numbers, lists, strings): what ``ngorgano turing --json`` prints."""
+        if self.at is not None:
+            return {
+                "case": self.case.name,
+                "species": list(self.species),
+                "run": str(self.run),
+                "at": self.at,
+                "frame": str(self.frame),
+                "modes": [{"sigma": float(m.sigma.real), "omega": float(m.sigma.imag)} for m in self.modes],
+                "n_vertices": self.n_vertices,
+                "notes": list(self.notes),
+                "files": {k: str(v) for k, v in self.files.items()},
+            }
         p = self.primary
         disp = p.dispersion if p else None
         fastest = None
@@ -604,6 +620,7 @@ class _Linearization:
             self.free.append(np.flatnonzero(keep))
         self.offsets = np.concatenate([[0], np.cumsum([len(f) for f in self.free])])
         self.uniform_start = False  # the start state is the steady state (set by turing())
+        self.t = 0.0  # the model time of the kinetics (a run's frame time for turing_at())
         self.n = int(self.offsets[-1])
         self._diffusion = []
         for i, spc in enumerate(sim.model.species):
@@ -628,7 +645,7 @@ class _Linearization:
     def matrix(self, u: np.ndarray, scale: float = 1.0):
         """A = ∂F/∂u at ``u`` on the unknowns (CSC), diffusivities scaled by ``scale``."""
         sp = self.sp
-        jac = self.sim.scheme.kinetics.jacobian(0.0, u)  # (nv, ns, ns)
+        jac = self.sim.scheme.kinetics.jacobian(self.t, u)  # (nv, ns, ns)
         rows, cols, vals = [], [], []
         index = []
         for f in self.free:
@@ -657,8 +674,8 @@ class _Linearization:
     def residual(self, u: np.ndarray, scale: float = 1.0) -> np.ndarray:
         """F(u) = f(u) - s·D M_L^{-1} K u on the unknowns (s scales every diffusivity)."""
         scheme = self.sim.scheme
-        reactions = scheme.kinetics.rates(0.0, u)
-        out = reactions + scale * (scheme.rhs(0.0, u) - reactions)
+        reactions = scheme.kinetics.rates(self.t, u)
+        out = reactions + scale * (scheme.rhs(self.t, u) - reactions)
         return self.pack(out)
 
 
@@ -855,6 +872,302 @@ def turing(
     return report
 
 
+# ---------------------------------------------------------------------------- about a run's state
+
+#: keys of a case that do not enter the analysis about a run's frame (its state is the
+#: frame's, not the initial values and their noise; neither the time stepping, the linear
+#: solvers nor the output enter a linearization)
+_FRAME_FREE = ("time.", "output.", "remesh.", "random.", "solver.w", "solver.linear")
+
+
+def _differing_key(case: Case, recorded: dict) -> str | None:
+    """The first key (dotted, sorted) where ``case`` differs from the case ``recorded`` in a
+    run's ``run.json``, ignoring :data:`_FRAME_FREE` and the species' initial values."""
+    import json
+
+    from .runs.checkpoint import _flatten
+
+    old = _flatten(recorded)
+    new = _flatten(json.loads(json.dumps(case.to_dict())))
+    for key in sorted(old.keys() | new.keys()):
+        free = key.startswith(_FRAME_FREE) or (key.startswith("species.") and key.endswith(".initial"))
+        if not free and old.get(key) != new.get(key):
+            return key
+    return None
+
+
+def run_frame(case: Case, run: str | Path, t: float) -> tuple[float, Path]:
+    """The frame of the run directory ``run`` nearest the model time ``t``: its time and file.
+
+    Raises
+    ------
+    CaseError
+        When ``run`` is not a run directory (no ``result.pvd`` or ``run.json``), ``t`` is not
+        finite or lies outside the run's frames (the message gives their range), or ``case``
+        is not the run's case (up to the time stepping, the output and the initial values):
+        the message names the first key that differs.
+    """
+    import json
+
+    from .errors import CaseError
+    from .io import path_inside, pvd_frames
+
+    run = Path(run)
+    where = f"--at {run}:{t:g}"
+    pvd, record = run / "result.pvd", run / "run.json"
+    if not run.is_dir() or not pvd.is_file() or not record.is_file():
+        missing = (
+            "it does not exist"
+            if not run.is_dir()
+            else ("no result.pvd" if not pvd.is_file() else "no run.json")
+        )
+        raise CaseError(f"{where}: '{run}' is not a run directory ({missing})")
+    path_inside(run, "run.json", where)
+    try:
+        recorded = json.loads(record.read_text())["case"]
+        if not isinstance(recorded, dict):
+            raise TypeError
+    except (OSError, ValueError, KeyError, TypeError):
+        raise CaseError(f"{record}: expected a run record with its 'case', found none") from None
+    key = _differing_key(case, recorded)
+    if key is not None:
+        from .runs.checkpoint import _flatten, _shown
+
+        old, new = _flatten(recorded), _flatten(json.loads(json.dumps(case.to_dict())))
+        raise CaseError(
+            f"{where}: the case differs from the run's ({record}) at '{key}': expected "
+            f"{_shown(old, key)}, found {_shown(new, key)}"
+        )
+    if not math.isfinite(t):
+        raise CaseError(f"--at {run}:T: expected a finite time T, found {t}")
+    frames = sorted(pvd_frames(pvd), key=lambda e: e[0])
+    if not frames:
+        raise CaseError(f"{pvd}: the run has no frames")
+    first, last = frames[0][0], frames[-1][0]
+    slack = 1e-9 * max(abs(first), abs(last), last - first)
+    if not first - slack <= t <= last + slack:
+        raise CaseError(f"{where}: t = {t:g} is outside the run's frames (t = {first:g} to {last:g})")
+    return min(frames, key=lambda e: abs(e[0] - t))
+
+
+def frame_mesh(grid, reference):
+    """The NGSolve mesh of a run's frame: its points, tetrahedra and ``region`` labels, with
+    boundary triangles (the faces of one tetrahedron, and those between two regions) named
+    after the case's mesh ``reference``: a face takes the boundary of ``reference`` between
+    the same two regions, the one with the nearest triangle where several are (on a fixed
+    domain, the same boundary as in the run)."""
+    import netgen.meshing as nm
+    import ngsolve as ngs
+    from scipy.spatial import cKDTree
+
+    from .errors import CaseError
+    from .io import field_strings
+    from .shapes.geometry import surface_triangles, tet_determinants, vertices
+
+    points = np.asarray(grid.points, float)
+    if grid.n_cells == 0 or not np.all(np.asarray(grid.celltypes) == 10):  # VTK_TETRA
+        raise CaseError("the frame is not a tetrahedral mesh")
+    tets = np.asarray(grid.cell_connectivity, np.int64).reshape(-1, 4).copy()
+    region = np.asarray(grid.cell_data["region"], np.int64)
+    names = field_strings(grid.field_data)
+    materials = list(reference.GetMaterials())
+    if names != materials:
+        raise CaseError(
+            f"the frame's regions ({', '.join(names)}) are not the case's ({', '.join(materials)})"
+        )
+    flip = tet_determinants(points, tets) > 0  # Netgen's tetrahedra have the other orientation
+    tets[flip] = tets[flip][:, [0, 1, 3, 2]]
+    # every face of every tetrahedron, and the vertex opposite it
+    corner = [(1, 2, 3, 0), (0, 2, 3, 1), (0, 1, 3, 2), (0, 1, 2, 3)]
+    faces = np.concatenate([tets[:, c[:3]] for c in corner])
+    opposite = np.concatenate([tets[:, c[3]] for c in corner])
+    owner = np.tile(np.arange(len(tets)), 4)
+    _, inverse, counts = np.unique(np.sort(faces, axis=1), axis=0, return_inverse=True, return_counts=True)
+    inverse = inverse.ravel()
+    order = np.argsort(inverse, kind="stable")
+    starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
+    first = order[starts]
+    second = np.where(counts == 2, order[np.minimum(starts + 1, len(order) - 1)], -1)
+    side_a = region[owner[first]] + 1
+    side_b = np.where(second >= 0, region[owner[np.maximum(second, 0)]] + 1, 0)
+    keep = (counts == 1) | (side_a != side_b)
+    first, side_a, side_b = first[keep], side_a[keep], side_b[keep]
+    # the reference's boundaries by the pair of domains they separate
+    ref_x = vertices(reference)
+    ref_tris, ref_bnd = surface_triangles(reference)
+    ng_ref = reference.ngmesh
+    n_fd = ng_ref.GetNFaceDescriptors()
+    fd_sides = [
+        (ng_ref.FaceDescriptor(k + 1).domin, ng_ref.FaceDescriptor(k + 1).domout) for k in range(n_fd)
+    ]
+    label = np.full(len(first), -1)
+    centres = points[faces[first]].mean(axis=1)
+    pairs = {frozenset((int(a), int(b))) for a, b in zip(side_a, side_b, strict=True)}
+    for pair in pairs:
+        sel = np.flatnonzero(
+            [frozenset((int(a), int(b))) == pair for a, b in zip(side_a, side_b, strict=True)]
+        )
+        fds = [k for k, s in enumerate(fd_sides) if frozenset(s) == pair]
+        if not fds:
+            between = " and ".join(materials[d - 1] if d > 0 else "outside" for d in sorted(pair))
+            raise CaseError(f"the frame has faces between {between}, where the case's mesh has no boundary")
+        if len(fds) == 1:
+            label[sel] = fds[0]
+            continue
+        mine = np.isin(ref_bnd, fds)
+        tree = cKDTree(ref_x[ref_tris[mine]].mean(axis=1))
+        label[sel] = ref_bnd[mine][tree.query(centres[sel])[1]]
+    ngmesh = nm.Mesh(dim=3)
+    ngmesh.AddPoints(np.ascontiguousarray(points))
+    for k, (domin, domout) in enumerate(fd_sides):
+        ngmesh.Add(nm.FaceDescriptor(surfnr=k + 1, domin=domin, domout=domout, bc=k + 1))
+        ngmesh.SetBCName(k, ng_ref.GetBCName(k))
+        sel = np.flatnonzero(label == k)
+        if not len(sel):
+            continue
+        tri = faces[first[sel]].copy()
+        # the normal points from domin to domout: away from the first tetrahedron where it is on
+        # the domin side, towards it where it is on the domout side (an outer face of domin 0)
+        x0 = points[tri[:, 0]]
+        normal = np.cross(points[tri[:, 1]] - x0, points[tri[:, 2]] - x0)
+        towards = np.einsum("ij,ij->i", normal, points[opposite[first[sel]]] - x0) > 0
+        wrong = np.where(side_a[sel] == domin, towards, ~towards)
+        tri[wrong] = tri[wrong][:, [0, 2, 1]]
+        ngmesh.AddElements(dim=2, index=k + 1, data=np.ascontiguousarray(tri, np.int32), base=0)
+    for d in range(len(materials)):
+        sel = region == d
+        if sel.any():
+            ngmesh.AddElements(dim=3, index=d + 1, data=np.ascontiguousarray(tets[sel], np.int32), base=0)
+        ngmesh.SetMaterial(d + 1, materials[d])
+    return ngs.Mesh(ngmesh)
+
+
+def frame_simulation(case: Case, run: str | Path, t: float):
+    """The case on the mesh of the run's frame nearest ``t``, in that frame's state.
+
+    Returns the :class:`~ngorgano.runs.simulation.Simulation` (its ``u`` the frame's
+    species, 0 where a species is not defined), the frame's time and its file. Errors as
+    :func:`run_frame`, and a frame without a species is a
+    :class:`~ngorgano.errors.CaseError` naming it."""
+    from .errors import CaseError
+    from .io import read_grid
+    from .runs.simulation import Simulation, located
+    from .shapes.geometry import build_mesh_timed
+
+    t_frame, path = run_frame(case, run, t)
+    data = read_grid(path)
+    grid = data[0] if hasattr(data, "n_blocks") else data
+    with located(case):
+        reference, _ = build_mesh_timed(case.geometry)
+        mesh = frame_mesh(grid, reference)
+        sim = Simulation(case, mesh=mesh)
+    missing = [n for n in sim.names if n not in grid.point_data]
+    if missing:
+        raise CaseError(f"{path}: the frame has no values of {', '.join(missing)} (see output.fields)")
+    for i, name in enumerate(sim.names):
+        values = np.asarray(grid.point_data[name], float)
+        values = np.where(np.isfinite(values), values, 0.0)
+        values[sim.disc.inactive[i]] = 0.0
+        sim.u[i] = values
+    sim.t = t_frame
+    return sim, t_frame, path
+
+
+def turing_at(
+    case: Case | str | Path,
+    run: str | Path,
+    t: float,
+    overrides=(),
+    *,
+    n_modes: int = 6,
+    out: str | Path | None = None,
+) -> TuringReport:
+    r"""The leading modes of the linearization about the state of a run at time ``t``.
+
+    The frame of ``run`` nearest ``t`` gives the mesh (its points, tetrahedra and regions)
+    and the state :math:`u(T)`; the modes are the eigenpairs of largest real part of
+    :math:`A = J(u(T)) - D\,M_L^{-1}K` on that mesh, the state frozen (as :func:`turing`'s
+    about a steady state, which :math:`u(T)` need not be: the rates are those of a
+    perturbation's growth while the state changes slowly next to them).
+
+    Parameters
+    ----------
+    case
+        The run's case (a :class:`Case`, a case file or a built-in name): it must be the
+        case of ``run/run.json`` up to the time stepping, the output and the initial values.
+    run
+        A run directory.
+    t
+        Model time; the nearest frame is taken (the report's ``at`` is its time).
+    overrides
+        ``key=value`` strings as in ``ngorgano run --set``.
+    n_modes
+        How many eigenpairs to compute.
+    out
+        Directory for ``turing.json``, ``modes.vtu`` (the modes and the state) and
+        ``modes.png``; ``None`` writes nothing.
+    """
+    from .numerics.stability import ModeLimiter
+    from .spec.case import load_case
+
+    if not isinstance(case, Case):
+        case = load_case(case, overrides, timeless=True)
+    sim, t_frame, path = frame_simulation(case, run, t)
+    notes: list[str] = []
+    if sim.growth is not None:
+        notes.append("the domain grows in this case: the analysis is of the frame's shape, the growth frozen")
+    report = TuringReport(
+        case=case, species=sim.names, states=[], notes=notes, mesh=sim.mesh, at=t_frame, run=Path(run)
+    )
+    report.frame = path
+    report.points = sim.disc.points
+    report.n_vertices = sim.disc.nv
+    state = sim.u.copy()
+    report.mesh_state = np.array([sim.output_field(name) for name in sim.names])
+    if n_modes > 0:
+        lin = _Linearization(sim)
+        lin.t = t_frame
+        entries = lin.matrix(state).data
+        if not np.all(np.isfinite(entries)):
+            notes.append(
+                "the linearized system is not finite at the frame's state (the kinetics' derivatives "
+                "overflow the floating-point range): the modes are not computed"
+            )
+        else:
+            local = ModeLimiter(sim.scheme, case.time)
+            with np.errstate(all="ignore"):
+                local.analyse(t_frame, state)
+                jac = sim.scheme.kinetics.jacobian(t_frame, state)
+                waves = _vertex_oscillations(jac)
+            top = local.sigma_max if math.isfinite(local.sigma_max) else 0.0
+            shift = top + 0.05 * abs(top) + 1e-8 * (1.0 + float(np.abs(entries).max(initial=0.0)))
+            try:
+                report.modes = leading_modes(lin, state, n_modes, shift, waves)
+            except RuntimeError as exc:
+                notes.append(f"the leading modes could not be computed: {exc}")
+    if out is not None:
+        write_report(report, Path(out))
+    return report
+
+
+def _vertex_oscillations(jac: np.ndarray, n: int = 3) -> list[tuple[float, float]]:
+    """The ``n`` oscillatory eigenvalues ``(re, ω)`` of largest real part among the vertex
+    Jacobians ``jac`` (nv, ns, ns), one per frequency to 2 digits: where
+    :func:`leading_modes` also looks for modes off the real axis."""
+    if jac.size == 0 or not np.all(np.isfinite(jac)):
+        return []
+    ev = np.linalg.eigvals(jac).ravel()
+    ev = ev[np.abs(ev.imag) > 1e-9 * (1.0 + np.abs(ev.real))]
+    out: dict[float, tuple[float, float]] = {}
+    for e in ev[np.argsort(-ev.real)]:
+        w = float(f"{abs(e.imag):.2g}")
+        if w not in out:
+            out[w] = (float(e.real), abs(float(e.imag)))
+        if len(out) >= n:
+            break
+    return list(out.values())
+
+
 def _uniform(lin: _Linearization, u0: np.ndarray, states: list[SteadyState]) -> bool:
     """Is the homogeneous steady state a steady state of the discrete system as it is (one
     steady state for every tissue, no boundary fluxes or position-dependent terms)?"""
@@ -962,8 +1275,9 @@ def write_report(report: TuringReport, out: Path) -> None:
                 for i, name in enumerate(report.species):
                     fields[f"mode{k}_{name}"] = m.vector[i]
             if report.mesh_state is not None:
+                base = "steady" if report.at is None else "state"  # the steady state, or the run's
                 for i, name in enumerate(report.species):
-                    fields[f"steady_{name}"] = report.mesh_state[i]
+                    fields[f"{base}_{name}"] = report.mesh_state[i]
             files["modes_vtu"] = out / "modes.vtu"
             write_vtu(files["modes_vtu"], report.points, tets, fields, cells, names)
             files["modes_png"] = out / "modes.png"
@@ -1029,7 +1343,8 @@ def _render_mode(report: TuringReport, path: Path) -> None:
         plotter = pv.Plotter(off_screen=True, window_size=(700, 600))
         plotter.add_mesh(surface, scalars="mode", cmap="coolwarm")
         plotter.add_text(
-            f"{report.case.name}: fastest mode, {report.species[i]}, sigma = {mode.sigma.real:.4g}",
+            f"{report.case.name}{'' if report.at is None else f' at t = {report.at:g}'}: fastest mode, "
+            f"{report.species[i]}, sigma = {mode.sigma.real:.4g}",
             font_size=10,
         )
         tmp = path.with_name(f".{path.stem}.tmp.png")
