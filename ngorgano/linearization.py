@@ -772,6 +772,7 @@ def leading_modes(lin: _Linearization, u: np.ndarray, k: int, shift: float, osci
         for i in range(lin.ns):
             vec[i, lin.free[i]] = real[i, lin.free[i]]
             vec[i, lin.sim.disc.dirichlet[i][0]] = 0.0
+            vec[i, lin.sim.disc.inactive[i]] = np.nan  # outside the species' region (prescribed 0 there)
         modes.append(Mode(val, vec))
     return modes
 

@@ -157,7 +157,8 @@ def test_lung_turing_noise_grows_in_the_modes_about_the_runs_state(tmp_path, cap
     t = 50 at this mesh: no mode grows at t = 48, three at t = 50, eleven at t = 52). The
     difference between the noisy and the noise-free run at t = 52 keeps at least 90% of its
     mass-weighted L2 norm in the span of the growing modes about the noise-free run's state
-    there (measured: 0.956; 0.948 at t = 50)."""
+    there (measured: 0.9999 with these settings; 0.956 at t = 52 and 0.948 at t = 50 from runs
+    with frames every 2 to t = 60, whose steps differ)."""
     noisy, free = tmp_path / "noisy", tmp_path / "free"
     set_coarse = [a for key in COARSE for a in ("--set", key)]
     set_free = [a for key in NOISE_FREE for a in ("--set", key)]
@@ -178,6 +179,10 @@ def test_lung_turing_noise_grows_in_the_modes_about_the_runs_state(tmp_path, cap
     species = report["species"]
     base_case = load_case("lung_turing", [*COARSE, *NOISE_FREE], timeless=True)
     base, _, _ = frame_simulation(base_case, free, 52.0)
+    # the receptor's modes are defined in the epithelium only (NaN outside, as in the frames)
+    outside = base.disc.inactive[species.index("R")]
+    assert len(outside) and np.isnan(modes.point_data["mode1_R"][outside]).all()
+    assert np.isfinite(np.delete(modes.point_data["mode1_R"], outside)).all()
     other, _, _ = frame_simulation(load_case("lung_turing", COARSE, timeless=True), noisy, 52.0)
     weight = np.sqrt(base.disc.species_mass).ravel()  # the runs' lumped vertex masses
     basis = np.array(
