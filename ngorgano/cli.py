@@ -432,11 +432,7 @@ def _cmd_turing(args) -> int:
                 f"  fastest: k^2 = {d.fastest_k2:.6g}, wavelength {d.wavelength:.6g}, growth rate {d.fastest_sigma:.6g} "
                 f"(growth time {1 / d.fastest_sigma if d.fastest_sigma > 0 else float('inf'):.4g})"
             )
-    for note in report.notes:
-        print(f"note: {note}")
-    _print_modes(report, "on the mesh")
-    if report.files:
-        print(f"wrote {', '.join(str(p) for p in report.files.values())}")
+    _print_rest(report, "on the mesh")
     return EXIT_OK
 
 
@@ -462,12 +458,17 @@ def _turing_at(args, case) -> int:
         f"{case.name}: linear analysis of {len(report.species)} species ({', '.join(report.species)}) about "
         f"the state of {run} at t = {report.at:g} ({report.frame.name}{asked})"
     )
+    _print_rest(report, "on the frame's mesh")
+    return EXIT_OK
+
+
+def _print_rest(report, where: str) -> None:
+    """The end of a ``turing`` report: its notes, its modes ``where`` and the files written."""
     for note in report.notes:
         print(f"note: {note}")
-    _print_modes(report, "on the frame's mesh")
+    _print_modes(report, where)
     if report.files:
         print(f"wrote {', '.join(str(p) for p in report.files.values())}")
-    return EXIT_OK
 
 
 def _print_modes(report, where: str) -> None:
