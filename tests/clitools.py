@@ -20,12 +20,16 @@ def ngorgano(*args: str, cwd: Path) -> subprocess.CompletedProcess[str]:
     )
 
 
-def error_line(proc: subprocess.CompletedProcess[str], code: int) -> str:
-    """Assert the exit code and a one-line stderr without traceback; return that line."""
+def error_line(proc: subprocess.CompletedProcess[str], code: int, warnings: bool = False) -> str:
+    """Assert the exit code and a one-line stderr without traceback; return that line. With
+    ``warnings``, lines the library logged before the failure (``warning: ...``, each saying
+    something of its own, such as a remesh that kept a poor mesh) may precede it."""
     report = f"exit {proc.returncode}\n--- stdout\n{proc.stdout}\n--- stderr\n{proc.stderr}"
     assert proc.returncode == code, report
     assert "Traceback" not in proc.stderr, report
     lines = proc.stderr.splitlines()
+    if warnings:
+        lines = [line for line in lines if not line.startswith("warning: ")]
     assert len(lines) == 1, f"stderr must be exactly one line\n{report}"
     return lines[0]
 

@@ -319,6 +319,7 @@ initial = "1"
 kind = "normal"
 boundary = "surface"
 speed = "-3*exp(-((X0-1)^2+Y0^2+Z0^2)/0.08)"
+contact = 0                     # the fold check itself: contact would hold the fold apart
 [time]
 t_end = 1.0
 [output]
@@ -340,7 +341,7 @@ def test_an_inward_fold_is_reported_where_it_folds(tmp_path: Path) -> None:
         text=True,
         timeout=600,
     )
-    line = error_line(proc, 3)
+    line = error_line(proc, 3, warnings=True)  # an earlier remesh that kept a poor mesh warns
     number = r"([-0-9.e]+)"
     m = re.fullmatch(
         rf"failed: t = ([0-9.]+): the surface folds inwards near \({number}, {number}, {number}\): two parts of "

@@ -25,6 +25,7 @@ initial = "1"
 kind = "normal"
 boundary = "surface"
 speed = "3*exp(-((X0-1)^2+Y0^2+Z0^2)/0.08)"
+contact = 0                     # the fold check itself: contact would hold the neck apart
 [time]
 t_end = 1.0
 [output]
