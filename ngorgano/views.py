@@ -21,6 +21,7 @@ import numpy as np
 
 from .errors import CaseError
 from .io.output import output_file
+from .spec.files import quoted
 
 FORMATS = (".png", ".gif", ".mp4")
 WINDOW = (1024, 768)
@@ -282,7 +283,9 @@ def render(
     return Rendered(out, tuple(t for t, _ in grids), field, clim)
 
 
-def _run_range(run: Path, field: str, drawn: dict[Path, object], every: list[tuple[float, Path]]) -> tuple[float, float]:
+def _run_range(
+    run: Path, field: str, drawn: dict[Path, object], every: list[tuple[float, Path]]
+) -> tuple[float, float]:
     """The finite range of ``field`` over every frame of the run (the frames in ``drawn``, by
     file, are not read again); a constant field gets a unit-wide range about its value."""
     lo, hi = math.inf, -math.inf
@@ -345,11 +348,6 @@ def _camera(plotter, camera: str, plane: Cut | None) -> None:
 HISTORY_COLUMNS = ("t", "dt", "volume", "area", "min_quality")
 
 
-def _excerpt(text: str, n: int = 24) -> str:
-    """A short quote of what a file holds, for a message."""
-    return repr(text if len(text) <= n else text[:n] + "...")
-
-
 def read_history(run: str | Path) -> dict[str, np.ndarray]:
     """The columns of a run's ``history.csv`` as arrays.
 
@@ -377,7 +375,7 @@ def read_history(run: str | Path) -> dict[str, np.ndarray]:
     header = [c.strip() for c in header]
     missing = [c for c in HISTORY_COLUMNS if c not in header]
     if missing:
-        raise CaseError(f"{path}: no column {', '.join(missing)} (found: {_excerpt(','.join(header), 60)})")
+        raise CaseError(f"{path}: no column {', '.join(missing)} (found: {quoted(','.join(header), 60)})")
     if not rows:
         raise CaseError(f"{path}: has no rows")
     values = np.empty((len(rows), len(header)))
@@ -391,7 +389,7 @@ def read_history(run: str | Path) -> dict[str, np.ndarray]:
                 values[i, j] = float(text)
             except ValueError:
                 raise CaseError(
-                    f"{path}: line {line}, column {header[j]}: expected a number, found {_excerpt(text)}"
+                    f"{path}: line {line}, column {header[j]}: expected a number, found {quoted(text, 24)}"
                 ) from None
     return {name: values[:, j] for j, name in enumerate(header)}
 

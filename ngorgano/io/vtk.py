@@ -14,6 +14,11 @@ from xml.sax.saxutils import quoteattr
 
 import numpy as np
 
+from ..spec.files import quoted
+
+#: characters of a pvd entry quoted in a message
+QUOTE = 60
+
 
 def atomic_write_text(path: Path, text: str) -> None:
     """Write ``text`` to ``path`` via a temporary file and an atomic rename."""
@@ -130,11 +135,6 @@ def write_pvd(path: Path, entries: Sequence[tuple[float, str]]) -> None:
     atomic_write_text(path, "\n".join(lines))
 
 
-def _quote(text: str, n: int = 60) -> str:
-    """A short quote of a value read from a file, for a message."""
-    return repr(text if len(text) <= n else text[:n] + "...")
-
-
 def read_pvd(path: Path) -> list[tuple[float, str]]:
     """The ``(time, relative file)`` entries of a collection written by :func:`write_pvd`.
 
@@ -166,7 +166,7 @@ def read_pvd(path: Path) -> list[tuple[float, str]]:
         except (TypeError, ValueError):
             t = float("nan")
         if not np.isfinite(t):
-            found = "none" if stamp is None else _quote(stamp, 24)
+            found = "none" if stamp is None else quoted(stamp, 24)
             raise CaseError(f"{path}: entry {k}: expected a finite timestep, found {found}")
         if not file:
             raise CaseError(f"{path}: entry {k} (t = {t:g}) names no file")
@@ -182,14 +182,16 @@ def path_inside(directory: Path, entry: str, where: str) -> Path:
     from ..errors import CaseError
 
     if Path(entry).is_absolute():
-        raise CaseError(f"{where}: {_quote(entry)} is an absolute path; a run reads only its own files")
+        raise CaseError(
+            f"{where}: {quoted(entry, QUOTE)} is an absolute path; a run reads only its own files"
+        )
     root = directory.resolve()
     try:
         target = (directory / entry).resolve()
     except (OSError, RuntimeError):  # a loop of links
         target = None
     if target is None or not target.is_relative_to(root):
-        raise CaseError(f"{where}: {_quote(entry)} leads outside the run directory '{directory}'")
+        raise CaseError(f"{where}: {quoted(entry, QUOTE)} leads outside the run directory '{directory}'")
     return directory / entry
 
 
@@ -208,10 +210,10 @@ def pvd_frames(path: Path) -> list[tuple[float, Path]]:
     for k, (t, entry) in enumerate(read_pvd(path), 1):
         file = path.parent / entry
         if not file.exists():
-            raise CaseError(f"{path}: entry {k} (t = {t:g}) lists {_quote(entry)}, which is missing")
+            raise CaseError(f"{path}: entry {k} (t = {t:g}) lists {quoted(entry, QUOTE)}, which is missing")
         if not file.is_file():
             raise CaseError(
-                f"{path}: entry {k} (t = {t:g}) lists {_quote(entry)}, which is not a regular file"
+                f"{path}: entry {k} (t = {t:g}) lists {quoted(entry, QUOTE)}, which is not a regular file"
             )
         frames.append((t, file))
     return frames

@@ -18,6 +18,12 @@ _NOT_REGULAR = (
 )
 
 
+def quoted(text: str, n: int) -> str:
+    """A short quote of a value read from a file, for a message: ``repr`` of at most ``n``
+    of its characters (and "..." where it was cut), so a message never echoes a file."""
+    return repr(text if len(text) <= n else text[:n] + "...")
+
+
 def file_kind(mode: int) -> str | None:
     """What a file of status ``mode`` is when it is not a regular file ("a directory",
     "a named pipe (FIFO)", ...); ``None`` for a regular file."""
