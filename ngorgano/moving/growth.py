@@ -404,7 +404,7 @@ class _LaplaceMotion:
         self.disc.factorizations += 1
         return self.mat.Inverse(free, inverse="sparsecholesky")
 
-    def _solve(self, inv, prescribed: np.ndarray, values: np.ndarray) -> np.ndarray:
+    def _solve(self, inv, prescribed: np.ndarray, values: np.ndarray, load=None) -> np.ndarray:
         out = np.zeros((self.nv, 3))
         for c in range(3):
             g = np.zeros(self.nv)
@@ -421,6 +421,10 @@ class _LaplaceMotion:
         """Tissues that grow in volume: only the elastic motion has a growth strain."""
         raise CaseError("growth.volume_growth: needs growth.mesh_motion = 'elastic'")
 
+    def growth_load(self, strain) -> np.ndarray | None:
+        """The right-hand side of the growing tissues' ``strain`` (None: none grows)."""
+        return None
+
     def extend(self, moving_disp: np.ndarray, slide, keep: bool = True, strain=None) -> np.ndarray:
         """Extend the moving vertices' displacement to every vertex (``keep``: it is the
         motion's new state; else a one-off, e.g. of a velocity). ``strain``: the growth
@@ -428,12 +432,13 @@ class _LaplaceMotion:
         fixed_only = np.setdiff1d(self.fixed, self.moving)
         pres = np.concatenate([self.moving, fixed_only])
         vals = np.concatenate([moving_disp, np.zeros((len(fixed_only), 3))])
-        d = self._solve(self.inv1, pres, vals)
+        load = self.growth_load(strain)
+        d = self._solve(self.inv1, pres, vals, load)
         if self.inv2 is None:
             return d
         ds = slide(d[self.sliding].copy(), self.sliding)
         pres2 = np.concatenate([pres, self.sliding])
-        return self._solve(self.inv2, pres2, np.concatenate([vals, ds]))
+        return self._solve(self.inv2, pres2, np.concatenate([vals, ds]), load)
 
 
 @register_motion("elastic")
@@ -462,7 +467,6 @@ class _ElasticMotion(_LaplaceMotion):
         self._free: dict[int, object] = {}  # each CG solver's free dofs (for a direct fallback)
         self.iterations = 0
         self.growth_loads: list[np.ndarray] = []  # per growing tissue (see add_growth)
-        self._load: np.ndarray | None = None  # the growth strain's load of the current solve
         self.inv1 = self._cg(np.union1d(moving, fixed))
         self.inv2 = self._cg(np.union1d(np.union1d(moving, fixed), sliding)) if len(sliding) else None
 
@@ -510,24 +514,26 @@ class _ElasticMotion(_LaplaceMotion):
             )
             self.growth_loads.append(np.array(form.Assemble().vec.FV().NumPy()))
 
+    def growth_load(self, strain) -> np.ndarray | None:
+        if strain is None:
+            return None
+        return sum(e * f for e, f in zip(strain, self.growth_loads, strict=True))
+
     def extend(self, moving_disp: np.ndarray, slide, keep: bool = True, strain=None) -> np.ndarray:
         last = self.last
-        self._load = None
-        if strain is not None:
-            self._load = sum(e * f for e, f in zip(strain, self.growth_loads, strict=True))
-        out = super().extend(moving_disp, slide, keep)
+        out = super().extend(moving_disp, slide, keep, strain)
         if not keep:
             self.last = last
         return out
 
-    def _solve(self, inv, prescribed, values):
+    def _solve(self, inv, prescribed, values, load=None):
         g = self.last.reshape(3, -1).copy()  # initial guess: the previous displacement
         g[:, prescribed] = values.T
         self.sol.FV().NumPy()[:] = g.ravel()
         self.rhs.data = self.mat * self.sol
         self.rhs.FV().NumPy()[:] *= -1.0
-        if self._load is not None:  # the growing tissues' strain
-            self.rhs.FV().NumPy()[:] += self._load
+        if load is not None:  # the growing tissues' strain
+            self.rhs.FV().NumPy()[:] += load
         # Converge to 1e-8 of the residual a zero guess would have (it scales with the
         # boundary displacement), not of the small one left by the previous solution.
         cg = hasattr(inv, "iterations")
